@@ -1,0 +1,139 @@
+"""The driver: integrates a system with a diffrax stiff solver; the one place that calls diffeqsolve.
+
+``simulate(params, inputs, ts)`` starts from the powered equilibrium (or a given state), integrates
+with adaptive steps on the O(1)-scaled state, steps onto every declared discontinuity of the inputs
+and failures, and returns the states and named outputs at ``ts``. It is jit-compiled once per system,
+solver configuration and input *structure*: new parameter or input values reuse the compiled code, and
+it composes with vmap (batches of parameter sets) and grad (fitting).
+
+A solver failure (step budget exhausted, step size collapsed, Newton divergence) does not raise inside
+a batch: ``Trajectory.ok`` is False for that sample and ``Trajectory.message`` says why, and the
+outputs after the failure are not to be used (``check()`` raises a readable error for a single run).
+
+A sampled-data controller wraps this driver with :func:`solve_segment`: integrate one sample period
+with the controller's output held (zero-order hold), then update the controller and go on.
+"""
+
+from __future__ import annotations
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optimistix as optx
+
+from .params import as_arrays
+from .rosenbrock import Rodas3
+from .system import ActiveActive
+
+
+class SolverConfig(eqx.Module):
+    """How a system is integrated (all static: changing one compiles anew)."""
+
+    solver: str = eqx.field(static=True, default="rodas3")
+    rtol: float = eqx.field(static=True, default=1e-6)
+    atol: float = eqx.field(static=True, default=1e-6)  # on the O(1)-scaled state
+    max_steps: int = eqx.field(static=True, default=20_000)
+    dtmax: float | None = eqx.field(static=True, default=None)
+
+    def make_solver(self):
+        solvers = {"rodas3": Rodas3, "kvaerno5": diffrax.Kvaerno5, "kvaerno4": diffrax.Kvaerno4, "kvaerno3": diffrax.Kvaerno3,
+                   "tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5}
+        if self.solver not in solvers:
+            raise ValueError(f"unknown solver {self.solver!r} (choose from {', '.join(solvers)})")
+        return solvers[self.solver]()
+
+
+class Trajectory(eqx.Module):
+    """Result of a simulation: states and outputs (SI) at ``ts``, and whether the solve succeeded."""
+
+    ts: jax.Array
+    states: object  # the system's state tree, leaves with a leading time axis
+    outputs: dict  # name -> array over ts (SI; see fcsjax.io for names and units)
+    result: diffrax.RESULTS
+    num_steps: jax.Array
+    equilibrium_ok: jax.Array
+
+    @property
+    def ok(self):
+        return self.result == diffrax.RESULTS.successful
+
+    @property
+    def message(self) -> str:
+        return "ok" if bool(jnp.all(self.ok)) else diffrax.RESULTS[self.result] if self.result.shape == () else "failed"
+
+    def check(self) -> "Trajectory":
+        """Raise RuntimeError with the solver's reason if the solve failed (single runs only)."""
+        if not bool(jnp.all(self.ok)):
+            raise RuntimeError(f"the solver failed: {self.message} after {int(jnp.max(self.num_steps))} steps")
+        return self
+
+
+def _scaled_field(system):
+    def f(t, z, args):
+        params, inputs, scale = args
+        y = jax.tree.map(jnp.multiply, z, scale)
+        return jax.tree.map(jnp.divide, system.rates(t, y, params, inputs), scale)
+
+    return f
+
+
+def equilibrium(system, params, inputs, t0=0.0, guess=None):
+    """The steady state of ``system`` with its inputs frozen at ``t0``, by Newton on the scaled field.
+
+    Returns ``(state, ok)``; where Newton does not converge (e.g. a depressurised actuator has no
+    steady state) the initial guess is returned with ``ok`` False.
+    """
+    scale = system.scales(params)
+    y_guess = system.guess(t0, params, inputs) if guess is None else guess
+    z_guess = jax.tree.map(jnp.divide, y_guess, scale)
+    field = _scaled_field(system)
+    sol = optx.root_find(lambda z, a: field(t0, z, a), optx.Newton(rtol=1e-10, atol=1e-10),
+                         z_guess, (params, inputs, scale), max_steps=60, throw=False)
+    ok = sol.result == optx.RESULTS.successful
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(sol.value)]))
+    ok = ok & finite
+    z = jax.tree.map(lambda a, b: jnp.where(ok, a, b), sol.value, z_guess)
+    return jax.tree.map(jnp.multiply, z, scale), ok
+
+
+def solve_segment(system, params, inputs, y0, t0, t1, saveat, config: SolverConfig = SolverConfig(), dt0=None):
+    """Integrate ``system`` from state ``y0`` (SI) at ``t0`` to ``t1``; returns the diffrax Solution
+    with states in SI. The building block both of :func:`simulate` and of a sampled-data loop."""
+    scale = system.scales(params)
+    z0 = jax.tree.map(jnp.divide, y0, scale)
+    jumps = jnp.sort(system.jump_times(inputs))
+    controller = diffrax.PIDController(rtol=config.rtol, atol=config.atol, pcoeff=0.3, icoeff=0.3,
+                                       dtmax=config.dtmax)
+    if jumps.shape[0]:
+        controller = diffrax.ClipStepSizeController(controller, jump_ts=jumps)
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(_scaled_field(system)), config.make_solver(), t0, t1,
+        dt0=dt0 if dt0 is not None else 1e-5, y0=z0, args=(params, inputs, scale), saveat=saveat,
+        stepsize_controller=controller, max_steps=config.max_steps, throw=False,
+    )
+    ys = jax.tree.map(jnp.multiply, sol.ys, scale) if sol.ys is not None else None
+    return eqx.tree_at(lambda s: s.ys, sol, ys, is_leaf=lambda x: x is None)
+
+
+@eqx.filter_jit
+def _simulate(system, params, inputs, ts, y0, config):
+    if y0 is None:
+        y0, eq_ok = equilibrium(system, params, inputs, ts[0])
+    else:
+        eq_ok = jnp.asarray(True)
+    sol = solve_segment(system, params, inputs, y0, ts[0], ts[-1], diffrax.SaveAt(ts=ts), config)
+    outputs = jax.vmap(lambda t, y: system.outputs(t, y, params, inputs))(ts, sol.ys)
+    return Trajectory(ts=ts, states=sol.ys, outputs=outputs, result=sol.result,
+                      num_steps=sol.stats["num_steps"], equilibrium_ok=eq_ok)
+
+
+def simulate(params, inputs, ts, *, system=None, y0=None, config: SolverConfig = SolverConfig()) -> Trajectory:
+    """Simulate ``system`` (default the active-active surface) driven by ``inputs`` and save at ``ts`` (s).
+
+    ``params`` and ``inputs`` are pytrees of values (floats or arrays); they are passed to the compiled
+    function as data, so new values never recompile. Start from the equilibrium at ``ts[0]`` unless
+    ``y0`` (a state tree, SI) is given.
+    """
+    system = ActiveActive() if system is None else system
+    return _simulate(system, as_arrays(params), as_arrays(inputs), jnp.asarray(ts, dtype=float), y0, config)

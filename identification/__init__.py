@@ -1,0 +1,1 @@
+"""Parameter identification from bench data (a later issue)."""
