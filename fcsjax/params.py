@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import tempfile
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -256,6 +258,8 @@ def field_meta(tree, path: str) -> dict:
         if name not in fields:
             where = ".".join(parts[:k]) or "the top level"
             options = ", ".join(sorted(fields)) or "none"
+            if k == 0 and "actuator_1" in fields:
+                options += " (and 'actuator' for both)"
             raise ParameterError(f"unknown parameter {path!r}: no {name!r} in {where} (has: {options})")
         if k == len(parts) - 1:
             if _is_module(getattr(node, name)):
@@ -436,6 +440,11 @@ def dumps(params: Params) -> str:
 def save(params: Params, path: str | Path) -> None:
     """Write ``params`` as TOML (atomically: a half-written file never appears at ``path``)."""
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(dumps(params))
-    tmp.replace(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(dumps(params))
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

@@ -54,12 +54,21 @@ class Rodas3(diffrax.AbstractAdaptiveSolver):
             return ravel_pytree(terms.vf(t, unravel(v), args))[0]
 
         f0 = f(t0, v0)
-        jac = jax.jacfwd(lambda v: f(t0, v))(v0)
         dfdt = jax.jvp(lambda t: f(t, v0), (t0,), (jnp.ones_like(t0),))[1]
+        # The stage solves with W = I/(h g) - J. Forward, one LU of the exact Jacobian serves all four.
+        # Differentiated, lax.custom_linear_solve goes through W's matrix-free form (x/(h g) - J x, a
+        # jvp of f), which gives the exact derivative of the discrete step while needing only one
+        # jvp-vjp per stage, rather than the transpose of the 32-column jacfwd (~8x dearer).
+        jac = jax.lax.stop_gradient(jax.jacfwd(lambda v: f(t0, v))(v0))
         lu = jsl.lu_factor(jnp.eye(v0.size, dtype=v0.dtype) / (h * _GAMMA) - jac)
 
+        def matvec(x):
+            return x / (h * _GAMMA) - jax.jvp(lambda v: f(t0, v), (v0,), (x,))[1]
+
         def solve(b):
-            return jsl.lu_solve(lu, b)
+            return jax.lax.custom_linear_solve(
+                matvec, b, solve=lambda _, r: jsl.lu_solve(lu, r), transpose_solve=lambda _, r: jsl.lu_solve(lu, r, trans=1)
+            )
 
         k1 = solve(f0 + h * 0.5 * dfdt)
         k2 = solve(f0 + (4.0 / h) * k1 + h * 1.5 * dfdt)  # a_21 = 0: same point as stage 1

@@ -3,7 +3,8 @@
 ``simulate(params, inputs, ts)`` starts from the powered equilibrium (or a given state), integrates
 with adaptive steps on the O(1)-scaled state, steps onto every declared discontinuity of the inputs
 and failures, and returns the states and named outputs at ``ts``. It is jit-compiled once per system,
-solver configuration and input *structure*: new parameter or input values reuse the compiled code, and
+solver configuration, input *structure* and number of output times: new parameter or input values
+reuse the compiled code, and
 it composes with vmap (batches of parameter sets) and grad (fitting).
 
 A solver failure (step budget exhausted, step size collapsed, Newton divergence) does not raise inside
@@ -20,6 +21,7 @@ import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import lineax as lx
 import optimistix as optx
 
 from .params import as_arrays
@@ -60,7 +62,12 @@ class Trajectory(eqx.Module):
 
     @property
     def message(self) -> str:
-        return "ok" if bool(jnp.all(self.ok)) else diffrax.RESULTS[self.result] if self.result.shape == () else "failed"
+        if bool(jnp.all(self.ok)):
+            return "ok"
+        if jnp.ndim(self.num_steps) == 0:
+            return str(diffrax.RESULTS[self.result])
+        n_bad = int(jnp.sum(~self.ok))
+        return f"{n_bad} of {self.ok.size} solves failed"
 
     def check(self) -> "Trajectory":
         """Raise RuntimeError with the solver's reason if the solve failed (single runs only)."""
@@ -88,7 +95,10 @@ def equilibrium(system, params, inputs, t0=0.0, guess=None):
     y_guess = system.guess(t0, params, inputs) if guess is None else guess
     z_guess = jax.tree.map(jnp.divide, y_guess, scale)
     field = _scaled_field(system)
-    sol = optx.root_find(lambda z, a: field(t0, z, a), optx.Newton(rtol=1e-10, atol=1e-10),
+    # A least-squares linear solve: a free load (no spring) leaves one direction neutral, and a plain
+    # LU would stall on the singular Jacobian there.
+    newton = optx.Newton(rtol=1e-10, atol=1e-10, linear_solver=lx.AutoLinearSolver(well_posed=False))
+    sol = optx.root_find(lambda z, a: field(t0, z, a), newton,
                          z_guess, (params, inputs, scale), max_steps=60, throw=False)
     ok = sol.result == optx.RESULTS.successful
     finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(sol.value)]))

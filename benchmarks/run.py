@@ -1,0 +1,183 @@
+"""Benchmarks of the fcsjax plant driver against the tools a Python user would pick instead.
+
+    python benchmarks/run.py --json PATH
+
+Times, on this machine and in one run:
+- ``compile_s``: first call of the built-in open-loop scenario (1.5 s simulated), compile included,
+  less the warm call time;
+- ``sim_s``: the same call once compiled (median of repeats);
+- ``scipy_lsoda_s``, ``scipy_bdf_s``: scipy.integrate.solve_ivp on the *same* vector field (the jitted
+  JAX field and its jitted Jacobian, on the same scaled state, same rtol/atol, integrated piecewise
+  between the same input discontinuities), i.e. scipy given every advantage we have except the
+  solver loop itself; ``max_abs_diff_mm``: the largest difference of the ram positions against them;
+- ``batch256_per_sample_s``: a vmapped batch of 256 parameter sets, per sample; ``single_s``: one call;
+- ``grad_s``: jax.value_and_grad of a trajectory loss w.r.t. the whole parameter tree; ``fwd_s``: the
+  same loss, forward only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.flatten_util import ravel_pytree
+from scipy.integrate import solve_ivp
+
+import fcsjax
+from fcsjax.params import as_arrays
+from fcsjax.simulate import _scaled_field, equilibrium
+
+
+def _timed(fn, repeats=5):
+    out = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn())
+        out.append(time.perf_counter() - t)
+    return statistics.median(out)
+
+
+def default_case():
+    from fcsjax.scenario import default_scenario
+
+    sc = default_scenario()
+    return sc.system, as_arrays(sc.params), as_arrays(sc.inputs), jnp.asarray(sc.ts)
+
+
+def scipy_run(system, params, inputs, ts, method, rtol, atol):
+    """solve_ivp on the same scaled vector field, piecewise between the inputs' discontinuities."""
+    scale = system.scales(params)
+    y0, _ = equilibrium(system, params, inputs, ts[0])
+    z0, unravel = ravel_pytree(jax.tree.map(jnp.divide, y0, scale))
+    field = _scaled_field(system)
+    args = (params, inputs, scale)
+
+    f = jax.jit(lambda t, v: ravel_pytree(field(t, unravel(v), args))[0])
+    jac = jax.jit(jax.jacfwd(lambda v, t: ravel_pytree(field(t, unravel(v), args))[0]))
+    f(0.0, z0).block_until_ready()
+    jac(z0, 0.0).block_until_ready()
+
+    def fun(t, v):
+        return np.asarray(f(t, v))
+
+    def jfun(t, v):
+        return np.asarray(jac(v, t))
+
+    ts_np = np.asarray(ts)
+    jumps = np.unique(np.asarray(system.jump_times(inputs)))
+    edges = [ts_np[0]] + [j for j in jumps if ts_np[0] < j < ts_np[-1]] + [ts_np[-1]]
+    t_start = time.perf_counter()
+    z, out, nfev = np.asarray(z0), [], 0
+    for a, b in zip(edges[:-1], edges[1:]):
+        last = b == edges[-1]
+        sel = ts_np[(ts_np >= a) & ((ts_np <= b) if last else (ts_np < b))]
+        t_eval = np.append(sel, b) if not last else sel
+        sol = solve_ivp(fun, (a, b), z, method=method, t_eval=t_eval, rtol=rtol, atol=atol, jac=jfun)
+        if not sol.success:
+            raise RuntimeError(f"scipy {method} failed: {sol.message}")
+        out.append(sol.y.T[: sel.size])
+        nfev += sol.nfev
+        z = sol.y[:, -1]
+    wall = time.perf_counter() - t_start
+    zs = np.concatenate(out)
+    xp = np.stack([np.asarray(unravel(jnp.asarray(r)).actuators.x_p * scale.actuators.x_p) for r in zs])
+    return wall, xp, nfev
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", help="write the figures to this JSON file")
+    ap.add_argument("--quick", action="store_true", help="fewer repeats, a batch of 32 instead of 256")
+    args = ap.parse_args(argv)
+    repeats = 2 if args.quick else 5
+    nbatch = 32 if args.quick else 256
+
+    system, params, inputs, ts = default_case()
+    config = fcsjax.SolverConfig()
+    res = {"machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+           "cpu_count": jax.local_device_count(), "jax": jax.__version__}
+
+    def run():
+        return fcsjax.simulate(params, inputs, ts, system=system, config=config).outputs
+
+    t = time.perf_counter()
+    jax.block_until_ready(run())
+    first = time.perf_counter() - t
+    res["sim_s"] = _timed(run, repeats)
+    res["compile_s"] = first - res["sim_s"]
+    traj = fcsjax.simulate(params, inputs, ts, system=system, config=config)
+    res["sim_steps"] = int(traj.num_steps)
+    xp = np.stack([np.asarray(traj.outputs["xp_1"]), np.asarray(traj.outputs["xp_2"])], axis=1)
+    print(f"fcsjax rodas3: {res['sim_s']:.3f} s for {float(ts[-1] - ts[0]):.2f} s simulated, "
+          f"{res['sim_steps']} steps; compile {res['compile_s']:.1f} s")
+
+    for method, key in (("LSODA", "scipy_lsoda_s"), ("BDF", "scipy_bdf_s")):
+        wall, xp_ref, nfev = scipy_run(system, params, inputs, ts, method, config.rtol, config.atol)
+        res[key] = wall
+        res[f"{key[:-2]}_nfev"] = nfev
+        diff = float(np.max(np.abs(xp - xp_ref))) * 1e3
+        res[f"max_abs_diff_mm_{method.lower()}"] = diff
+        print(f"scipy {method}: {wall:.3f} s ({nfev} f calls), max |xp diff| {diff:.2e} mm")
+    res["max_abs_diff_mm"] = max(res["max_abs_diff_mm_lsoda"], res["max_abs_diff_mm_bdf"])
+
+    # Batch of parameter sets: bulk modulus +-20 %, null bias +-0.1 mA, independently per actuator.
+    rng = np.random.default_rng(0)
+
+    def sample(k):
+        p = params
+        for a in ("actuator_1", "actuator_2"):
+            p = fcsjax.params.replace(p, f"{a}.fluid.bulk_modulus",
+                                      jnp.asarray(1.4e9 * (1 + 0.2 * rng.uniform(-1, 1))))
+            p = fcsjax.params.replace(p, f"{a}.ehsv.null_bias", jnp.asarray(1e-4 * rng.uniform(-1, 1)))
+        return p
+
+    batch = jax.tree.map(lambda *x: jnp.stack(x), *[sample(k) for k in range(nbatch)])
+    one = jax.tree.map(lambda x: x[0], batch)
+    from fcsjax.simulate import _simulate
+
+    batched = jax.jit(jax.vmap(lambda p: _simulate(system, p, inputs, ts, None, config).outputs["xp_1"]))
+    jax.block_until_ready(batched(batch))
+    single = jax.jit(lambda p: _simulate(system, p, inputs, ts, None, config).outputs["xp_1"])
+    jax.block_until_ready(single(one))
+    res["single_s"] = _timed(lambda: single(one), repeats)
+    tb = _timed(lambda: batched(batch), max(1, repeats // 2))
+    res["batch_size"] = nbatch
+    res["batch256_per_sample_s"] = tb / nbatch
+    print(f"batch of {nbatch}: {tb:.2f} s, {res['batch256_per_sample_s'] * 1e3:.2f} ms per sample; "
+          f"single {res['single_s'] * 1e3:.1f} ms (ratio {res['batch256_per_sample_s'] / res['single_s']:.3f})")
+
+    # Gradient of a trajectory loss w.r.t. the whole parameter tree.
+    target = jnp.asarray(xp[:, 0]) * 1.01
+
+    def loss(p):
+        out = _simulate(system, p, inputs, ts, None, config).outputs["xp_1"]
+        return jnp.mean(((out - target) / 1e-3) ** 2)
+
+    fwd = jax.jit(loss)
+    vg = jax.jit(jax.value_and_grad(loss))
+    jax.block_until_ready(fwd(params))
+    jax.block_until_ready(vg(params))
+    res["fwd_s"] = _timed(lambda: fwd(params), repeats)
+    res["grad_s"] = _timed(lambda: vg(params), repeats)
+    g = vg(params)[1]
+    res["grad_finite"] = bool(all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(g)))
+    print(f"loss forward {res['fwd_s']:.3f} s, value_and_grad {res['grad_s']:.3f} s "
+          f"(ratio {res['grad_s'] / res['fwd_s']:.2f}), finite {res['grad_finite']}")
+
+    res["ratio_sim_vs_lsoda"] = res["sim_s"] / res["scipy_lsoda_s"]
+    res["ratio_batch_vs_single"] = res["batch256_per_sample_s"] / res["single_s"]
+    res["ratio_grad_vs_fwd"] = res["grad_s"] / res["fwd_s"]
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(res, fh, indent=2)
+    print(json.dumps({k: (round(v, 5) if isinstance(v, float) else v) for k, v in res.items()}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

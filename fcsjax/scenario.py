@@ -1,0 +1,457 @@
+"""Scenarios: what to simulate, as a TOML file (every dimensional value with its unit).
+
+A scenario names the system, the output time axis, the input signals, the failures and parameter
+overrides::
+
+    [simulation]
+    duration = "1.5 s"
+    sample_time = "1 ms"          # spacing of the saved outputs
+    rig = "active-active"         # or "single-actuator" (one actuator on a mass/spring test rig)
+    # description = "..."         # optional, shown in the plot title
+    # parameters = "params.toml"  # optional base parameter file (the params TOML form), relative
+    #                             # to this file; [parameters] below overrides it
+
+    [inputs.current_1]            # valve current of actuator 1 (A dimension: "mA", "A")
+    type = "step"                 # constant | step | sine | chirp
+    time = "0.1 s"
+    after = "2 mA"
+    [inputs.current_2]            # active-active only
+    type = "sine"
+    amplitude = "2 mA"
+    frequency = "1 Hz"
+    [inputs.hinge_moment]         # active-active only (a torque: "N m", "lbf in")
+    type = "constant"
+    value = "500 N m"
+    # [inputs.external_force]     # single-actuator only (a force: "N", "kN", "lbf")
+
+    [failures]                    # onset times; a failure may be "never"
+    hydraulic_loss_1 = "0.8 s"    # also hydraulic_loss_2, electrical_loss_1/2, spool_jam_1/2, transition
+
+    [parameters.actuator.fluid]   # overrides in the params TOML form (fcsjax.params)
+    bulk_modulus = "1.2 GPa"      # the rig has [parameters.actuator.*] and [parameters.load]
+
+    [solver]                      # optional: method, rtol, atol, max_steps, dtmax
+    max_steps = 50000
+
+Signals and their keys (required first, then optional with default 0):
+
+* ``constant``: value
+* ``step``: time, after; before
+* ``sine``: amplitude, frequency; offset, start  (``offset`` applies before ``start`` too)
+* ``chirp``: amplitude, f0, f1, duration; start, offset
+
+An input given as a plain string (``hinge_moment = "500 N m"``) is a constant; an input not given
+is zero. Every problem raises :class:`ScenarioError`, one line naming the file and the key.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import params as _params
+from . import units
+from .signals import NEVER, Chirp, Constant, Failures, Sine, Step
+from .simulate import SolverConfig, simulate
+from .system import ActiveActive, PlantInputs, Rig, RigInputs, RigParams
+
+
+class ScenarioError(ValueError):
+    """A scenario that is unreadable or wrong: one line naming the file and the key."""
+
+
+class ScenarioParameterError(ScenarioError, _params.ParameterError):
+    """A wrong ``[parameters]`` entry of a scenario (both a ScenarioError and a ParameterError)."""
+
+
+ACTIVE_ACTIVE = "active-active"
+SINGLE_ACTUATOR = "single-actuator"
+RIGS = (ACTIVE_ACTIVE, SINGLE_ACTUATOR)
+MAX_SAMPLES = 10_000_000
+
+DEFAULT_SOURCE = "<default scenario>"
+DEFAULT_SCENARIO_TOML = """\
+# The built-in scenario of `fcsjax simulate` (open loop).
+[simulation]
+description = "open loop: 1 Hz sine on both valves (2: +0.05 mA), 2000 N m hinge moment step at 0.8 s"
+duration = "1.5 s"
+sample_time = "1 ms"
+rig = "active-active"
+
+[inputs.current_1]
+type = "sine"
+amplitude = "2 mA"
+frequency = "1 Hz"
+start = "0.1 s"
+
+[inputs.current_2]       # the same command with a 0.05 mA mismatch, so that the force fight shows
+type = "sine"
+amplitude = "2 mA"
+frequency = "1 Hz"
+start = "0.1 s"
+offset = "0.05 mA"
+
+[inputs.hinge_moment]
+type = "step"
+time = "0.8 s"
+after = "2000 N m"
+"""
+
+
+@dataclass(frozen=True, eq=False)
+class Scenario:
+    """A loaded scenario. Unpacks as ``system, params, inputs, ts = scenario``."""
+
+    system: Any  # ActiveActive() or Rig()
+    params: Any  # Params or RigParams
+    inputs: Any  # PlantInputs or RigInputs
+    ts: np.ndarray  # s, output times
+    rig: str = ACTIVE_ACTIVE
+    config: SolverConfig = field(default_factory=SolverConfig)
+    source: str = DEFAULT_SOURCE
+    description: str = ""
+
+    def __iter__(self):
+        return iter((self.system, self.params, self.inputs, self.ts))
+
+    @property
+    def duration(self) -> float:
+        return float(self.ts[-1] - self.ts[0])
+
+    def simulate(self):
+        """Run it: :func:`fcsjax.simulate.simulate` with this scenario's system, inputs and solver."""
+        return simulate(self.params, self.inputs, self.ts, system=self.system, config=self.config)
+
+
+# --------------------------------------------------------------------------------------------------
+# Values
+# --------------------------------------------------------------------------------------------------
+
+# kind: (SI unit, unit used in examples)
+_KINDS = {
+    "time": ("s", "s"),
+    "frequency": ("Hz", "Hz"),
+    "current": ("A", "mA"),
+    "torque": ("N m", "N m"),
+    "force": ("N", "N"),
+}
+
+
+class _Reader:
+    def __init__(self, source: str, base_dir: Path | None):
+        self.source = source
+        self.base_dir = base_dir
+
+    def error(self, key: str, msg: str) -> ScenarioError:
+        return ScenarioError(f"{self.source}: {key}: {msg}")
+
+    def table(self, key: str, raw, allowed, required=()) -> dict:
+        if not isinstance(raw, dict):
+            raise self.error(key, f"expected a table, got {_describe(raw)}")
+        for k in raw:
+            if k not in allowed:
+                raise self.error(_join(key, k), f"unknown key (allowed here: {', '.join(allowed)})")
+        for k in required:
+            if k not in raw:
+                raise self.error(_join(key, k), "missing (required)")
+        return raw
+
+    def string(self, key: str, raw, choices=None) -> str:
+        if not isinstance(raw, str):
+            raise self.error(key, f"expected a string, got {_describe(raw)}")
+        if choices is not None and raw not in choices:
+            raise self.error(key, f"{raw!r} is not one of {', '.join(choices)}")
+        return raw
+
+    def quantity(self, key: str, raw, si_unit: str, example_unit: str) -> float:
+        """An SI value from ``"2 mA"``; refuses a missing or mis-dimensioned unit and non-finite values."""
+        dimensional = units.dimension(si_unit) != units.dimension("1")
+        hint = f"e.g. '{_example(raw)} {example_unit}'"
+        if isinstance(raw, bool) or not isinstance(raw, (int, float, str)):
+            raise self.error(key, f"expected a value with a unit such as '1 {example_unit}', got {_describe(raw)}")
+        if isinstance(raw, (int, float)):
+            if dimensional:
+                raise self.error(key, f"{raw!r} has no unit, write {hint}")
+            value = float(raw)
+        else:
+            try:
+                number, unit = units.parse_quantity(raw)
+            except units.UnitError as e:
+                raise self.error(key, str(e)) from None
+            if not unit and dimensional:
+                raise self.error(key, f"{raw!r} has no unit, write {hint}")
+            try:
+                value = float(units.to_si(number, unit or "1", si_unit))
+            except units.UnitError as e:
+                raise self.error(key, f"{raw!r}: {e}") from None
+        if not math.isfinite(value):
+            raise self.error(key, f"{raw!r} is not a finite value")
+        return value
+
+    def kind(self, key: str, raw, kind: str) -> float:
+        return self.quantity(key, raw, *_KINDS[kind])
+
+
+def _join(prefix: str, key: str) -> str:
+    return f"{prefix}.{key}" if prefix else key
+
+
+def _describe(raw) -> str:
+    if isinstance(raw, dict):
+        return "a table"
+    if isinstance(raw, list):
+        return "an array"
+    return f"{type(raw).__name__} {raw!r}"
+
+
+def _example(raw) -> str:
+    if isinstance(raw, (int, float)) and not isinstance(raw, bool):
+        return f"{raw}"
+    return "1"
+
+
+# --------------------------------------------------------------------------------------------------
+# Signals
+# --------------------------------------------------------------------------------------------------
+
+# type: (class, {key: kind or None for the input's own kind}, required keys)
+_SIGNALS = {
+    "constant": (Constant, {"value": None}, ("value",)),
+    "step": (Step, {"time": "time", "after": None, "before": None}, ("time", "after")),
+    "sine": (Sine, {"amplitude": None, "frequency": "frequency", "offset": None, "start": "time"},
+             ("amplitude", "frequency")),
+    "chirp": (Chirp, {"amplitude": None, "f0": "frequency", "f1": "frequency", "duration": "time", "start": "time",
+                      "offset": None}, ("amplitude", "f0", "f1", "duration")),
+}
+
+_INPUTS = {
+    ACTIVE_ACTIVE: {"current_1": "current", "current_2": "current", "hinge_moment": "torque"},
+    SINGLE_ACTUATOR: {"current_1": "current", "external_force": "force"},
+}
+
+
+def _signal(r: _Reader, key: str, raw, kind: str):
+    if isinstance(raw, str):  # shorthand for a constant
+        return Constant(r.kind(key, raw, kind))
+    if not isinstance(raw, dict):
+        raise r.error(key, f"expected a signal table (type = constant | step | sine | chirp) or a value such as "
+                           f"'1 {_KINDS[kind][1]}', got {_describe(raw)}")
+    if "type" not in raw:
+        raise r.error(_join(key, "type"), f"missing (one of {', '.join(_SIGNALS)})")
+    typ = r.string(_join(key, "type"), raw["type"], tuple(_SIGNALS))
+    cls, fields, required = _SIGNALS[typ]
+    r.table(key, raw, ("type", *fields), required)
+    values = {name: r.kind(_join(key, name), raw[name], fkind or kind) for name, fkind in fields.items() if name in raw}
+    for name in ("frequency", "f0", "f1"):
+        if name in values and values[name] < 0:
+            raise r.error(_join(key, name), f"{raw[name]!r}: a frequency must not be negative")
+    if typ == "chirp" and values["duration"] <= 0:
+        raise r.error(_join(key, "duration"), f"{raw['duration']!r}: must be positive")
+    return cls(**values)
+
+
+def _failures(r: _Reader, raw, rig: str) -> Failures:
+    n = 2 if rig == ACTIVE_ACTIVE else 1
+    kinds = ("hydraulic_loss", "electrical_loss", "spool_jam")
+    allowed = [f"{k}_{i}" for k in kinds for i in range(1, n + 1)] + ["transition"]
+    r.table("failures", raw, allowed)
+    times = {k: [NEVER, NEVER] for k in kinds}
+    for k in kinds:
+        for i in range(1, n + 1):
+            key = f"{k}_{i}"
+            if key not in raw:
+                continue
+            v = raw[key]
+            if isinstance(v, str) and v.strip().lower() == "never":
+                continue
+            t = r.kind(f"failures.{key}", v, "time")
+            if t < 0:
+                raise r.error(f"failures.{key}", f"{v!r}: an onset time must not be negative")
+            times[k][i - 1] = t
+    extra = {}
+    if "transition" in raw:
+        extra["transition"] = r.kind("failures.transition", raw["transition"], "time")
+        if extra["transition"] <= 0:
+            raise r.error("failures.transition", f"{raw['transition']!r}: must be positive")
+    return Failures(hydraulic_loss=tuple(times["hydraulic_loss"]), electrical_loss=tuple(times["electrical_loss"]),
+                    spool_jam=tuple(times["spool_jam"]), **extra)
+
+
+# --------------------------------------------------------------------------------------------------
+# Parameters and solver
+# --------------------------------------------------------------------------------------------------
+
+
+def _base_params(r: _Reader, raw) -> _params.Params:
+    if raw is None:
+        return _params.Params()
+    name = r.string("simulation.parameters", raw)
+    path = Path(name)
+    if not path.is_absolute() and r.base_dir is not None:
+        path = r.base_dir / path
+    try:
+        return _params.load(path)
+    except _params.ParameterError as e:
+        raise ScenarioParameterError(f"{r.source}: simulation.parameters: {e}") from None
+    except OSError as e:
+        raise r.error("simulation.parameters", f"cannot read {str(path)!r}: {e.strerror or e}") from None
+
+
+def _from_dict(r: _Reader, table: dict, base: _params.Params) -> _params.Params:
+    try:
+        return _params.from_dict(table, base, source=f"{r.source}: parameters")
+    except _params.ParameterError as e:
+        raise ScenarioParameterError(str(e)) from None
+
+
+def _parameters(r: _Reader, raw, rig: str, base: _params.Params):
+    raw = {} if raw is None else raw
+    if not isinstance(raw, dict):
+        raise r.error("parameters", f"expected a table, got {_describe(raw)}")
+    if rig == ACTIVE_ACTIVE:
+        return _from_dict(r, raw, base)
+    groups = ("actuator", "actuator_1", "load")
+    for k, v in raw.items():
+        if k not in groups:
+            raise r.error(f"parameters.{k}", f"not a parameter group of the {SINGLE_ACTUATOR} rig "
+                                             "(has: actuator, load)")
+        if not isinstance(v, dict):
+            raise r.error(f"parameters.{k}", f"expected a table, got {_describe(v)}")
+    p = _from_dict(r, {k: v for k, v in raw.items() if k != "load"}, base)
+    rig_params = RigParams(actuator=p.actuator_1)
+    for k, v in raw.get("load", {}).items():
+        path, key = f"load.{k}", f"parameters.load.{k}"
+        try:
+            meta = _params.field_meta(rig_params, path)
+        except _params.ParameterError as e:
+            raise ScenarioParameterError(f"{r.source}: parameters: {e}") from None
+        unit = meta.get("unit", "1")
+        value = r.quantity(key, v, unit, unit)
+        try:
+            _params.check_value(path, value, meta)
+        except _params.ParameterError as e:
+            raise ScenarioParameterError(f"{r.source}: parameters: {e}") from None
+        rig_params = _params.replace(rig_params, path, value)
+    return rig_params
+
+
+def _solver(r: _Reader, raw) -> SolverConfig:
+    if raw is None:
+        return SolverConfig()
+    r.table("solver", raw, ("method", "rtol", "atol", "max_steps", "dtmax"))
+    kw = {}
+    if "method" in raw:
+        kw["solver"] = r.string("solver.method", raw["method"])
+    for name in ("rtol", "atol"):
+        if name in raw:
+            v = raw[name]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 < v < 1):
+                raise r.error(f"solver.{name}", f"expected a number between 0 and 1, got {_describe(v)}")
+            kw[name] = float(v)
+    if "max_steps" in raw:
+        v = raw["max_steps"]
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise r.error("solver.max_steps", f"expected a positive integer, got {_describe(v)}")
+        kw["max_steps"] = v
+    if "dtmax" in raw:
+        kw["dtmax"] = r.kind("solver.dtmax", raw["dtmax"], "time")
+        if kw["dtmax"] <= 0:
+            raise r.error("solver.dtmax", f"{raw['dtmax']!r}: must be positive")
+    config = SolverConfig(**kw)
+    try:
+        config.make_solver()
+    except ValueError as e:
+        raise r.error("solver.method", str(e)) from None
+    return config
+
+
+# --------------------------------------------------------------------------------------------------
+# Loading
+# --------------------------------------------------------------------------------------------------
+
+
+def _time_axis(r: _Reader, sim: dict) -> np.ndarray:
+    duration = r.kind("simulation.duration", sim["duration"], "time")
+    if duration <= 0:
+        raise r.error("simulation.duration", f"{sim['duration']!r}: must be positive")
+    dt = r.kind("simulation.sample_time", sim["sample_time"], "time")
+    if dt <= 0:
+        raise r.error("simulation.sample_time", f"{sim['sample_time']!r}: must be positive")
+    n = math.floor(duration / dt + 1e-9)
+    if n < 1:
+        raise r.error("simulation.sample_time",
+                      f"{sim['sample_time']!r} is longer than the duration {sim['duration']!r}")
+    if n + 1 > MAX_SAMPLES:
+        raise r.error("simulation.sample_time", f"{n + 1} samples are too many (at most {MAX_SAMPLES}); "
+                                                "increase the sample time")
+    return np.arange(n + 1, dtype=float) * dt
+
+
+def from_table(table: dict, source: str = "<scenario>", base_dir: str | Path | None = None) -> Scenario:
+    """A scenario from a dict as read from TOML; ``source`` names it in errors, ``base_dir`` is the
+    folder that a relative ``simulation.parameters`` file is taken from."""
+    r = _Reader(source, Path(base_dir) if base_dir is not None else None)
+    r.table("", table, ("simulation", "inputs", "failures", "parameters", "solver"), ("simulation",))
+    sim = r.table("simulation", table["simulation"], ("duration", "sample_time", "rig", "description", "parameters"),
+                  ("duration", "sample_time"))
+    rig = r.string("simulation.rig", sim.get("rig", ACTIVE_ACTIVE), RIGS)
+    description = r.string("simulation.description", sim.get("description", ""))
+    ts = _time_axis(r, sim)
+
+    allowed = _INPUTS[rig]
+    raw_inputs = table.get("inputs", {})
+    if not isinstance(raw_inputs, dict):
+        raise r.error("inputs", f"expected a table, got {_describe(raw_inputs)}")
+    for k in raw_inputs:
+        if k not in allowed:
+            raise r.error(f"inputs.{k}", f"not an input of the {rig} system (has: {', '.join(allowed)})")
+    sig = {k: _signal(r, f"inputs.{k}", raw_inputs[k], kind) if k in raw_inputs else Constant(0.0)
+           for k, kind in allowed.items()}
+    failures = _failures(r, table.get("failures", {}), rig)
+    base = _base_params(r, sim.get("parameters"))
+    p = _parameters(r, table.get("parameters"), rig, base)
+    config = _solver(r, table.get("solver"))
+
+    if rig == ACTIVE_ACTIVE:
+        system = ActiveActive()
+        inputs = PlantInputs(current=(sig["current_1"], sig["current_2"]), hinge_moment=sig["hinge_moment"],
+                             failures=failures)
+    else:
+        system = Rig()
+        inputs = RigInputs(current=sig["current_1"], force=sig["external_force"], failures=failures)
+    return Scenario(system=system, params=p, inputs=inputs, ts=ts, rig=rig, config=config, source=source,
+                    description=description)
+
+
+def loads(text: str, source: str = "<scenario>", base_dir: str | Path | None = None) -> Scenario:
+    """A scenario from TOML text."""
+    try:
+        table = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(f"{source}: malformed TOML: {' '.join(str(e).split())}") from None
+    return from_table(table, source, base_dir)
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """A scenario from a TOML file; ScenarioError (one line, naming the file and key) if it is wrong."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ScenarioError(f"{path}: no such file") from None
+    except UnicodeDecodeError as e:
+        raise ScenarioError(f"{path}: not a UTF-8 text file ({e.reason} at byte {e.start})") from None
+    except OSError as e:
+        raise ScenarioError(f"{path}: cannot read: {e.strerror or e}") from None
+    return loads(text, str(path), path.parent)
+
+
+def default_scenario() -> Scenario:
+    """The built-in scenario (:data:`DEFAULT_SCENARIO_TOML`): 1.5 s open loop, 1 Hz sine of 2 mA on both
+    valves from 0.1 s, actuator 2 offset by 0.05 mA, a 2000 N m hinge-moment step at 0.8 s."""
+    return loads(DEFAULT_SCENARIO_TOML, DEFAULT_SOURCE)
