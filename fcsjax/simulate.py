@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
+from jax.flatten_util import ravel_pytree
 
 from .params import as_arrays
 from .rosenbrock import Rodas3
@@ -111,18 +112,32 @@ def solve_segment(system, params, inputs, y0, t0, t1, saveat, config: SolverConf
     """Integrate ``system`` from state ``y0`` (SI) at ``t0`` to ``t1``; returns the diffrax Solution
     with states in SI. The building block both of :func:`simulate` and of a sampled-data loop."""
     scale = system.scales(params)
-    z0 = jax.tree.map(jnp.divide, y0, scale)
+    # The solver works on one flat, O(1)-scaled vector: every step-size, interpolation and save
+    # operation is then one array op instead of one per state leaf.
+    z0, unravel = ravel_pytree(jax.tree.map(jnp.divide, y0, scale))
+    field = _scaled_field(system)
+
+    def flat_field(t, z, args):
+        return ravel_pytree(field(t, unravel(z), args))[0]
+
     jumps = jnp.sort(system.jump_times(inputs))
     controller = diffrax.PIDController(rtol=config.rtol, atol=config.atol, pcoeff=0.3, icoeff=0.3,
                                        dtmax=config.dtmax)
     if jumps.shape[0]:
         controller = diffrax.ClipStepSizeController(controller, jump_ts=jumps)
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(_scaled_field(system)), config.make_solver(), t0, t1,
+        diffrax.ODETerm(flat_field), config.make_solver(), t0, t1,
         dt0=dt0 if dt0 is not None else 1e-5, y0=z0, args=(params, inputs, scale), saveat=saveat,
         stepsize_controller=controller, max_steps=config.max_steps, throw=False,
+        # A checkpoint at every step: the backward pass then never recomputes a step. (With fewer,
+        # diffrax's recursive recomputation gave a reverse-mode gradient wrong by up to 2x after a
+        # current step on this plant, while forward mode and full checkpointing agree with finite
+        # differences: tests/test_transforms.py.) Memory: one state per step, ~0.5 kB.
+        adjoint=diffrax.RecursiveCheckpointAdjoint(checkpoints=config.max_steps),
     )
-    ys = jax.tree.map(jnp.multiply, sol.ys, scale) if sol.ys is not None else None
+    ys = None
+    if sol.ys is not None:
+        ys = jax.tree.map(jnp.multiply, jax.vmap(unravel)(sol.ys), scale)
     return eqx.tree_at(lambda s: s.ys, sol, ys, is_leaf=lambda x: x is None)
 
 

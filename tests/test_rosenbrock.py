@@ -1,0 +1,246 @@
+"""The RODAS3 Rosenbrock solver (fcsjax.rosenbrock.Rodas3) on problems with known answers.
+
+* order: on a linear stiff system y' = A y (exact solution expm(A t) y0) with constant steps the
+  global error falls as h^3;
+* the time-derivative terms (h gamma_i df/dt): y' = -k (y - sin t), closed-form solution, again h^3;
+* adaptive stepping on stiff problems (Robertson, Van der Pol with mu ~ 1000) agrees with scipy's Radau
+  at a much tighter tolerance, to within a small multiple of the tolerance asked for;
+* the cubic Hermite dense output at SaveAt(ts) between steps is third-order accurate.
+
+Every solve is jitted with the step size as a traced argument, so that each problem compiles once.
+"""
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.integrate
+import scipy.linalg
+
+import fcsjax  # noqa: F401  (enables float64)
+from fcsjax.rosenbrock import Rodas3
+from fcsjax.simulate import SolverConfig
+
+
+def slope(hs, errs):
+    """Least-squares slope of log(err) against log(h)."""
+    return float(np.polyfit(np.log(hs), np.log(errs), 1)[0])
+
+
+# --------------------------------------------------------------------------------------------------
+# Linear stiff system: order 3 at the steps, and of the dense output between them
+# --------------------------------------------------------------------------------------------------
+
+T_LIN = 2.0
+# an oscillatory slow pair (-1 +- 2i) coupled into a stiff mode (-1000): h lambda up to 100 below
+A_LIN = np.array([[-1.0, 2.0, 0.0], [-2.0, -1.0, 0.0], [5.0, 3.0, -1000.0]])
+Y0_LIN = np.array([1.0, 0.5, -1.0])  # off the slow manifold: a stiff initial transient
+# save points that never fall on a step (the steps are T/N with N a power of 2 times 5)
+TS_DENSE = np.array([0.173, 0.611, 1.037, 1.529, 1.913])
+
+
+@jax.jit
+def _solve_linear(dt, A, y0):
+    term = diffrax.ODETerm(lambda t, y, a: a @ y)
+    return diffrax.diffeqsolve(term, Rodas3(), 0.0, T_LIN, dt, y0, args=A,
+                               saveat=diffrax.SaveAt(ts=jnp.asarray(TS_DENSE), t1=True),
+                               stepsize_controller=diffrax.ConstantStepSize(), max_steps=1000)
+
+
+@pytest.fixture(scope="module")
+def linear_errors():
+    exact_t1 = scipy.linalg.expm(A_LIN * T_LIN) @ Y0_LIN
+    exact_ts = np.stack([scipy.linalg.expm(A_LIN * t) @ Y0_LIN for t in TS_DENSE])
+    hs = T_LIN / np.array([20, 40, 80, 160, 320, 640])
+    e_t1, e_ts = [], []
+    for h in hs:
+        sol = _solve_linear(jnp.asarray(h), jnp.asarray(A_LIN), jnp.asarray(Y0_LIN))
+        assert sol.result == diffrax.RESULTS.successful
+        assert int(sol.stats["num_steps"]) == round(T_LIN / h)
+        ys = np.asarray(sol.ys)
+        e_t1.append(np.abs(ys[-1] - exact_t1).max())
+        e_ts.append(np.abs(ys[:-1] - exact_ts).max())
+    return hs, np.array(e_t1), np.array(e_ts)
+
+
+def test_linear_stiff_convergence_order(linear_errors):
+    hs, e_t1, _ = linear_errors
+    p = slope(hs, e_t1)
+    print(f"RODAS3 global error at t={T_LIN}: {e_t1}, fitted order {p:.3f}")
+    assert 2.7 < p < 3.3
+    assert np.all(np.diff(e_t1) < 0)
+    # and the stiff mode is damped even at h lambda = -100 (L-stability): the error is small throughout
+    assert e_t1[0] < 1e-3
+
+
+def test_dense_output_is_third_order(linear_errors):
+    hs, e_t1, e_ts = linear_errors
+    # While h |lambda| >> 1 (N = 20, 40) the Hermite interpolant's derivative data h f(y) carry the stiff
+    # mode's residual times h lambda, so the dense output converges only once h resolves it (h|lambda|
+    # <= 25 from N = 80 on). From there it is third order, like the steps.
+    fine = slice(2, None)
+    p = slope(hs[fine], e_ts[fine])
+    print(f"dense-output error between steps: {e_ts}, fitted order (N >= 80) {p:.3f}")
+    assert p > 2.7
+    assert np.all(e_ts[fine] < 10 * e_t1[fine] + 1e-12)
+
+
+def _forced(t, y, k):
+    return -k * (y - jnp.sin(t))
+
+
+def _forced_exact(t, k, y0):
+    b = -k / (1 + k * k)
+    a = k * k / (1 + k * k)
+    return (y0 - b) * np.exp(-k * t) + a * np.sin(t) + b * np.cos(t)
+
+
+@jax.jit
+def _solve_forced(dt, k, y0):
+    return diffrax.diffeqsolve(diffrax.ODETerm(_forced), Rodas3(), 0.0, T_LIN, dt, y0, args=k,
+                               saveat=diffrax.SaveAt(ts=jnp.asarray(TS_DENSE), t1=True),
+                               stepsize_controller=diffrax.ConstantStepSize(), max_steps=1000)
+
+
+@pytest.mark.parametrize("k", [1.0, 10.0])
+def test_time_dependent_term_order(k):
+    """y' = -k (y - sin t): the non-autonomous terms h gamma_i df/dt. Order 3 at the steps and between."""
+    hs = T_LIN / np.array([20, 40, 80, 160, 320])
+    e_t1, e_ts = [], []
+    for h in hs:
+        ys = np.asarray(_solve_forced(jnp.asarray(h), jnp.asarray(k), jnp.asarray(1.0)).ys)
+        e_t1.append(abs(ys[-1] - _forced_exact(T_LIN, k, 1.0)))
+        e_ts.append(np.abs(ys[:-1] - _forced_exact(TS_DENSE, k, 1.0)).max())
+    p, q = slope(hs, e_t1), slope(hs, e_ts)
+    print(f"k={k}: error at t1 {np.array(e_t1)} order {p:.3f}; dense {np.array(e_ts)} order {q:.3f}")
+    assert 2.7 < p < 3.3
+    assert 2.7 < q < 3.3
+
+
+@jax.jit
+def _solve_forced_adaptive(k, y0):
+    ts = jnp.linspace(0.0, 5.0, 21)
+    return diffrax.diffeqsolve(diffrax.ODETerm(_forced), Rodas3(), 0.0, 5.0, 1e-4, y0, args=k,
+                               saveat=diffrax.SaveAt(ts=ts),
+                               stepsize_controller=diffrax.PIDController(rtol=1e-8, atol=1e-10), max_steps=100_000)
+
+
+@pytest.mark.parametrize("k", [1.0, 1e3])
+def test_time_dependent_adaptive(k):
+    sol = _solve_forced_adaptive(jnp.asarray(k), jnp.asarray(1.0))
+    assert sol.result == diffrax.RESULTS.successful
+    err = np.abs(np.asarray(sol.ys) - _forced_exact(np.linspace(0.0, 5.0, 21), k, 1.0)).max()
+    print(f"k={k}: {int(sol.stats['num_steps'])} steps, max error {err:.2e} (rtol 1e-8)")
+    assert err < 1e-7
+
+
+# --------------------------------------------------------------------------------------------------
+# Stiff nonlinear problems, adaptive, against scipy's Radau
+# --------------------------------------------------------------------------------------------------
+
+
+def _robertson_np(t, y):
+    return np.array([-0.04 * y[0] + 1e4 * y[1] * y[2], 0.04 * y[0] - 1e4 * y[1] * y[2] - 3e7 * y[1] ** 2,
+                     3e7 * y[1] ** 2])
+
+
+def _robertson_jac_np(t, y):
+    return np.array([[-0.04, 1e4 * y[2], 1e4 * y[1]], [0.04, -1e4 * y[2] - 6e7 * y[1], -1e4 * y[1]],
+                     [0.0, 6e7 * y[1], 0.0]])
+
+
+def _robertson(t, y, args):
+    return jnp.stack([-0.04 * y[0] + 1e4 * y[1] * y[2], 0.04 * y[0] - 1e4 * y[1] * y[2] - 3e7 * y[1] ** 2,
+                      3e7 * y[1] ** 2])
+
+
+EPS_VDP = 1e-6  # Van der Pol in the scaled form of Hairer & Wanner (VDPOL): mu = 1/sqrt(eps) = 1000
+
+
+def _vdp_np(t, y):
+    return np.array([y[1], ((1 - y[0] ** 2) * y[1] - y[0]) / EPS_VDP])
+
+
+def _vdp_jac_np(t, y):
+    return np.array([[0.0, 1.0], [(-2 * y[0] * y[1] - 1) / EPS_VDP, (1 - y[0] ** 2) / EPS_VDP]])
+
+
+def _vdp(t, y, args):
+    return jnp.stack([y[1], ((1 - y[0] ** 2) * y[1] - y[0]) / EPS_VDP])
+
+
+PROBLEMS = {
+    # name: (jax field, numpy field, numpy jacobian, y0, t1, save times, atol, bound on the global error in units
+    # of the local tolerance: Robertson's solution is smooth after the initial layer; Van der Pol's error is
+    # amplified across its fast transition (t ~ 0.8) by the local instability there)
+    "robertson": (_robertson, _robertson_np, _robertson_jac_np, np.array([1.0, 0.0, 0.0]), 40.0,
+                  np.array([1e-3, 1e-2, 0.1, 1.0, 4.0, 10.0, 40.0]), 1e-12, 20.0),
+    "vanderpol": (_vdp, _vdp_np, _vdp_jac_np, np.array([2.0, -0.66]), 1.0, np.linspace(0.1, 1.0, 10), 1e-8, 300.0),
+}
+
+
+@pytest.mark.parametrize("name", list(PROBLEMS))
+def test_stiff_problem_matches_radau(name):
+    field, field_np, jac_np, y0, t1, ts, atol, bound = PROBLEMS[name]
+    ref = scipy.integrate.solve_ivp(field_np, (0.0, t1), y0, method="Radau", rtol=1e-10, atol=atol * 1e-3,
+                                    t_eval=ts, jac=jac_np)
+    assert ref.success
+    ref = ref.y.T
+
+    @jax.jit
+    def solve(rtol, atol):
+        ctrl = diffrax.PIDController(rtol=rtol, atol=atol)
+        return diffrax.diffeqsolve(diffrax.ODETerm(field), Rodas3(), 0.0, t1, 1e-6, jnp.asarray(y0),
+                                   saveat=diffrax.SaveAt(ts=jnp.asarray(ts)), stepsize_controller=ctrl,
+                                   max_steps=100_000)
+
+    worst = {}
+    for rtol in (1e-6, 1e-8):
+        sol = solve(rtol, atol * rtol / 1e-8)
+        assert sol.result == diffrax.RESULTS.successful
+        ys = np.asarray(sol.ys)
+        # error in units of the local tolerance asked for, component by component
+        tol = rtol * np.abs(ref) + atol * rtol / 1e-8
+        worst[rtol] = float((np.abs(ys - ref) / tol).max())
+        print(f"{name}: rtol {rtol:g}: {int(sol.stats['num_steps'])} steps, "
+              f"max |error| / (rtol |y| + atol) = {worst[rtol]:.1f}")
+        # the global error stays within a small multiple of the local tolerance
+        assert worst[rtol] < bound
+    # the tighter tolerance is much closer in absolute terms (tolerance 100x smaller, error >= 10x smaller)
+    assert worst[1e-8] * 1e-8 < 0.1 * worst[1e-6] * 1e-6
+
+
+# --------------------------------------------------------------------------------------------------
+# Plumbing
+# --------------------------------------------------------------------------------------------------
+
+
+def test_solver_declares_its_orders():
+    s = Rodas3()
+    assert s.order(None) == 3 and s.error_order(None) == 3
+    assert isinstance(SolverConfig().make_solver(), Rodas3)
+    with pytest.raises(ValueError, match="unknown solver"):
+        SolverConfig(solver="euler").make_solver()
+
+
+def test_pytree_state_and_jump():
+    """A dict state (raveled inside the step) and a discontinuous forcing declared by jump_ts."""
+
+    def f(t, y, args):
+        u = jnp.where(t < 0.5, 0.0, 1.0)
+        return {"a": -10.0 * y["a"] + u, "b": jnp.stack([y["a"], -y["b"][1]])}
+
+    y0 = {"a": jnp.asarray(0.0), "b": jnp.array([0.0, 1.0])}
+    ts = jnp.array([0.25, 0.75, 1.0])
+    ctrl = diffrax.ClipStepSizeController(diffrax.PIDController(rtol=1e-9, atol=1e-12), jump_ts=jnp.array([0.5]))
+    sol = diffrax.diffeqsolve(diffrax.ODETerm(f), Rodas3(), 0.0, 1.0, 1e-3, y0, saveat=diffrax.SaveAt(ts=ts),
+                              stepsize_controller=ctrl, max_steps=10_000)
+    assert sol.result == diffrax.RESULTS.successful
+    t = np.asarray(ts)
+    s = np.clip(t - 0.5, 0.0, None)
+    a = (1 - np.exp(-10 * s)) / 10
+    b0 = np.where(t < 0.5, 0.0, s / 10 - (1 - np.exp(-10 * s)) / 100)
+    np.testing.assert_allclose(np.asarray(sol.ys["a"]), a, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(sol.ys["b"][:, 0]), b0, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(sol.ys["b"][:, 1]), np.exp(-t), rtol=1e-8)
