@@ -10,6 +10,7 @@ Times, on this machine and in one run:
   JAX field and its jitted Jacobian, on the same scaled state, same rtol/atol, integrated piecewise
   between the same input discontinuities), i.e. scipy given every advantage we have except the
   solver loop itself; ``max_abs_diff_mm``: the largest difference of the ram positions against them;
+- ``kvaerno5_s``: diffrax's Kvaerno5 on the same problem (our default is the Rodas3 Rosenbrock);
 - ``batch256_per_sample_s``: a vmapped batch of 256 parameter sets, per sample; ``single_s``: one call;
 - ``grad_s``: jax.value_and_grad of a trajectory loss w.r.t. the whole parameter tree; ``fwd_s``: the
   same loss, forward only.
@@ -116,6 +117,20 @@ def main(argv=None):
     xp = np.stack([np.asarray(traj.outputs["xp_1"]), np.asarray(traj.outputs["xp_2"])], axis=1)
     print(f"fcsjax rodas3: {res['sim_s']:.3f} s for {float(ts[-1] - ts[0]):.2f} s simulated, "
           f"{res['sim_steps']} steps; compile {res['compile_s']:.1f} s")
+
+    # diffrax's own stiff solver on the same problem, for comparison with our Rosenbrock solver.
+    kv = fcsjax.SolverConfig(solver="kvaerno5", rtol=config.rtol, atol=config.atol)
+
+    def run_kv():
+        return fcsjax.simulate(params, inputs, ts, system=system, config=kv).outputs
+
+    jax.block_until_ready(run_kv())
+    res["kvaerno5_s"] = _timed(run_kv, max(1, repeats // 2))
+    tr_kv = fcsjax.simulate(params, inputs, ts, system=system, config=kv)
+    res["kvaerno5_steps"] = int(tr_kv.num_steps)
+    res["kvaerno5_max_abs_diff_mm"] = float(np.max(np.abs(np.asarray(tr_kv.outputs["xp_1"]) - xp[:, 0]))) * 1e3
+    print(f"diffrax Kvaerno5: {res['kvaerno5_s']:.3f} s, {res['kvaerno5_steps']} steps, "
+          f"max |xp diff| {res['kvaerno5_max_abs_diff_mm']:.2e} mm")
 
     for method, key in (("LSODA", "scipy_lsoda_s"), ("BDF", "scipy_bdf_s")):
         wall, xp_ref, nfev = scipy_run(system, params, inputs, ts, method, config.rtol, config.atol)
