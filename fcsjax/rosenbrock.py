@@ -57,8 +57,9 @@ class Rodas3(diffrax.AbstractAdaptiveSolver):
         dfdt = jax.jvp(lambda t: f(t, v0), (t0,), (jnp.ones_like(t0),))[1]
         # The stage solves with W = I/(h g) - J. Forward, one LU of the exact Jacobian serves all four.
         # Differentiated, lax.custom_linear_solve goes through W's matrix-free form (x/(h g) - J x, a
-        # jvp of f), which gives the exact derivative of the discrete step while needing only one
-        # jvp-vjp per stage, rather than the transpose of the 32-column jacfwd (~8x dearer).
+        # jvp of f): the exact derivative of the discrete step with one jvp-vjp per stage instead of
+        # the transpose of the whole jacfwd. (On this plant the measured gradient cost barely moved:
+        # the backward pass is dominated by per-op overhead of the transposed vector field.)
         jac = jax.lax.stop_gradient(jax.jacfwd(lambda v: f(t0, v))(v0))
         lu = jsl.lu_factor(jnp.eye(v0.size, dtype=v0.dtype) / (h * _GAMMA) - jac)
 
