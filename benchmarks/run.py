@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import time
@@ -102,7 +103,7 @@ def main(argv=None):
     system, params, inputs, ts = default_case()
     config = fcsjax.SolverConfig()
     res = {"machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
-           "cpu_count": jax.local_device_count(), "jax": jax.__version__}
+           "cpu_count": os.cpu_count(), "jax_devices": jax.local_device_count(), "jax": jax.__version__}
 
     def run():
         return fcsjax.simulate(params, inputs, ts, system=system, config=config).outputs

@@ -7,7 +7,7 @@ solver configuration, input *structure* and number of output times: new paramete
 reuse the compiled code, and
 it composes with vmap (batches of parameter sets) and grad (fitting).
 
-A solver failure (step budget exhausted, step size collapsed, Newton divergence) does not raise inside
+A solver failure (step budget exhausted, step size collapsed, non-finite state) does not raise inside
 a batch: ``Trajectory.ok`` is False for that sample and ``Trajectory.message`` says why, and the
 outputs after the failure are not to be used (``check()`` raises a readable error for a single run).
 
@@ -132,7 +132,7 @@ def solve_segment(system, params, inputs, y0, t0, t1, saveat, config: SolverConf
         # A checkpoint at every step: the backward pass then never recomputes a step. (With fewer,
         # diffrax's recursive recomputation gave a reverse-mode gradient wrong by up to 2x after a
         # current step on this plant, while forward mode and full checkpointing agree with finite
-        # differences: tests/test_transforms.py.) Memory: one state per step, ~0.5 kB.
+        # differences: tests/test_transforms.py.) The price is memory: one saved loop state per step.
         adjoint=diffrax.RecursiveCheckpointAdjoint(checkpoints=config.max_steps),
     )
     ys = None
