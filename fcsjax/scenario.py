@@ -78,7 +78,7 @@ DEFAULT_SOURCE = "<default scenario>"
 DEFAULT_SCENARIO_TOML = """\
 # The built-in scenario of `fcsjax simulate` (open loop).
 [simulation]
-description = "open loop: 1 Hz sine on both valves (2: +0.05 mA), 2000 N m hinge moment step at 0.8 s"
+description = "open loop: 1 Hz sine on both valves (2: +0.005 mA), 2000 N m hinge moment step at 0.8 s"
 duration = "1.5 s"
 sample_time = "1 ms"
 rig = "active-active"
@@ -89,12 +89,12 @@ amplitude = "2 mA"
 frequency = "1 Hz"
 start = "0.1 s"
 
-[inputs.current_2]       # the same command with a 0.05 mA mismatch, so that the force fight shows
+[inputs.current_2]       # the same command with a 0.005 mA mismatch, so that the force fight shows
 type = "sine"
 amplitude = "2 mA"
 frequency = "1 Hz"
 start = "0.1 s"
-offset = "0.05 mA"
+offset = "0.005 mA"
 
 [inputs.hinge_moment]
 type = "step"
@@ -453,5 +453,5 @@ def load_scenario(path: str | Path) -> Scenario:
 
 def default_scenario() -> Scenario:
     """The built-in scenario (:data:`DEFAULT_SCENARIO_TOML`): 1.5 s open loop, 1 Hz sine of 2 mA on both
-    valves from 0.1 s, actuator 2 offset by 0.05 mA, a 2000 N m hinge-moment step at 0.8 s."""
+    valves from 0.1 s, actuator 2 offset by 0.005 mA, a 2000 N m hinge-moment step at 0.8 s."""
     return loads(DEFAULT_SCENARIO_TOML, DEFAULT_SOURCE)

@@ -51,7 +51,7 @@ type = "sine"
 amplitude = "2 mA"
 frequency = "5 Hz"
 start = "0.01 s"
-offset = "0.05 mA"
+offset = "0.005 mA"
 
 [inputs.hinge_moment]
 type = "step"
@@ -148,7 +148,7 @@ def test_csv_round_trip_matches_simulation(default_run):
     assert set(outputs) == set(tr.outputs)
     for name, v in tr.outputs.items():
         np.testing.assert_allclose(outputs[name], np.asarray(v), rtol=1e-12, atol=1e-300, err_msg=name)
-    # a visible force fight from the 0.05 mA mismatch
+    # a visible force fight from the 0.005 mA mismatch
     assert np.max(np.abs(outputs["force_fight"])) > 100.0
 
 
@@ -205,7 +205,7 @@ ERROR_CASES = {
     "negative duration": ({"replace": {'duration = "0.15 s"': 'duration = "-0.15 s"'}},
                           ["simulation.duration", "positive"]),
     "unknown signal type": ({"replace": {'type = "step"': 'type = "ramp"'}}, ["inputs.hinge_moment.type", "ramp"]),
-    "current in N m": ({"replace": {'offset = "0.05 mA"': 'offset = "0.05 N m"'}},
+    "current in N m": ({"replace": {'offset = "0.005 mA"': 'offset = "0.05 N m"'}},
                        ["inputs.current_2.offset", "current"]),
     "wrong type": ({"replace": {'sample_time = "0.1 ms"': "sample_time = true"}}, ["simulation.sample_time", "True"]),
     "missing required": ({"replace": {'sample_time = "0.1 ms"': ""}}, ["simulation.sample_time", "missing"]),
@@ -269,7 +269,7 @@ def test_default_scenario_contents(capsys):
     c1, c2 = inputs.current
     assert isinstance(c1, fcsjax.Sine) and isinstance(c2, fcsjax.Sine)
     assert (c1.amplitude, c1.frequency, c1.start, c1.offset) == pytest.approx((2e-3, 1.0, 0.1, 0.0))
-    assert (c2.amplitude, c2.frequency, c2.start, c2.offset) == pytest.approx((2e-3, 1.0, 0.1, 5e-5))
+    assert (c2.amplitude, c2.frequency, c2.start, c2.offset) == pytest.approx((2e-3, 1.0, 0.1, 5e-6))
     hm = inputs.hinge_moment
     assert isinstance(hm, fcsjax.Step) and (hm.time, hm.after, hm.before) == pytest.approx((0.8, 2000.0, 0.0))
     assert inputs.failures.hydraulic_loss == (fcsjax.NEVER, fcsjax.NEVER)

@@ -354,12 +354,15 @@ def test_metering_areas():
     areas = [float(a) for a in ehsv.metering_areas(e, 0.0)]
     assert np.allclose(areas, areas[0], rtol=1e-12)
     assert areas[0] == pytest.approx(leak, rel=5e-3)
-    # At rated opening P->A and B->T are open by w x_v, P->B and A->T only leak.
+    # At rated opening P->A and B->T are open by w x_v, the covered P->B and A->T have sealed.
     x = float(ehsv.static_gain(e)) * e.rated_current
     a_pa, a_at, a_pb, a_bt = (float(a) for a in ehsv.metering_areas(e, x))
-    assert a_pa == pytest.approx(e.area_gradient * math.hypot(x, e.radial_clearance), rel=1e-6)
+    assert a_pa == pytest.approx(e.area_gradient * x, rel=1e-9)
     assert a_bt == a_pa
-    assert a_at == pytest.approx(leak, rel=1e-6) and a_pb == a_at
+    assert a_at < 1e-6 * leak and a_pb == a_at
+    # Each land's area grows at w / 2 at null, so the load flow gain there is the nominal w.
+    slope = jax.grad(lambda x: ehsv.metering_areas(e, x)[0] - ehsv.metering_areas(e, x)[1])(0.0)
+    assert float(slope) == pytest.approx(e.area_gradient, rel=1e-9)
     # The documented rating: about 12 L/min at 1000 psi valve drop.
     assert float(ehsv.rated_flow(e, Fluid(), 1000 * PSI)) * 6e4 == pytest.approx(12.0, rel=0.05)
 

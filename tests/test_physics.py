@@ -9,7 +9,7 @@
 - mass conservation of one actuator's fluid volumes, pointwise at random states.
 
 Independent formulas: the orifice law (eq. 5) with the model's documented laminar regularisation
-``dp / (dp^2 + dp_t^2)^(1/4)``, Merritt's leakage model of a land (area ``w sqrt(opening^2 + c_r^2)``),
+``dp / (dp^2 + dp_t^2)^(1/4)``, the land area model ``w c softplus(opening / c)`` (leakage ``w c_r`` at null),
 two orifices in series ``a1 a2 / sqrt(a1^2 + a2^2)``, eq. (1)-(4) for the line. They are written in
 numpy here and not imported from fcsjax, so that an error in an fcsjax formula or in the assembly
 (a sign, a missing flow, a wrong pairing of ports) shows up as a disagreement.
@@ -19,6 +19,8 @@ of a run is its state at ``ts[0]``, which ``simulate`` takes from ``fcsjax.simul
 """
 
 from __future__ import annotations
+
+import math
 
 import equinox as eqx
 import jax
@@ -94,10 +96,9 @@ def check_flow(cv, dp, rho, dpt):
 
 
 def land_area(e, opening):
-    """Metering land: w sqrt(opening^2 + c_r^2), the opening floored smoothly at 0 over 1e-3 of the stroke."""
-    eps = 1e-3 * float(e.spool_stroke)
-    o = 0.5 * (opening + np.sqrt(opening * opening + eps * eps))
-    return float(e.area_gradient) * np.sqrt(o * o + float(e.radial_clearance) ** 2)
+    """Metering land: w c ln(1 + exp(opening / c)), c = c_r / ln 2 (floored at 1e-4 of the stroke)."""
+    c = max(float(e.radial_clearance) / math.log(2.0), 1e-4 * float(e.spool_stroke))
+    return float(e.area_gradient) * c * np.logaddexp(0.0, opening / c)
 
 
 def series(a1, a2):
@@ -355,15 +356,15 @@ def test_no_load_velocity(no_load_run):
     (b) the ideal critically-lapped valve v = Cd w x_v sqrt((P_s - P_t)/rho) / Ap, then corrected by
         hand: the mode-valve port in series with each open land, the friction load Bp v taking
         Bp v / Ap of the valve drop, and the leakage: the open lands carry Ap v plus the flow that the
-        two leaking lands (A->T, P->B, each ~half the drop across w c_r) and the piston seal bypass
-        (the rod-seal leaks of A and B cancel to first order)."""
+        piston seal bypasses (the covered lands A->T, P->B have sealed, exp(-x_v / c) ~ 1e-30, and
+        the rod-seal leaks of A and B cancel to first order)."""
     p, ts, tr, out, states, inputs = no_load_run
     assert bool(tr.ok) and bool(tr.equilibrium_ok)
     a = p.actuator
     c, e = a.cylinder, a.ehsv
     rho, dpt = float(a.fluid.density), float(a.fluid.laminar_transition)
     ap, bp, k_load = float(c.piston_area), float(c.friction), float(p.load.stiffness)
-    cd, w, c_r = float(e.cd), float(e.area_gradient), float(e.radial_clearance)
+    cd, w = float(e.cd), float(e.area_gradient)
     idx = np.flatnonzero(ts >= 0.12)
     v_sim = out["vp_1"][idx]
     assert np.all(np.abs(out["xp_1"][idx]) < float(c.half_stroke) - 0.01)  # away from the stops
@@ -386,18 +387,17 @@ def test_no_load_velocity(no_load_run):
         v_ideal.append(cd * w * x_v * np.sqrt(drop / rho) / ap)
         port = float(a.mode_valve.open_area) * mode
         dp_friction = bp * v / ap
-        q_open = cd * series(w * np.hypot(x_v, c_r), port) * np.sqrt((drop - dp_friction) / rho)
-        q_leak = cd * series(w * c_r, port) * np.sqrt((drop + dp_friction) / rho)
+        q_open = cd * series(w * x_v, port) * np.sqrt((drop - dp_friction) / rho)
         q_seal = orifice(float(c.leak_cd), float(c.internal_leak_area), dp_friction, rho, dpt)
-        v_hand.append((q_open - q_leak - q_seal) / ap)
+        v_hand.append((q_open - q_seal) / ap)
     v_pred, v_ideal, v_hand = map(np.asarray, (v_pred, v_ideal, v_hand))
 
     # (a) quasi-static: only the chambers' compressibility as the inlet pressure drifts down with the
     # supply line's settling (V/beta dp/dt ~ 1e-4 of the flow) separates it from the simulation.
     np.testing.assert_allclose(v_sim, v_pred, rtol=3e-4)
-    # (b) the ideal valve is 1.8 % fast (series port 0.44 %, friction 0.28 %, leakage 1.1 %); with the
-    # hand corrections it is within the second-order terms ((c_r / x_v)^2 ~ 1e-4) and the drift above.
-    assert np.all((v_ideal > v_sim) & (v_ideal < 1.025 * v_sim))
+    # (b) the ideal valve is 1 % fast (series port 0.44 %, friction 0.28 %, seal bypass 0.3 %); with the
+    # hand corrections it is within the second-order terms and the drift above.
+    assert np.all((v_ideal > v_sim) & (v_ideal < 1.015 * v_sim))
     np.testing.assert_allclose(v_sim, v_hand, rtol=5e-4)
 
 

@@ -8,12 +8,17 @@ which is exactly x_v / x_f = (Kqp/Av) / (s (s^2/w_hp^2 + 2 d_hp s/w_hp + 1)) wit
 w_hp = sqrt(2 beta Av^2 / (V0p Mv)), d_hp = w_hp Kcp Mv / (2 Av^2). Kqp scales with the square root of
 the pilot pressure drop, so the pilot stage stops working when the hydraulic pressure is lost.
 Second stage (Fig. 3-12, 3-13): four metering orifices P->A, B->T, P->B, A->T whose areas are
-w sqrt(opening^2 + c_r^2) (Merritt's radial-clearance model: leakage through every land), plus the
-always-open pilot path P->T.
+w c softplus(opening / c), c = c_r / ln 2, plus the always-open pilot path P->T. Far open that is
+w x; at null each land leaks the area w c_r of a radial clearance c_r, and its area still grows at
+w / 2 per metre of spool, so the load flow gain at null is the nominal one, as a critically lapped
+valve's is (Merritt sec. 5.4: clearance adds leakage and lowers the pressure gain, not the null flow
+gain). The earlier form w sqrt(opening^2 + c_r^2) had zero slope at null: its flow gain there was a
+tenth of the nominal, a dead band no acceptance test would pass.
 """
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from .._smooth import hard_stop_force, orifice_flow, signed_sqrt, smooth_relu
@@ -65,20 +70,25 @@ def pilot_rates(e: Ehsv, fluid: Fluid, theta, x_v, v_v, p_lp, beta, dp_pilot, ja
     return free * v_v, free * force / e.spool_mass - jam * v_v / e.jam_time_constant, dp_lp
 
 
+def land_width(e: Ehsv):
+    """Width c (m) of the rounded corner of a land's area: c_r / ln 2, floored at 1e-4 of the stroke."""
+    return jnp.maximum(e.radial_clearance / jnp.log(2.0), 1e-4 * e.spool_stroke)
+
+
+def land_area(e: Ehsv, opening):
+    """Area (m^2) of one metering land open by ``opening`` (m; negative: covered)."""
+    c = land_width(e)
+    return e.area_gradient * c * jax.nn.softplus(opening / c)
+
+
 def metering_areas(e: Ehsv, x_v):
     """Areas (m^2) of the paths P->A, A->T, P->B, B->T at spool position ``x_v`` (m), + x_v opens P->A."""
-    eps = 1e-3 * e.spool_stroke
-
-    def area(opening):
-        return e.area_gradient * jnp.sqrt(smooth_relu(opening, eps) ** 2 + e.radial_clearance**2)
-
-    return area(x_v - e.lap), area(-x_v - e.lap), area(-x_v - e.lap), area(x_v - e.lap)
+    return land_area(e, x_v - e.lap), land_area(e, -x_v - e.lap), land_area(e, -x_v - e.lap), land_area(e, x_v - e.lap)
 
 
 def rated_flow(e: Ehsv, fluid: Fluid, valve_dp):
     """No-load flow (m^3/s) at rated current and total valve drop ``valve_dp`` (two lands in series)."""
-    x = static_gain(e) * e.rated_current
-    a = e.area_gradient * jnp.sqrt((x - e.lap) ** 2 + e.radial_clearance**2)
+    a = land_area(e, static_gain(e) * e.rated_current - e.lap)
     return e.cd * a * jnp.sqrt(2.0 / fluid.density * valve_dp / 2.0)
 
 
