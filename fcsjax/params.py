@@ -198,6 +198,42 @@ class Attachment(eqx.Module):
     rigging_offset: float = param(0.0, "m", "rod-end rigging error at zero surface angle", lo=-0.01, hi=0.01)
 
 
+_DEG = math.pi / 180.0
+
+
+class Lvdt(eqx.Module):
+    """Ram position sensor (LVDT) and its demodulator, as the position loop sees it."""
+
+    gain_error: float = param(0.0, "1", "scale factor error (typ. +-0.5 % per unit)", lo=-0.2, hi=0.2)
+    offset: float = param(0.0, "m", "null offset (rigging of the sensor; typ. +-0.1 mm)", lo=-0.005, hi=0.005)
+    time_constant: float = param(
+        5e-4, "s", "demodulator low-pass, 320 Hz: 4x the pilot stage, 1/8 of a 5 kHz excitation", lo=0.0
+    )
+    noise: float = param(0.0, "m", "rms noise per sample (0: none)", lo=0.0, strict=False)
+
+
+class Controller(eqx.Module):
+    """This actuator's lane of the flight control electronics: ADC/DAC and the position loop (Fig. 3-4, 3-5).
+
+    Units of the gains: error in metres of ram, output in amperes of valve current.
+    """
+
+    adc_bits: float = param(16.0, "1", "ADC word length, command and LVDT (16 bit, typical of actuator electronics)", lo=1.0, hi=32.0)
+    command_range: float = param(40 * _DEG, "rad", "command ADC full scale +-40 deg", lo=0.0)
+    lvdt_range: float = param(0.06, "m", "LVDT ADC full scale +-60 mm (stroke +-50 mm)", lo=0.0)
+    dac_bits: float = param(12.0, "1", "DAC word length (12 bit)", lo=1.0, hi=32.0)
+    dac_range: float = param(0.012, "A", "DAC full scale +-12 mA", lo=0.0)
+    rate_limit: float = param(40 * _DEG, "rad/s", "command rate limiter, 40 deg/s (the paper)", lo=0.0)
+    angle_limit: float = param(28 * _DEG, "rad", "command limit 2 deg inside the +-30 deg surface stops", lo=0.0)
+    horn_radius: float = param(0.1, "m", "nominal horn radius of the angle-to-ram kinematics", lo=0.0)
+    kp: float = param(5.0, "A/m", "proportional gain (5 mA per mm of ram error)", lo=0.0, strict=False)
+    ki: float = param(20.0, "A/m/s", "integral gain", lo=0.0, strict=False)
+    kd: float = param(0.0, "A s/m", "derivative gain", lo=0.0, strict=False)
+    derivative_filter: float = param(2e-3, "s", "time constant of the derivative's low-pass", lo=0.0)
+    integrator_limit: float = param(0.005, "A", "integrator clamp (anti-windup), half the rated current", lo=0.0)
+    current_limit: float = param(0.01, "A", "current saturation at the valve's rated current", lo=0.0)
+
+
 class Actuator(eqx.Module):
     """All parameters of one actuator and its own hydraulic system."""
 
@@ -212,6 +248,8 @@ class Actuator(eqx.Module):
     mode_valve: ModeValve = ModeValve()
     cylinder: Cylinder = Cylinder()
     attachment: Attachment = Attachment()
+    lvdt: Lvdt = Lvdt()
+    controller: Controller = Controller()
 
 
 class Surface(eqx.Module):
