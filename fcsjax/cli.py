@@ -2,8 +2,12 @@
 
 ::
 
+    fcsjax paper --out DIR [--quick] [--parameters P.toml]   # the paper's Section 4, reproduced
     fcsjax simulate [SCENARIO.toml] --csv OUT.csv [--plot OUT.png] [--traceback]
     fcsjax scenario            # print the built-in scenario as TOML (a template for your own)
+
+``paper`` runs the closed-loop analyses of :mod:`fcsjax.paper` (steps, margins, frequency responses,
+EHSV, force fight, a failure case) and writes ``DIR/metrics.json``, ``DIR/report.md`` and figures.
 
 ``simulate`` runs a scenario (:mod:`fcsjax.scenario`; without a file the built-in open-loop one),
 writes the outputs in the bench schema (:mod:`fcsjax.io`) and prints a short summary. Compiled code
@@ -180,6 +184,35 @@ def _cmd_simulate(args) -> int:
     return 0
 
 
+def _cmd_paper(args) -> int:
+    from . import paper
+    from .params import load
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise OSError(f"cannot write {args.out}: it exists and is not a folder")
+    parent = out.resolve().parent
+    if not parent.is_dir():
+        raise OSError(f"cannot write {args.out}: folder {str(parent)!r} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK) or (out.is_dir() and not os.access(out, os.W_OK | os.X_OK)):
+        raise OSError(f"cannot write {args.out}: not writable")
+    params = load(args.parameters) if args.parameters else None
+
+    enable_compilation_cache()
+    t0 = time.perf_counter()
+    with _cacheable_error_checks():
+        results = paper.run(out, params=params, quick=args.quick, progress=lambda m: print(f"{PROG}: {m}", flush=True))
+    m = results["metrics"]
+    print(f"{PROG}: {m['acceptance_passed']} of {m['acceptance_total']} paper figures within tolerance; "
+          f"GM {m['gain_margin_db']:.2f} dB, PM {m['phase_margin_deg']:.1f} deg, bandwidth {m['bandwidth_hz']:.2f} Hz")
+    for r in results["checks"]:
+        if not r["ok"]:
+            print(f"{PROG}:   outside: {r['figure']} model {r['model']:.4g} paper {r['paper']:.4g} "
+                  f"(tolerance {r['tolerance']:g} {r['unit']})")
+    print(f"{PROG}: wrote {out}/metrics.json, report.md and figures in {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
 def _cmd_scenario(args) -> int:
     sys.stdout.write(DEFAULT_SCENARIO_TOML)
     return 0
@@ -197,6 +230,15 @@ def _parser() -> argparse.ArgumentParser:
         prog=PROG, description="Simulator of an active-active hydraulic flight control actuation system.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    pap = sub.add_parser(
+        "paper", parents=[common], help="reproduce the paper's Section 4 (steps, margins, frequency responses)",
+        description="Run the closed-loop analyses of the paper on the default parameters (or a parameter file) "
+                    "and write DIR/metrics.json, DIR/report.md and the figures.",
+    )
+    pap.add_argument("--out", required=True, metavar="DIR", help="output folder (created; files in it replaced)")
+    pap.add_argument("--quick", action="store_true", help="fewer frequencies and shorter sine records")
+    pap.add_argument("--parameters", metavar="P.toml", help="parameter file (default: the built-in defaults)")
+    pap.set_defaults(func=_cmd_paper)
     sim = sub.add_parser(
         "simulate", parents=[common], help="simulate a scenario and write its outputs",
         description="Simulate a scenario (TOML; without one, the built-in open-loop scenario) and write the "

@@ -64,10 +64,19 @@ class Linearisation:
         c = np.concatenate([self._out(output), np.zeros(n - self.Cy.shape[1])])
         return _discrete_response(self.Acl, self.Bcl[:, None], c[None, :], f, self.period)[:, 0, 0]
 
-    def loop(self, f) -> np.ndarray:
-        """Open loop ``L`` broken at the current command, both lanes together (negative feedback)."""
-        h = _discrete_response(self.Aol, self.Bol, self.Col, f, self.period)  # (nf, 2 out, 2 in)
-        return -0.5 * h.sum(axis=(1, 2))
+    def loop(self, f, lane: int | None = None) -> np.ndarray:
+        """Open loop ``L`` broken at the current command (negative feedback convention).
+
+        ``lane=None``: both lanes broken together (the symmetric mode of the pair); ``lane=k``: lane k
+        broken, the other lane's loop closed (what lane k alone sees, the other actuator holding).
+        """
+        if lane is None:
+            h = _discrete_response(self.Aol, self.Bol, self.Col, f, self.period)  # (nf, 2 out, 2 in)
+            return -0.5 * h.sum(axis=(1, 2))
+        other = 1 - lane
+        a = self.Aol + self.Bol[:, [other]] @ self.Col[[other], :]
+        h = _discrete_response(a, self.Bol[:, [lane]], self.Col[[lane], :], f, self.period)
+        return -h[:, 0, 0]
 
     def plant(self, f, output: str, lane: int = 0) -> np.ndarray:
         """Continuous plant response from lane ``lane``'s current (A) to ``output`` (SI)."""

@@ -258,6 +258,9 @@ class Surface(eqx.Module):
     inertia: float = param(2.0, "kg m^2", "I: aileron about its hinge line", lo=0.0)
     damping: float = param(50.0, "N m s/rad", "B_str: hinge bearing and structural damping", lo=0.0, strict=False)
     stiffness: float = param(1000.0, "N m/rad", "K_str: torsional restraint of the surface", lo=0.0, strict=False)
+    design_hinge_moment: float = param(
+        6000.0, "N m", "largest hinge moment the actuation is designed to hold (the paper's 90 % load cases)", lo=0.0
+    )
 
 
 class Params(eqx.Module):

@@ -1,0 +1,353 @@
+"""The paper's Section 4 reproduced: step responses, frequency responses, margins, the EHSV, and beyond.
+
+``run(out)`` is ``fcsjax paper --out DIR``: it simulates every case on the default parameters,
+compares each figure with the paper's (the table of ``../shared/paper/MODEL.md``) and writes
+``metrics.json``, ``report.md`` and the figures. The pieces are functions of their own, for the
+notebook and the tests: :func:`step_case`, :func:`sine_sweep`, :func:`frequency_analysis`,
+:func:`force_fight`, :func:`failure_case`.
+
+Load cases: the hinge moment steps with the command, at 90 % of ``surface.design_hinge_moment``;
+``+`` opposes a positive deflection (an opposing load for the +15 deg step), ``-`` aids it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import analysis
+from .closed_loop import ClosedLoop, ClosedLoopInputs, simulate_closed_loop, samples
+from .linear import linearise
+from .params import Params, as_arrays, replace
+from .signals import Failures, NEVER, Sine, Step
+from .simulate import SolverConfig, Trajectory
+
+PSI = 6894.757293168361
+DEG = math.pi / 180.0
+
+# The closed loop's solver tolerance: against rtol 1e-8 on the 1.5 s +15 deg step, 2e-4 deg of surface,
+# 7 N of lug force and 0.2 psi (benchmarks/run.py); 1e-6 takes 3x the steps for 1e-4 deg.
+CONFIG = SolverConfig(rtol=1e-5, atol=1e-5)
+
+T_STEP = 0.1  # s, the command steps here (the loop sits at its trim before)
+DURATION = 1.5  # s
+
+# MODEL.md, "Published results": Td, Tr1, Tr2, Tp, Ts (s), Mp (%), Ess (deg), 10-90 % rate (deg/s).
+PAPER_STEPS = {
+    "step_+15": dict(td_s=0.208, tr1_s=0.061, tr2_s=0.358, tp_s=0.434, ts_s=0.437, mp_percent=2.1, ess_deg=None,
+                     rate_deg_s=40.4),
+    "step_-25": dict(td_s=0.334, tr1_s=0.084, tr2_s=0.583, tp_s=0.684, ts_s=0.633, mp_percent=1.3, ess_deg=None,
+                     rate_deg_s=40.1),
+    "step_+15_opposing": dict(td_s=0.230, tr1_s=0.075, tr2_s=0.382, tp_s=0.532, ts_s=0.434, mp_percent=-0.2,
+                              ess_deg=0.106, rate_deg_s=None),
+    "step_+15_aiding": dict(td_s=0.195, tr1_s=0.055, tr2_s=0.344, tp_s=0.430, ts_s=0.525, mp_percent=3.9,
+                            ess_deg=0.109, rate_deg_s=None),
+}
+PAPER = dict(delay_s=0.022, gain_margin_db=14.37, phase_margin_deg=105.57, bandwidth_hz=8.28,
+             ehsv_natural_frequency_hz=79.8)
+# The acceptance tolerances of the issue.
+TOLERANCE = dict(td_s=0.010, tr1_s=0.010, tr2_s=0.010, tp_s=0.05, ts_s=0.05, mp_percent=1.0, ess_deg=0.03,
+                 rate_deg_s=1.0, delay_s=0.005, gain_margin_db=1.5, phase_margin_deg=10.0, bandwidth_hz=0.5,
+                 ehsv_natural_frequency_hz=1.0)
+# name: (angle deg, load as a fraction of the design hinge moment, + opposing a positive deflection)
+CASES = {"step_+15": (15.0, 0.0), "step_-25": (-25.0, 0.0), "step_+15_opposing": (15.0, 0.9),
+         "step_+15_aiding": (15.0, -0.9)}
+TITLES = {"step_+15": "step 0 -> +15 deg, no load (paper Fig. 4-2)",
+          "step_-25": "step 0 -> -25 deg, no load (paper Fig. 4-3)",
+          "step_+15_opposing": "step 0 -> +15 deg, opposing hinge moment 90 % of max (paper Fig. 4-4)",
+          "step_+15_aiding": "step 0 -> +15 deg, aiding hinge moment 90 % of max (paper Fig. 4-5)"}
+
+# Mismatch of the two actuators for the force-fight analysis: typical acceptance-test spreads.
+MISMATCH = {
+    "actuator_1.lvdt.offset": (1e-4, "0.1 mm", "LVDT null offset of actuator 1"),
+    "actuator_2.ehsv.null_bias": (1e-4, "0.1 mA", "valve null bias of actuator 2 (1 % of rated)"),
+    "actuator_2.ehsv.area_gradient": (None, "+10 %", "flow gain of actuator 2's valve 10 % high"),
+}
+
+
+# --------------------------------------------------------------------------------------------------
+# Step responses
+# --------------------------------------------------------------------------------------------------
+
+
+def step_inputs(params: Params, angle_deg: float, load_fraction: float) -> ClosedLoopInputs:
+    hm = load_fraction * float(params.surface.design_hinge_moment)
+    return ClosedLoopInputs(theta_cmd=Step(T_STEP, angle_deg * DEG), hinge_moment=Step(T_STEP, hm))
+
+
+def step_case(params: Params, angle_deg: float, load_fraction: float = 0.0, *, loop: ClosedLoop | None = None,
+              config: SolverConfig = CONFIG, duration: float = DURATION):
+    """Closed-loop step of ``angle_deg`` at ``T_STEP`` with a hinge moment step of ``load_fraction`` of the
+    design maximum; returns ``(trajectory, StepMetrics)`` (metrics on the surface angle in deg)."""
+    tr = simulate_closed_loop(params, step_inputs(params, angle_deg, load_fraction), duration, loop=loop,
+                              config=config).check()
+    theta = np.rad2deg(np.asarray(tr.outputs["theta_s"]))
+    return tr, analysis.step_metrics(np.asarray(tr.ts), theta, t_step=T_STEP, command=angle_deg)
+
+
+# --------------------------------------------------------------------------------------------------
+# Frequency responses
+# --------------------------------------------------------------------------------------------------
+
+
+@eqx.filter_jit
+def _sweep(loop, params, inputs, n, config):
+    def one(inp):
+        ts, _, outputs, result, steps, ok = loop.run(params, inp, n, config)
+        return outputs, result, ok
+
+    return jax.vmap(one)(inputs)
+
+
+def sine_sweep(params: Params, freqs_hz, amplitude_deg: float, duration: float, *, loop: ClosedLoop | None = None,
+               config: SolverConfig = CONFIG, outputs=("theta_s",)):
+    """Sine commands of ``amplitude_deg`` at each frequency, simulated in one vmapped batch of the full
+    nonlinear loop for ``duration`` s. Returns ``(ts, {output: array (n_freq, n_samples)}, theta_cmd, ok)``."""
+    loop = ClosedLoop() if loop is None else loop
+    freqs = jnp.asarray(freqs_hz, dtype=float)
+    nf = freqs.shape[0]
+    inputs = ClosedLoopInputs(theta_cmd=Sine(amplitude=amplitude_deg * DEG, frequency=1.0))
+    inputs = jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x, dtype=float), (nf,)), as_arrays(inputs))
+    inputs = eqx.tree_at(lambda i: i.theta_cmd.frequency, inputs, freqs)
+    n = samples(loop, duration)
+    out, result, ok = _sweep(loop, as_arrays(params), inputs, n, config)
+    ts = np.arange(n) * loop.period
+    good = np.asarray(result._value == 0) & np.asarray(ok)
+    return ts, {k: np.asarray(out[k]) for k in outputs}, np.asarray(out["theta_cmd"]), good
+
+
+def fit_window(f_hz: float, duration: float) -> tuple[float, float]:
+    """The last whole periods of a record covering at least 40 % of it (the start's transient excluded)."""
+    period = 1.0 / f_hz
+    cycles = max(1, math.floor(0.4 * duration / period))
+    return duration - cycles * period, duration
+
+
+def sine_responses(ts, y, u, freqs_hz, duration):
+    """Complex response of ``y`` to ``u`` per frequency (rows), by sine fits over :func:`fit_window`."""
+    return np.array([analysis.frequency_response_from_sines(ts, u[k], y[k], f, window=fit_window(f, duration))
+                     for k, f in enumerate(freqs_hz)])
+
+
+def frequency_analysis(params: Params, f_hz, *, loop: ClosedLoop | None = None) -> dict:
+    """Linearised closed loop, loop broken at the currents, margins, bandwidth, EHSV response."""
+    lin = linearise(params, loop=loop)
+    f = np.asarray(f_hz, dtype=float)
+    closed, open_loop = lin.closed_loop(f), lin.loop(f)
+    mg = analysis.margins(f, open_loop)
+    ehsv = lin.plant(f, "xv_1", lane=0)
+    ehsv = ehsv / ehsv[0]
+    peak_hz, peak_db = analysis.resonance(f, ehsv)
+    return dict(lin=lin, f_hz=f, closed_loop=closed, loop=open_loop, gain_margin_db=mg.gain_margin_db,
+                phase_crossover_hz=mg.phase_crossover_hz, phase_margin_deg=mg.phase_margin_deg,
+                gain_crossover_hz=mg.gain_crossover_hz, bandwidth_hz=analysis.bandwidth(f, closed),
+                ehsv=dict(f_hz=f, response=ehsv, pilot_hz=lin.pilot_natural_frequency_hz(), peak_hz=peak_hz,
+                          peak_db=peak_db))
+
+
+# --------------------------------------------------------------------------------------------------
+# Force fight and failure
+# --------------------------------------------------------------------------------------------------
+
+
+def mismatched(params: Params) -> Params:
+    """``params`` with the two actuators mismatched as in :data:`MISMATCH`."""
+    for path, (value, _, _) in MISMATCH.items():
+        if value is None:  # relative
+            from .params import get
+
+            value = 1.10 * float(get(params, path))
+        params = replace(params, path, value)
+    return params
+
+
+def force_fight(params: Params, f_hz, sine_f_hz, amplitude_deg: float, duration: float, *,
+                loop: ClosedLoop | None = None) -> dict:
+    """Force fight of the mismatched pair: linearised amplitude per deg of command over ``f_hz``, the same
+    from nonlinear sine sims at ``sine_f_hz``, and the static force fight at the trim."""
+    p = mismatched(params)
+    lin = linearise(p, loop=loop)
+    linear = np.abs(lin.closed_loop(np.asarray(f_hz, dtype=float), output="force_fight")) * DEG
+    ts, out, cmd, ok = sine_sweep(p, sine_f_hz, amplitude_deg, duration, loop=loop, outputs=("force_fight", "theta_s"))
+    resp = sine_responses(ts, out["force_fight"], cmd, sine_f_hz, duration)
+    static = float(np.mean(out["force_fight"][0, : max(2, int(0.001 * len(ts)))]))
+    return dict(f_hz=np.asarray(f_hz), linear_n_per_deg=linear, sine_f_hz=np.asarray(sine_f_hz),
+                sine_n_per_deg=np.abs(resp) * DEG, static_n=static, ok=ok,
+                mismatch={k: v[1] for k, v in MISMATCH.items()})
+
+
+def failure_case(params: Params, *, loop: ClosedLoop | None = None, duration: float = 2.0,
+                 failure_time: float = 0.75, amplitude_deg: float = 5.0, frequency_hz: float = 1.0) -> dict:
+    """Hydraulic loss of system 1 at ``failure_time`` during a sine command: actuator 1 goes to damped
+    mode, actuator 2 holds the surface. Returns the histories and a summary."""
+    inputs = ClosedLoopInputs(theta_cmd=Sine(amplitude=amplitude_deg * DEG, frequency=frequency_hz),
+                              failures=Failures(hydraulic_loss=(failure_time, NEVER)))
+    tr = simulate_closed_loop(params, inputs, duration, loop=loop, config=CONFIG).check()
+    o = {k: np.asarray(v) for k, v in tr.outputs.items()}
+    t = np.asarray(tr.ts)
+    ref, theta = np.rad2deg(o["theta_ref"]), np.rad2deg(o["theta_s"])
+    err = np.abs(ref - theta)
+    before, after = t < failure_time, t >= failure_time
+    settled = t >= failure_time + 0.5
+    summary = {
+        "surface_error_before_deg": float(np.max(err[before & (t > 0.25)])),
+        "surface_error_after_deg": float(np.max(err[after])),
+        "surface_error_settled_deg": float(np.max(err[settled])) if settled.any() else float("nan"),
+        "force_1_max_after_n": float(np.max(np.abs(o["force_1"][after]))),
+        "force_2_max_after_n": float(np.max(np.abs(o["force_2"][after]))),
+        "force_2_max_before_n": float(np.max(np.abs(o["force_2"][before]))),
+        "mode_1_final": float(o["mode_1"][-1]),
+        "time_to_damped_s": float(t[np.argmax(after & (o["mode_1"] < 0.1))] - failure_time)
+        if np.any(after & (o["mode_1"] < 0.1)) else float("nan"),
+        "p_return_1_final_psi": float(o["p_return_1"][-1] / PSI),
+    }
+    return dict(t=t, reference_deg=ref, theta_deg=theta, force_1=o["force_1"], force_2=o["force_2"],
+                p_a_1=o["p_a_1"] / PSI, p_b_1=o["p_b_1"] / PSI, p_a_2=o["p_a_2"] / PSI, p_b_2=o["p_b_2"] / PSI,
+                mode_1=o["mode_1"], failure_time=failure_time, summary=summary,
+                description=f"hydraulic loss of system 1 at {failure_time:g} s during a {amplitude_deg:g} deg, "
+                            f"{frequency_hz:g} Hz sine command")
+
+
+# --------------------------------------------------------------------------------------------------
+# The job
+# --------------------------------------------------------------------------------------------------
+
+
+def _check(rows, figure, paper, model, key, unit):
+    if paper is None:
+        return
+    tol = TOLERANCE[key]
+    diff = model - paper
+    rows.append(dict(figure=figure, paper=paper, model=model, difference=diff, tolerance=tol, unit=unit,
+                     ok=bool(abs(diff) <= tol)))
+
+
+UNITS = dict(td_s="s", tr1_s="s", tr2_s="s", tp_s="s", ts_s="s", mp_percent="%", ess_deg="deg", rate_deg_s="deg/s",
+             delay_s="s")
+
+
+def compute(params: Params | None = None, *, quick: bool = False, progress=print) -> dict:
+    """Every analysis of the paper job; ``quick`` uses fewer frequencies and shorter sine records."""
+    params = Params() if params is None else params
+    loop = ClosedLoop()
+    results: dict = {"steps": {}, "checks": [], "notes": []}
+    metrics: dict = {}
+    n_tasks = 5
+    t_job = time.perf_counter()
+
+    def tick(k, what):
+        progress(f"[{k}/{n_tasks}] {what} ({time.perf_counter() - t_job:.0f} s)")
+
+    tick(1, "closed-loop steps: +15 deg, -25 deg, +15 deg opposing and aiding")
+    for name, (deg, load) in CASES.items():
+        tr, m = step_case(params, deg, load, loop=loop)
+        md = m.to_dict()
+        metrics[name] = {k: md[k] for k in ("td_s", "tr1_s", "tr2_s", "tp_s", "ts_s", "mp_percent", "ess_deg",
+                                            "rate_deg_s", "delay_s")}
+        t = np.asarray(tr.ts) - T_STEP
+        results["steps"][name] = dict(
+            title=TITLES[name], t=t, theta_deg=np.rad2deg(np.asarray(tr.outputs["theta_s"])),
+            reference_deg=np.rad2deg(np.asarray(tr.outputs["theta_ref"])), command_deg=deg,
+            hinge_moment=load * float(params.surface.design_hinge_moment), metrics=md, paper=PAPER_STEPS[name])
+        for key, paper in PAPER_STEPS[name].items():
+            _check(results["checks"], f"{name} {key}", paper, md[key], key, UNITS[key])
+    metrics["delay_s"] = 0.5 * (metrics["step_+15"]["delay_s"] + metrics["step_-25"]["delay_s"])
+    for name in ("step_+15", "step_-25"):
+        _check(results["checks"], f"{name} delay_s", PAPER["delay_s"], metrics[name]["delay_s"], "delay_s", "s")
+
+    tick(2, "linearised sampled-data loop: margins, bandwidth, EHSV")
+    f = np.logspace(-1, math.log10(0.499 * loop.sample_rate), 160 if quick else 400)
+    fa = frequency_analysis(params, f, loop=loop)
+    for key in ("gain_margin_db", "phase_margin_deg", "bandwidth_hz"):
+        metrics[key] = fa[key]
+    metrics["phase_crossover_hz"], metrics["gain_crossover_hz"] = fa["phase_crossover_hz"], fa["gain_crossover_hz"]
+    metrics["ehsv_natural_frequency_hz"] = fa["ehsv"]["pilot_hz"]
+    metrics["ehsv_peak_hz"], metrics["ehsv_peak_db"] = fa["ehsv"]["peak_hz"], fa["ehsv"]["peak_db"]
+    for key, unit in (("gain_margin_db", "dB"), ("phase_margin_deg", "deg"), ("bandwidth_hz", "Hz"),
+                      ("ehsv_natural_frequency_hz", "Hz")):
+        _check(results["checks"], key, PAPER[key], metrics[key], key, unit)
+
+    tick(3, "nonlinear sine sweep (vmapped over frequencies)")
+    amp = 0.05  # deg: below the 40 deg/s rate limit up to 127 Hz
+    f_sine = np.array([1.0, 3.0, 8.0, 20.0]) if quick else np.array([1.0, 2.0, 4.0, 6.0, 8.0, 10.0, 15.0, 20.0, 30.0,
+                                                                     50.0, 70.0, 100.0])
+    dur = 1.0 if quick else 2.0
+    ts, out, cmd, ok = sine_sweep(params, f_sine, amp, dur, loop=loop)
+    sine = sine_responses(ts, out["theta_s"], cmd, f_sine, dur)
+    lin_at = fa["lin"].closed_loop(f_sine)
+    below = f_sine <= 30.0
+    metrics["sine_vs_linear_max_db"] = float(np.max(np.abs(20 * np.log10(np.abs(sine[below] / lin_at[below])))))
+    metrics["sine_vs_linear_max_deg"] = float(np.max(np.abs(np.rad2deg(np.angle(sine[below] / lin_at[below])))))
+    results["frequency"] = {k: fa[k] for k in ("f_hz", "closed_loop", "loop", "gain_margin_db", "phase_crossover_hz",
+                                              "phase_margin_deg", "gain_crossover_hz", "bandwidth_hz")}
+    results["frequency"].update(sine_f_hz=f_sine, sine_closed_loop=sine)
+    results["ehsv"] = fa["ehsv"]
+
+    tick(4, "force fight of a mismatched pair, 0.1 Hz to 100 Hz")
+    ff = force_fight(params, f[f <= 100.0], f_sine, amp, dur, loop=loop)
+    metrics["force_fight_static_n"] = ff["static_n"]
+    metrics["force_fight_n_per_deg"] = {f"{fr:g}_hz": float(v) for fr, v in zip(ff["sine_f_hz"], ff["sine_n_per_deg"])}
+    results["force_fight"] = ff
+
+    tick(5, "failure case: hydraulic loss of system 1 during a sine command")
+    fail = failure_case(params, loop=loop)
+    metrics["failure_hydraulic_loss_1"] = fail["summary"]
+    results["failure"] = fail
+
+    n_ok = sum(r["ok"] for r in results["checks"])
+    metrics["acceptance"] = {r["figure"]: r["ok"] for r in results["checks"]}
+    metrics["acceptance_passed"], metrics["acceptance_total"] = n_ok, len(results["checks"])
+    metrics["wall_s"] = time.perf_counter() - t_job
+    results["metrics"] = metrics
+    return results
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        return None if not math.isfinite(float(x)) else float(x)
+    if isinstance(x, (np.integer, int)) and not isinstance(x, bool):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
+
+
+def run(out: str | Path, *, params: Params | None = None, quick: bool = False, progress=print) -> dict:
+    """Compute everything and write ``out/metrics.json``, ``out/report.md`` and the figures.
+
+    Everything is written into a temporary folder first and moved into ``out`` at the end, so a run
+    that fails leaves nothing half-written.
+    """
+    from . import report
+
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{out}: exists and is not a folder")
+    if not out.parent.exists():
+        raise ValueError(f"{out.parent}: no such folder")
+    results = compute(params, quick=quick, progress=progress)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        figures = report.write_figures(results, tmp)
+        report.write_report(results, tmp, figures)
+        (tmp / "metrics.json").write_text(json.dumps(_jsonable(results["metrics"]), indent=2) + "\n")
+        out.mkdir(exist_ok=True)
+        for f in tmp.iterdir():
+            os.replace(f, out / f.name)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return results

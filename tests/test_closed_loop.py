@@ -1,0 +1,132 @@
+"""The closed active-active loop: trim, sampled-data behaviour, scipy cross-check, exact linearisation.
+
+Every simulation here has the structure of :func:`fcsjax.paper.step_case` (1.5 s, a command step and a
+hinge-moment step), so the whole file compiles the closed loop once (and shares it with test_paper).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg
+import scipy.signal
+
+import fcsjax
+from fcsjax import paper
+from fcsjax.closed_loop import ClosedLoop, ClosedLoopInputs, simulate_closed_loop
+from fcsjax.linear import linearise, zoh
+from fcsjax.params import as_arrays, replace
+from fcsjax.reference import scipy_closed_loop
+from fcsjax.signals import Step
+
+DEG = np.pi / 180
+LOOP = ClosedLoop()
+
+
+@pytest.fixture(scope="module")
+def params():
+    return fcsjax.Params()
+
+
+@pytest.fixture(scope="module")
+def step15(params):
+    return paper.step_case(params, 15.0)
+
+
+@pytest.fixture(scope="module")
+def lin(params):
+    return linearise(params)
+
+
+def test_trim_holds_the_commanded_position(params):
+    """At a 5 deg command the trim has the ram at R sin(5 deg), the LVDT reading it, zero error and the
+    plant at rest; its first samples stay there."""
+    inputs = ClosedLoopInputs(theta_cmd=Step(0.0, 5 * DEG), hinge_moment=Step(0.0, 500.0))
+    y, lane, ok = eqx.filter_jit(LOOP.trim)(as_arrays(params), as_arrays(inputs))
+    assert bool(ok)
+    x_cmd = 0.1 * np.sin(5 * DEG)
+    np.testing.assert_allclose(np.asarray(y.plant.actuators.x_p), x_cmd, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(y.lvdt), x_cmd, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(lane.pid.error), 0.0, atol=1e-12)
+    rates = LOOP.held.rates(0.0, y, as_arrays(params), fcsjax.closed_loop.held_inputs(inputs, lane.current))
+    scale = LOOP.held.scales(as_arrays(params))
+    worst = max(float(jnp.max(jnp.abs(r / s))) for r, s in zip(jax.tree.leaves(rates), jax.tree.leaves(scale)))
+    assert worst < 1e-6  # per second, relative to each state's scale
+    # The surface under 500 N m sits behind the rams by the lugs' compliance: 500 / (2 K R^2 cos^2).
+    a = params.actuator_1.attachment
+    lag = 500.0 / (2 * a.lug_stiffness * (a.horn_radius * np.cos(5 * DEG)) ** 2)
+    assert float(y.plant.surface.theta) == pytest.approx(5 * DEG - lag, rel=2e-3)
+
+
+def test_step_is_rate_limited_and_force_free(step15):
+    """The reference ramps by exactly 40 deg/s x 1 ms per sample; identical actuators share the load
+    exactly, so the force fight is zero to rounding; the currents are held DAC codes."""
+    tr, m = step15
+    ref = np.rad2deg(np.asarray(tr.outputs["theta_ref"]))
+    k0 = int(round(paper.T_STEP / LOOP.period))
+    steps = np.diff(ref[k0 - 1:k0 + 300])
+    np.testing.assert_allclose(steps[:-1], 0.04, rtol=0, atol=1e-9)
+    assert np.max(np.abs(np.asarray(tr.outputs["force_fight"]))) < 1e-3  # N, against kN of lug force
+    assert np.max(np.abs(np.asarray(tr.outputs["force_1"]))) > 1e3
+    lsb = 2 * 0.012 / 2**12
+    cur = np.asarray(tr.outputs["current_1"]) / lsb
+    np.testing.assert_allclose(cur, np.round(cur), atol=1e-6)
+    assert abs(m.final_deg - 15.0) < 0.05
+
+
+def test_matches_scipy_radau(params):
+    """The first 0.1 s of a step, against scipy's Radau (rtol 1e-8) driving the same sampled loop."""
+    inputs = ClosedLoopInputs(theta_cmd=Step(0.01, 15 * DEG), hinge_moment=Step(0.01, 0.0))
+    tr = simulate_closed_loop(params, inputs, paper.DURATION, config=paper.CONFIG).check()
+    ts, theta, _, _ = scipy_closed_loop(params, inputs, 0.1, method="Radau", rtol=1e-8, atol=1e-8)
+    ours = np.asarray(tr.outputs["theta_s"])[: ts.size]
+    assert np.max(np.abs(theta)) > 2 * DEG  # it moved
+    np.testing.assert_allclose(np.rad2deg(ours), np.rad2deg(theta), atol=2e-4)  # deg
+
+
+def test_zoh_matches_scipy():
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(5, 5)), rng.normal(size=(5, 2))
+    phi, gamma = zoh(jnp.asarray(a), jnp.asarray(b), 0.01)
+    ad, bd, *_ = scipy.signal.cont2discrete((a, b, np.eye(5), np.zeros((5, 2))), 0.01, method="zoh")
+    np.testing.assert_allclose(np.asarray(phi), ad, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(gamma), bd, rtol=1e-10, atol=1e-12)
+
+
+def test_linearised_loop_is_stable_with_unit_dc_gain(lin):
+    assert np.max(np.abs(np.linalg.eigvals(lin.Acl))) < 1.0
+    dc = lin.closed_loop([1e-4])[0]
+    assert abs(dc - 1.0) < 1e-3  # integral action: no steady error of the rams, rigid lugs at no load
+
+
+def test_linearisation_predicts_a_small_step(params, lin):
+    """A 0.05 deg step of the nonlinear loop against the discrete linear system's step response."""
+    tr, _ = paper.step_case(params, 0.05)
+    theta = np.asarray(tr.outputs["theta_s"])
+    n = lin.Acl.shape[0]
+    x, resp = np.zeros(n), []
+    c = np.concatenate([lin.Cy[lin.output_names.index("theta_s")], np.zeros(n - lin.Cy.shape[1])])
+    k0 = int(round(paper.T_STEP / LOOP.period))
+    for k in range(theta.size - k0):
+        resp.append(c @ x)
+        x = lin.Acl @ x + lin.Bcl * (0.05 * DEG)
+    resp = np.asarray(resp)
+    moved = theta[k0:] - theta[k0]
+    assert np.max(np.abs(moved)) > 0.04 * DEG
+    # Quantisation (16-bit LVDT: 1.8 um = 1e-3 deg) and the valve's nonlinearity bound the agreement.
+    np.testing.assert_allclose(np.rad2deg(moved), np.rad2deg(resp), atol=2.5e-3)
+
+
+def test_pilot_stage_frequency(lin):
+    assert lin.pilot_natural_frequency_hz() == pytest.approx(79.8, abs=0.1)
+
+
+def test_single_lane_loop_differs_from_symmetric(lin):
+    """Breaking one lane (the other closed) is a different loop from breaking both: at low frequency
+    lane 1 alone fights actuator 2 through the lugs, so its loop gain there is far lower."""
+    f = np.array([0.2])
+    assert abs(lin.loop(f, lane=0)[0]) < 0.5 * abs(lin.loop(f)[0])
+    np.testing.assert_allclose(lin.loop(f, lane=0), lin.loop(f, lane=1), rtol=1e-6)  # identical actuators
