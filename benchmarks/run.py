@@ -1,8 +1,16 @@
-"""Benchmarks of the fcsjax plant driver against the tools a Python user would pick instead.
+"""Benchmarks of fcsjax against the tools a Python user would pick instead.
 
-    python benchmarks/run.py --json PATH
+    python benchmarks/run.py --json PATH [--quick] [--closed-loop-only]
 
-Times, on this machine and in one run:
+Main scenario, the closed loop (``closed_loop_*``): the paper's +15 deg step, 1.5 s simulated, both
+position loops sampled at 1 kHz with the plant integrated between samples
+(:func:`fcsjax.paper.step_case`, rtol = atol = 1e-5):
+- ``closed_loop_sim_s`` (median of repeats, compiled), ``closed_loop_compile_s``, ``closed_loop_steps``;
+- ``closed_loop_scipy_lsoda_s``, ``closed_loop_scipy_bdf_s``: scipy's solve_ivp driving the *same*
+  sampled-data loop (:mod:`fcsjax.reference`: the same jitted lanes, vector field and Jacobian, one
+  solve_ivp per sample at the same tolerances); ``closed_loop_max_abs_diff_deg`` against them.
+
+Open-loop plant (the built-in open-loop scenario), on this machine and in one run:
 - ``compile_s``: first call of the built-in open-loop scenario (1.5 s simulated), compile included,
   less the warm call time;
 - ``sim_s``: the same call once compiled (median of repeats);
@@ -92,18 +100,62 @@ def scipy_run(system, params, inputs, ts, method, rtol, atol):
     return wall, xp, nfev
 
 
+def closed_loop_section(res, repeats):
+    """The paper's +15 deg closed-loop step: fcsjax against scipy driving the same sampled loop."""
+    from fcsjax import paper
+    from fcsjax.reference import scipy_closed_loop
+
+    params = fcsjax.Params()
+
+    def run():
+        return paper.step_case(params, 15.0)[0].outputs["theta_s"]
+
+    t = time.perf_counter()
+    theta = np.asarray(jax.block_until_ready(run()))
+    first = time.perf_counter() - t
+    res["closed_loop_sim_s"] = _timed(run, repeats)
+    res["closed_loop_compile_s"] = first - res["closed_loop_sim_s"]
+    tr, m = paper.step_case(params, 15.0)
+    res["closed_loop_steps"] = int(tr.num_steps)
+    res["closed_loop_samples"] = int(tr.ts.size)
+    print(f"closed loop, fcsjax rodas3: {res['closed_loop_sim_s']:.3f} s for {paper.DURATION:g} s simulated "
+          f"({res['closed_loop_samples']} samples, {res['closed_loop_steps']} steps); compile "
+          f"{res['closed_loop_compile_s']:.1f} s")
+    inputs = paper.step_inputs(params, 15.0, 0.0)
+    cfg = paper.CONFIG
+    _, _, _, compiled = scipy_closed_loop(params, inputs, 0.002, method="LSODA", rtol=cfg.rtol, atol=cfg.atol)
+    diffs = []
+    for method in ("LSODA", "BDF"):
+        t = time.perf_counter()
+        ts, th, nfev, _ = scipy_closed_loop(params, inputs, paper.DURATION, method=method, rtol=cfg.rtol,
+                                            atol=cfg.atol, compiled=compiled)
+        wall = time.perf_counter() - t
+        key = f"closed_loop_scipy_{method.lower()}"
+        res[f"{key}_s"], res[f"{key}_nfev"] = wall, nfev
+        diffs.append(float(np.max(np.abs(np.rad2deg(th - theta)))))
+        print(f"closed loop, scipy {method}: {wall:.2f} s ({nfev} f calls), max |theta diff| {diffs[-1]:.2e} deg")
+    res["closed_loop_max_abs_diff_deg"] = max(diffs)
+    res["ratio_closed_loop_vs_lsoda"] = res["closed_loop_sim_s"] / res["closed_loop_scipy_lsoda_s"]
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", help="write the figures to this JSON file")
     ap.add_argument("--quick", action="store_true", help="fewer repeats, a batch of 32 instead of 256")
+    ap.add_argument("--closed-loop-only", action="store_true", help="only the closed-loop (main) scenario")
     args = ap.parse_args(argv)
     repeats = 2 if args.quick else 5
     nbatch = 32 if args.quick else 256
 
-    system, params, inputs, ts = default_case()
-    config = fcsjax.SolverConfig()
     res = {"machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
            "cpu_count": os.cpu_count(), "jax_devices": jax.local_device_count(), "jax": jax.__version__}
+    closed_loop_section(res, repeats)
+    if args.closed_loop_only:
+        _finish(res, args)
+        return
+
+    system, params, inputs, ts = default_case()
+    config = fcsjax.SolverConfig()
 
     def run():
         return fcsjax.simulate(params, inputs, ts, system=system, config=config).outputs
@@ -189,6 +241,10 @@ def main(argv=None):
     res["ratio_sim_vs_lsoda"] = res["sim_s"] / res["scipy_lsoda_s"]
     res["ratio_batch_vs_single"] = res["batch256_per_sample_s"] / res["single_s"]
     res["ratio_grad_vs_fwd"] = res["grad_s"] / res["fwd_s"]
+    _finish(res, args)
+
+
+def _finish(res, args):
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(res, fh, indent=2)

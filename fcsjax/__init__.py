@@ -12,3 +12,6 @@ from .simulate import SolverConfig as SolverConfig, Trajectory as Trajectory  # 
 from .simulate import equilibrium as equilibrium, simulate as simulate, solve_segment as solve_segment  # noqa: E402
 from .system import ActiveActive as ActiveActive, PlantInputs as PlantInputs, Rig as Rig  # noqa: E402
 from .system import RigInputs as RigInputs, RigParams as RigParams  # noqa: E402
+from .closed_loop import ClosedLoop as ClosedLoop, ClosedLoopInputs as ClosedLoopInputs  # noqa: E402
+from .closed_loop import simulate_closed_loop as simulate_closed_loop  # noqa: E402
+from .linear import linearise as linearise  # noqa: E402

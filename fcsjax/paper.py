@@ -143,14 +143,18 @@ def frequency_analysis(params: Params, f_hz, *, loop: ClosedLoop | None = None) 
     """Linearised closed loop, loop broken at the currents, margins, bandwidth, EHSV response."""
     lin = linearise(params, loop=loop)
     f = np.asarray(f_hz, dtype=float)
-    closed, open_loop = lin.closed_loop(f), lin.loop(f)
+    # The loop broken at lane 1's current with lane 2 closed: what one actuator's loop sees with the
+    # other holding the surface, the usual way to give margins per actuator of a redundant surface.
+    closed, open_loop = lin.closed_loop(f), lin.loop(f, lane=0)
     mg = analysis.margins(f, open_loop)
+    sym = analysis.margins(f, lin.loop(f))
     ehsv = lin.plant(f, "xv_1", lane=0)
     ehsv = ehsv / ehsv[0]
     peak_hz, peak_db = analysis.resonance(f, ehsv)
     return dict(lin=lin, f_hz=f, closed_loop=closed, loop=open_loop, gain_margin_db=mg.gain_margin_db,
                 phase_crossover_hz=mg.phase_crossover_hz, phase_margin_deg=mg.phase_margin_deg,
                 gain_crossover_hz=mg.gain_crossover_hz, bandwidth_hz=analysis.bandwidth(f, closed),
+                symmetric_gain_margin_db=sym.gain_margin_db, symmetric_phase_margin_deg=sym.phase_margin_deg,
                 ehsv=dict(f_hz=f, response=ehsv, pilot_hz=lin.pilot_natural_frequency_hz(), peak_hz=peak_hz,
                           peak_db=peak_db))
 
@@ -271,6 +275,8 @@ def compute(params: Params | None = None, *, quick: bool = False, progress=print
     for key in ("gain_margin_db", "phase_margin_deg", "bandwidth_hz"):
         metrics[key] = fa[key]
     metrics["phase_crossover_hz"], metrics["gain_crossover_hz"] = fa["phase_crossover_hz"], fa["gain_crossover_hz"]
+    metrics["symmetric_gain_margin_db"] = fa["symmetric_gain_margin_db"]  # both lanes broken at once
+    metrics["symmetric_phase_margin_deg"] = fa["symmetric_phase_margin_deg"]
     metrics["ehsv_natural_frequency_hz"] = fa["ehsv"]["pilot_hz"]
     metrics["ehsv_peak_hz"], metrics["ehsv_peak_db"] = fa["ehsv"]["peak_hz"], fa["ehsv"]["peak_db"]
     for key, unit in (("gain_margin_db", "dB"), ("phase_margin_deg", "deg"), ("bandwidth_hz", "Hz"),
@@ -304,12 +310,42 @@ def compute(params: Params | None = None, *, quick: bool = False, progress=print
     metrics["failure_hydraulic_loss_1"] = fail["summary"]
     results["failure"] = fail
 
+    results["notes"] = _notes(metrics, fa, loop)
     n_ok = sum(r["ok"] for r in results["checks"])
     metrics["acceptance"] = {r["figure"]: r["ok"] for r in results["checks"]}
     metrics["acceptance_passed"], metrics["acceptance_total"] = n_ok, len(results["checks"])
     metrics["wall_s"] = time.perf_counter() - t_job
     results["metrics"] = metrics
     return results
+
+
+def _notes(m: dict, fa: dict, loop: ClosedLoop) -> list[str]:
+    """What a reader of the report must know to read its figures right."""
+    return [
+        "Calibration: the lanes' gains (kp, ki, kd, derivative filter), the integrator clamp, the lug stiffness "
+        "and the design hinge moment were fitted together, by a Nelder-Mead search on the tolerance-weighted "
+        "misses of every figure here, then rounded; each value and its reason is in fcsjax/params.py. Every "
+        "other parameter is a physical default of the plant.",
+        f"Margins are those of the loop broken at lane 1's valve current with lane 2's loop closed (what one "
+        f"actuator's loop sees while the other holds the surface). Broken at both currents at once (the pair's "
+        f"symmetric mode) they are GM {m['symmetric_gain_margin_db']:.2f} dB and PM "
+        f"{m['symmetric_phase_margin_deg']:.1f} deg; the paper does not say where it broke its loop.",
+        f"EHSV: {m['ehsv_natural_frequency_hz']:.2f} Hz is the pilot stage's natural frequency (eq. 9), the "
+        f"modulus of the oscillatory eigenvalues of the linearised pilot block (x_v, v_v, P_Lp with the flapper "
+        f"held). The whole valve's current-to-spool response peaks lower, at {m['ehsv_peak_hz']:.1f} Hz "
+        f"(+{m['ehsv_peak_db']:.1f} dB), because the spool position loop closes around the pilot stage.",
+        "Ts of the +15 deg step jumps with Mp across 2 %: below, the response enters the 2 % band on the ramp "
+        "(0.38 s); above, it leaves it at the peak and Ts is the re-entry. The paper's Mp of 2.1 % with Ts just "
+        f"after Tp puts it in the second regime; so is the model, with Mp {m['step_+15']['mp_percent']:.2f} %.",
+        f"Load cases: the hinge moment steps with the command, at 90 % of surface.design_hinge_moment. Ess is "
+        f"the surface's lag behind the rams, the lugs' compliance: the integrators null the ram error.",
+        f"Frequency responses at the {loop.sample_rate:g} Hz sample instants; the sine sweep is 0.05 deg, inside "
+        f"the rate limit up to 127 Hz; linear and nonlinear agree within {m['sine_vs_linear_max_db']:.3f} dB and "
+        f"{m['sine_vs_linear_max_deg']:.2f} deg up to 30 Hz.",
+        f"Force fight: the 0.1 mm LVDT offset is held by both integrators, so the lugs carry it: "
+        f"{abs(m['force_fight_static_n']) / 1e3:.1f} kN static. A real installation would equalise it (force or "
+        "pressure feedback); the model shows why.",
+    ]
 
 
 def _jsonable(x):

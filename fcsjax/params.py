@@ -192,7 +192,9 @@ class Cylinder(eqx.Module):
 class Attachment(eqx.Module):
     """Lug between rod end and surface horn (Hooke's law) and the horn kinematics."""
 
-    lug_stiffness: float = param(5e7, "N/m", "lug, bearing and backup structure", lo=0.0)
+    lug_stiffness: float = param(
+        1.78e8, "N/m", "lug, bearing and backup structure; with the design hinge moment it sets the paper's 0.106 deg "
+        "Ess at 90 % load (calibrated)", lo=0.0)
     lug_damping: float = param(500.0, "N s/m", "structural damping of the lug", lo=0.0, strict=False)
     horn_radius: float = param(0.1, "m", "R: effective arm R cos(theta)", lo=0.0)
     rigging_offset: float = param(0.0, "m", "rod-end rigging error at zero surface angle", lo=-0.01, hi=0.01)
@@ -226,11 +228,15 @@ class Controller(eqx.Module):
     rate_limit: float = param(40 * _DEG, "rad/s", "command rate limiter, 40 deg/s (the paper)", lo=0.0)
     angle_limit: float = param(28 * _DEG, "rad", "command limit 2 deg inside the +-30 deg surface stops", lo=0.0)
     horn_radius: float = param(0.1, "m", "nominal horn radius of the angle-to-ram kinematics", lo=0.0)
-    kp: float = param(5.0, "A/m", "proportional gain (5 mA per mm of ram error)", lo=0.0, strict=False)
-    ki: float = param(20.0, "A/m/s", "integral gain", lo=0.0, strict=False)
-    kd: float = param(0.0, "A s/m", "derivative gain", lo=0.0, strict=False)
-    derivative_filter: float = param(2e-3, "s", "time constant of the derivative's low-pass", lo=0.0)
-    integrator_limit: float = param(0.005, "A", "integrator clamp (anti-windup), half the rated current", lo=0.0)
+    # The gains, the integrator clamp, the lug stiffness and the design hinge moment are calibrated
+    # together to the paper's Section 4 (every figure of MODEL.md's table; `fcsjax paper` reports them).
+    kp: float = param(2.76, "A/m", "proportional gain, 2.76 mA per mm of ram error (calibrated)", lo=0.0, strict=False)
+    ki: float = param(14.2, "A/m/s", "integral gain: PI zero at ki/kp = 5.1 rad/s (calibrated)", lo=0.0, strict=False)
+    kd: float = param(4.6e-3, "A s/m", "derivative gain: a little lead at the 5 Hz crossover (calibrated)", lo=0.0, strict=False)
+    derivative_filter: float = param(3.7e-3, "s", "time constant of the derivative's low-pass (calibrated)", lo=0.0)
+    integrator_limit: float = param(
+        1.78e-3, "A", "integrator clamp: 18 % of rated, covers null bias and load leakage, bounds the overshoot after "
+        "a long rate-limited ramp (calibrated)", lo=0.0)
     current_limit: float = param(0.01, "A", "current saturation at the valve's rated current", lo=0.0)
 
 
@@ -259,7 +265,8 @@ class Surface(eqx.Module):
     damping: float = param(50.0, "N m s/rad", "B_str: hinge bearing and structural damping", lo=0.0, strict=False)
     stiffness: float = param(1000.0, "N m/rad", "K_str: torsional restraint of the surface", lo=0.0, strict=False)
     design_hinge_moment: float = param(
-        6000.0, "N m", "largest hinge moment the actuation is designed to hold (the paper's 90 % load cases)", lo=0.0
+        7700.0, "N m", "largest hinge moment the actuation is designed to hold: 75 % of the pair's 10.3 kN m stall "
+        "moment (calibrated to the paper's 90 % load cases)", lo=0.0
     )
 
 

@@ -321,7 +321,7 @@ def test_pid_saturated_by_integrator_unwinds_when_error_opposes():
 
 
 def test_lane_step_one_sample_by_hand():
-    c = as_arrays(Controller(kd=0.002))
+    c = as_arrays(Controller(kp=5.0, ki=20.0, kd=0.002, derivative_filter=2e-3, integrator_limit=0.005))  # pinned
     prev = 0.1
     pid = (0.001, 0.0002, 0.0005)  # I, D, e_{k-1}
     theta_cmd, lvdt, noise = 0.10031, 0.1 * math.sin(0.1) - 0.37 * MM, 1.3e-6
@@ -401,8 +401,12 @@ def test_lane_step_dac_quantises_and_saturates_current():
 # --------------------------------------------------------------------------------------------------
 
 
+# Gains pinned (not the calibrated defaults), with an integrator clamp above the trimmed currents.
+TRIM_LANE = dict(kp=5.0, integrator_limit=0.005)
+
+
 def test_lane_trim_on_grid_returns_the_held_current_exactly():
-    c = as_arrays(Controller())
+    c = as_arrays(Controller(**TRIM_LANE))
     lsb_cmd, lsb_lvdt, lsb_dac = 2 * 40 * DEG / 2**16, 0.12 / 2**16, 0.024 / 2**12
     theta = 4096 * lsb_cmd  # 5 deg, a command ADC code
     lvdt = round(0.1 * math.sin(theta) / lsb_lvdt) * lsb_lvdt  # an LVDT ADC code
@@ -422,7 +426,7 @@ def test_lane_trim_on_grid_returns_the_held_current_exactly():
 @pytest.mark.parametrize("theta_deg, u0, error_mm", [(5.0, 0.003, 0.0), (-12.3, -0.0021, 0.0), (7.77, 0.004, 0.2),
                                                      (0.0, 0.0, 0.0)])
 def test_lane_trim_off_grid_first_step_within_one_dac_lsb(theta_deg, u0, error_mm):
-    c = as_arrays(Controller())
+    c = as_arrays(Controller(**TRIM_LANE))
     lsb_dac = 0.024 / 2**12
     theta = theta_deg * DEG
     error = error_mm * MM

@@ -40,7 +40,7 @@ def with_values(beta=1.4e9, bias=0.0, base=None):
     return replace(p, f"actuator_1.{BIAS}", bias)
 
 
-SETS = [(1.4e9, 0.0), (1.0e9, 2e-5), (1.8e9, -3e-5), (1.2e9, 1e-5)]  # (bulk modulus Pa, null bias A)
+SETS = [(1.4e9, 0.0), (1.0e9, 4e-6), (1.8e9, -6e-6), (1.2e9, 2e-6)]  # (bulk modulus Pa, null bias A)
 
 
 def stack(ps):

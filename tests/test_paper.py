@@ -1,0 +1,101 @@
+"""``fcsjax paper`` in its reduced form (``--quick``): the acceptance figures of the paper's Section 4.
+
+One run of the command line (module fixture) writes metrics.json, report.md and the figures; the
+tests read them. The quick form has fewer sine frequencies and shorter sine records; the steps, the
+linearisation and the margins are those of the full run.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from fcsjax import paper
+from fcsjax.cli import main
+from fcsjax.report import FIGURE_NAMES
+
+STEP_KEYS = ("td_s", "tr1_s", "tr2_s", "tp_s", "ts_s", "mp_percent", "ess_deg", "rate_deg_s")
+
+
+@pytest.fixture(scope="module")
+def job(tmp_path_factory):
+    out = tmp_path_factory.mktemp("paper") / "out"
+    rc = main(["paper", "--quick", "--out", str(out)])
+    assert rc == 0
+    return out, json.loads((out / "metrics.json").read_text())
+
+
+def test_metrics_json_has_the_documented_keys(job):
+    _, m = job
+    for case in paper.CASES:
+        assert set(STEP_KEYS) <= set(m[case]), case
+    for key in ("delay_s", "gain_margin_db", "phase_margin_deg", "bandwidth_hz", "ehsv_natural_frequency_hz"):
+        assert isinstance(m[key], float), key
+
+
+@pytest.mark.parametrize("case", list(paper.CASES))
+def test_step_figures_within_tolerance(job, case):
+    _, m = job
+    for key, value in paper.PAPER_STEPS[case].items():
+        if value is None:
+            continue
+        assert abs(m[case][key] - value) <= paper.TOLERANCE[key], f"{case} {key}: {m[case][key]} vs {value}"
+    if case in ("step_+15", "step_-25"):
+        assert abs(m[case]["delay_s"] - paper.PAPER["delay_s"]) <= paper.TOLERANCE["delay_s"]
+
+
+@pytest.mark.parametrize("key", ["gain_margin_db", "phase_margin_deg", "bandwidth_hz", "ehsv_natural_frequency_hz"])
+def test_frequency_figures_within_tolerance(job, key):
+    _, m = job
+    assert abs(m[key] - paper.PAPER[key]) <= paper.TOLERANCE[key], f"{key}: {m[key]} vs {paper.PAPER[key]}"
+
+
+def test_linear_and_sine_responses_agree_below_30_hz(job):
+    _, m = job
+    assert m["sine_vs_linear_max_db"] < 0.5
+    assert m["sine_vs_linear_max_deg"] < 5.0
+
+
+def test_failure_case_goes_damped_and_actuator_2_holds(job):
+    _, m = job
+    f = m["failure_hydraulic_loss_1"]
+    assert f["mode_1_final"] < 0.05  # actuator 1 in damped mode
+    assert f["time_to_damped_s"] < 0.5
+    # The surface still follows the 5 deg sine on actuator 2 alone, dragging actuator 1's damping.
+    assert f["surface_error_settled_deg"] < 1.0
+    assert f["force_2_max_after_n"] > 2 * f["force_2_max_before_n"]
+
+
+def test_force_fight_of_the_mismatched_pair(job):
+    _, m = job
+    # 0.1 mm of LVDT offset held by two integrators: the lugs carry it, kN of static force fight.
+    assert abs(m["force_fight_static_n"]) > 1e3
+    assert all(v > 0 for v in m["force_fight_n_per_deg"].values())
+
+
+def test_report_and_figures_written(job):
+    out, m = job
+    text = (out / "report.md").read_text()
+    for name in FIGURE_NAMES:
+        assert (out / name).stat().st_size > 10_000, name
+        assert name in text
+    assert f"{m['acceptance_passed']} of {m['acceptance_total']}" in text
+    assert sorted(p.name for p in out.iterdir()) == sorted([*FIGURE_NAMES, "metrics.json", "report.md"])
+
+
+def test_paper_bad_output_folder(tmp_path, capsys):
+    rc = main(["paper", "--quick", "--out", str(tmp_path / "missing" / "out")])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and "does not exist" in err
+    assert not (tmp_path / "missing").exists()
+
+
+def test_paper_bad_parameter_file(tmp_path, capsys):
+    bad = tmp_path / "p.toml"
+    bad.write_text('[actuator.controller]\nkp = "-3 A/m"\n')
+    rc = main(["paper", "--quick", "--parameters", str(bad), "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and "kp" in err
+    assert not (tmp_path / "out").exists()
