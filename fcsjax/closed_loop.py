@@ -138,6 +138,8 @@ class ClosedLoop(eqx.Module):
         y = jax.tree.map(jnp.multiply, unravel(w[:-2]), scale)
         u = w[-2:] * rated
         error = x_cmd - y.lvdt
+        # A lane whose integrator would have to hold more than its clamp has no steady state.
+        ok = ok & jnp.all(jnp.abs(u - lanes.kp * error) <= lanes.integrator_limit * (1 + 1e-9))
         lane = jax.vmap(fcc.lane_trim, (0, None, 0, 0))(lanes, theta_cmd, u, error)
         return y, lane, ok
 

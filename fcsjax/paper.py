@@ -28,9 +28,9 @@ import numpy as np
 from . import analysis
 from .closed_loop import ClosedLoop, ClosedLoopInputs, simulate_closed_loop, samples
 from .linear import linearise
-from .params import Params, as_arrays, replace
+from .params import Params, as_arrays, get, replace
 from .signals import Failures, NEVER, Sine, Step
-from .simulate import SolverConfig, Trajectory
+from .simulate import SolverConfig
 
 PSI = 6894.757293168361
 DEG = math.pi / 180.0
@@ -80,6 +80,14 @@ MISMATCH = {
 # --------------------------------------------------------------------------------------------------
 
 
+def _checked(tr):
+    """The trajectory, or a RuntimeError if its solve failed or its start was not a closed-loop trim."""
+    tr.check()
+    if not bool(np.all(np.asarray(tr.equilibrium_ok))):
+        raise RuntimeError("the closed-loop trim did not converge (an integrator beyond its clamp, or no steady state)")
+    return tr
+
+
 def step_inputs(params: Params, angle_deg: float, load_fraction: float) -> ClosedLoopInputs:
     hm = load_fraction * float(params.surface.design_hinge_moment)
     return ClosedLoopInputs(theta_cmd=Step(T_STEP, angle_deg * DEG), hinge_moment=Step(T_STEP, hm))
@@ -89,8 +97,8 @@ def step_case(params: Params, angle_deg: float, load_fraction: float = 0.0, *, l
               config: SolverConfig = CONFIG, duration: float = DURATION):
     """Closed-loop step of ``angle_deg`` at ``T_STEP`` with a hinge moment step of ``load_fraction`` of the
     design maximum; returns ``(trajectory, StepMetrics)`` (metrics on the surface angle in deg)."""
-    tr = simulate_closed_loop(params, step_inputs(params, angle_deg, load_fraction), duration, loop=loop,
-                              config=config).check()
+    tr = _checked(simulate_closed_loop(params, step_inputs(params, angle_deg, load_fraction), duration, loop=loop,
+                                       config=config))
     theta = np.rad2deg(np.asarray(tr.outputs["theta_s"]))
     return tr, analysis.step_metrics(np.asarray(tr.ts), theta, t_step=T_STEP, command=angle_deg)
 
@@ -167,9 +175,7 @@ def frequency_analysis(params: Params, f_hz, *, loop: ClosedLoop | None = None) 
 def mismatched(params: Params) -> Params:
     """``params`` with the two actuators mismatched as in :data:`MISMATCH`."""
     for path, (value, _, _) in MISMATCH.items():
-        if value is None:  # relative
-            from .params import get
-
+        if value is None:  # relative: +10 %
             value = 1.10 * float(get(params, path))
         params = replace(params, path, value)
     return params
@@ -196,7 +202,7 @@ def failure_case(params: Params, *, loop: ClosedLoop | None = None, duration: fl
     mode, actuator 2 holds the surface. Returns the histories and a summary."""
     inputs = ClosedLoopInputs(theta_cmd=Sine(amplitude=amplitude_deg * DEG, frequency=frequency_hz),
                               failures=Failures(hydraulic_loss=(failure_time, NEVER)))
-    tr = simulate_closed_loop(params, inputs, duration, loop=loop, config=CONFIG).check()
+    tr = _checked(simulate_closed_loop(params, inputs, duration, loop=loop, config=CONFIG))
     o = {k: np.asarray(v) for k, v in tr.outputs.items()}
     t = np.asarray(tr.ts)
     ref, theta = np.rad2deg(o["theta_ref"]), np.rad2deg(o["theta_s"])
@@ -225,6 +231,12 @@ def failure_case(params: Params, *, loop: ClosedLoop | None = None, duration: fl
 # --------------------------------------------------------------------------------------------------
 # The job
 # --------------------------------------------------------------------------------------------------
+
+
+def _all_ok(ok, freqs, what):
+    if not np.all(ok):
+        bad = ", ".join(f"{f:g}" for f in np.asarray(freqs)[~np.asarray(ok)])
+        raise RuntimeError(f"{what}: the solver or the trim failed at {bad} Hz")
 
 
 def _check(rows, figure, paper, model, key, unit):
@@ -289,6 +301,7 @@ def compute(params: Params | None = None, *, quick: bool = False, progress=print
                                                                      50.0, 70.0, 100.0])
     dur = 1.0 if quick else 2.0
     ts, out, cmd, ok = sine_sweep(params, f_sine, amp, dur, loop=loop)
+    _all_ok(ok, f_sine, "sine sweep")
     sine = sine_responses(ts, out["theta_s"], cmd, f_sine, dur)
     lin_at = fa["lin"].closed_loop(f_sine)
     below = f_sine <= 30.0
@@ -301,6 +314,7 @@ def compute(params: Params | None = None, *, quick: bool = False, progress=print
 
     tick(4, "force fight of a mismatched pair, 0.1 Hz to 100 Hz")
     ff = force_fight(params, f[f <= 100.0], f_sine, amp, dur, loop=loop)
+    _all_ok(ff["ok"], f_sine, "force-fight sine sweep")
     metrics["force_fight_static_n"] = ff["static_n"]
     metrics["force_fight_n_per_deg"] = {f"{fr:g}_hz": float(v) for fr, v in zip(ff["sine_f_hz"], ff["sine_n_per_deg"])}
     results["force_fight"] = ff

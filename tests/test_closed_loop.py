@@ -130,3 +130,17 @@ def test_single_lane_loop_differs_from_symmetric(lin):
     f = np.array([0.2])
     assert abs(lin.loop(f, lane=0)[0]) < 0.5 * abs(lin.loop(f)[0])
     np.testing.assert_allclose(lin.loop(f, lane=0), lin.loop(f, lane=1), rtol=1e-6)  # identical actuators
+
+
+def test_trim_beyond_the_integrator_clamp_is_reported(params):
+    """A 0.1 mA valve null bias needs 0.1 mA from lane 1's integrator; clamped at 0.01 mA the loop has no
+    steady state: the trim says so and the paper's step refuses to run from it."""
+    p = replace(replace(params, "actuator_1.ehsv.null_bias", 1e-4), "actuator_1.controller.integrator_limit", 1e-5)
+    inputs = paper.step_inputs(p, 1.0, 0.0)
+    _, lane, ok = eqx.filter_jit(LOOP.trim)(as_arrays(p), as_arrays(inputs))
+    assert not bool(ok)
+    _, lane_ok, ok_default = eqx.filter_jit(LOOP.trim)(as_arrays(replace(p, "actuator_1.controller.integrator_limit",
+                                                                         1.78e-3)), as_arrays(inputs))
+    assert bool(ok_default) and float(lane_ok.pid.integrator[0]) == pytest.approx(-1e-4, rel=0.05)
+    with pytest.raises(RuntimeError, match="trim"):
+        paper.step_case(p, 1.0)
