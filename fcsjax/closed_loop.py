@@ -158,7 +158,7 @@ class ClosedLoop(eqx.Module):
             (y0, lane0), trim_ok = start, jnp.asarray(True)
         noise = self.noise(params, inputs, n)
         seg_config = SolverConfig(solver=config.solver, rtol=config.rtol, atol=config.atol,
-                                  max_steps=self.max_steps_per_sample, dtmax=config.dtmax)
+                                  max_steps=self.max_steps_per_sample, dtmax=config.dtmax, adjoint=config.adjoint)
 
         def sample(carry, k):
             y, lane, result, steps = carry

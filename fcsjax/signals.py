@@ -104,3 +104,14 @@ class Failures(eqx.Module):
     def jump_times(self):
         return jnp.concatenate([jnp.asarray(self.hydraulic_loss, dtype=float), jnp.asarray(self.electrical_loss, dtype=float),
                                 jnp.asarray(self.spool_jam, dtype=float)])
+
+
+class Sampled(Signal):
+    """A measured input: linear interpolation of ``values`` at the increasing times ``times`` (held
+    constant outside them). For bench records: the logged valve current drives the model."""
+
+    times: object = None
+    values: object = None
+
+    def __call__(self, t):
+        return jnp.interp(t, jnp.asarray(self.times), jnp.asarray(self.values))

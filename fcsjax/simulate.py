@@ -38,6 +38,9 @@ class SolverConfig(eqx.Module):
     atol: float = eqx.field(static=True, default=1e-6)  # on the O(1)-scaled state
     max_steps: int = eqx.field(static=True, default=20_000)
     dtmax: float | None = eqx.field(static=True, default=None)
+    # "checkpoint": reverse mode (grad) through a checkpoint at every step; "forward": forward mode
+    # (jvp, jacfwd), cheaper for a few parameters, and no reverse mode.
+    adjoint: str = eqx.field(static=True, default="checkpoint")
 
     def make_solver(self):
         solvers = {"rodas3": Rodas3, "kvaerno5": diffrax.Kvaerno5, "kvaerno4": diffrax.Kvaerno4, "kvaerno3": diffrax.Kvaerno3,
@@ -133,7 +136,8 @@ def solve_segment(system, params, inputs, y0, t0, t1, saveat, config: SolverConf
         # diffrax's recursive recomputation gave a reverse-mode gradient wrong by up to 2x after a
         # current step on this plant, while forward mode and full checkpointing agree with finite
         # differences: tests/test_transforms.py.) The price is memory: one saved loop state per step.
-        adjoint=diffrax.RecursiveCheckpointAdjoint(checkpoints=config.max_steps),
+        adjoint=(diffrax.ForwardMode() if config.adjoint == "forward"
+                 else diffrax.RecursiveCheckpointAdjoint(checkpoints=config.max_steps)),
     )
     ys = None
     if sol.ys is not None:

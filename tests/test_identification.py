@@ -1,0 +1,111 @@
+"""identification.fit: the parameter transform, the Gauss-Newton uncertainty, and (slow) a fit of a
+synthetic rig record through the stiff solver."""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fcsjax import Rig, RigInputs, RigParams
+from fcsjax.params import ParameterError, get, replace
+from fcsjax.signals import Chirp, Step, Sum
+from fcsjax.simulate import SolverConfig
+from identification.fit import Experiment, FitParameter, _covariance, _identifiability, check_paths, fit, simulate_experiment
+
+
+@pytest.mark.parametrize("lo, hi, x", [(1e8, 1e10, 1.4e9), (-0.01, 0.01, 0.003), (0.0, 1.0, 0.25)])
+def test_transform_round_trip_and_bounds(lo, hi, x):
+    fp = FitParameter("actuator.fluid.bulk_modulus", x, lo, hi)
+    assert fp.log == (lo > 0)
+    assert float(fp.to_x(fp.to_u(x))) == pytest.approx(x, rel=1e-12, abs=1e-15)
+    for u in (-40.0, 40.0):  # any u maps inside the bounds
+        assert lo - 1e-12 * abs(lo) <= float(fp.to_x(u)) <= hi + 1e-12 * abs(hi)  # to rounding
+
+
+@pytest.mark.parametrize("initial, lo, hi, what", [(1.0, 2.0, 3.0, "not strictly inside"), (1.0, 3.0, 2.0, "lower < upper"),
+                                                    (1.0, 0.0, math.inf, "finite")])
+def test_fit_parameter_rejects_bad_bounds(initial, lo, hi, what):
+    with pytest.raises(ValueError, match=what):
+        FitParameter("x", initial, lo, hi)
+
+
+def test_unknown_path_is_named():
+    with pytest.raises(ParameterError, match="bulk_modulous"):
+        check_paths(RigParams(), [FitParameter("actuator.fluid.bulk_modulous", 1.0, 0.5, 2.0)])
+
+
+def test_covariance_of_a_linear_least_squares_problem():
+    """For r = A x - y the Gauss-Newton covariance is exactly s^2 (A^T A)^-1."""
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(200, 3)) * np.array([1.0, 1e3, 1e-3])  # badly scaled columns
+    x = np.array([2.0, 1e-3, 5e2])
+    y = a @ x + 0.1 * rng.normal(size=200)
+    est, *_ = np.linalg.lstsq(a, y, rcond=None)
+    r = a @ est - y
+    s2 = float(r @ r) / (200 - 3)
+    cov, se, corr = _covariance(a, est, s2)
+    want = s2 * np.linalg.inv(a.T @ a)
+    np.testing.assert_allclose(cov, want, rtol=1e-8)
+    np.testing.assert_allclose(np.diag(corr), 1.0, rtol=1e-12)
+
+
+def test_unseen_parameter_gets_an_infinite_standard_error():
+    a = np.column_stack([np.linspace(0, 1, 50), np.zeros(50)])
+    _, se, _ = _covariance(a, np.array([1.0, 2.0]), 1.0)
+    assert np.isinf(se[1]) and np.isfinite(se[0])
+    lines = _identifiability(["a", "b"], np.array([1.0, 2.0]), se, np.full((2, 2), np.nan))
+    assert any("b is poorly determined" in ln for ln in lines)
+
+
+def test_identifiability_names_correlated_pairs():
+    corr = np.array([[1.0, 0.97, 0.1], [0.97, 1.0, 0.2], [0.1, 0.2, 1.0]])
+    lines = _identifiability(["a", "b", "c"], np.ones(3), np.full(3, 0.01), corr)
+    assert len(lines) == 1 and "a and b are strongly correlated" in lines[0]
+
+
+# --------------------------------------------------------------------------------------------------
+# A synthetic bench record of the single-actuator rig, fitted through the solver (slow: it compiles
+# the forward-mode Jacobian of the simulation, about two minutes on 2 cores).
+# --------------------------------------------------------------------------------------------------
+
+PATHS = ["actuator.fluid.bulk_modulus", "actuator.cylinder.internal_leak_area", "actuator.ehsv.area_gradient"]
+
+
+def synthetic_record(seed, truth, ts, inputs, noise=0.01):
+    tr = simulate_experiment(Experiment(Rig(), truth, inputs, ts, {}, {}), truth, SolverConfig(adjoint="forward"))
+    rng = np.random.default_rng(seed)
+    data, sigma = {}, {}
+    for c in ("xp_1", "p_a_1", "p_b_1"):
+        y = np.asarray(tr.outputs[c])
+        sigma[c] = noise * float(np.ptp(y))
+        data[c] = jnp.asarray(y + sigma[c] * rng.normal(size=y.shape))
+    return data, sigma
+
+
+@pytest.mark.slow
+def test_fit_recovers_rig_parameters_from_30_percent_off():
+    truth = replace(RigParams(), "load.stiffness", 2e6)
+    ts = jnp.linspace(0.0, 0.3, 1201)
+    inputs = RigInputs(current=Sum((Step(0.02, 1e-3), Chirp(amplitude=1.5e-3, f0=5.0, f1=300.0, duration=0.18,
+                                                            start=0.1))))
+    data, sigma = synthetic_record(1, truth, ts, inputs)
+    fps = [FitParameter(p, 1.3 * get(truth, p), 0.2 * get(truth, p), 5 * get(truth, p)) for p in PATHS]
+    res = fit([Experiment(Rig(), truth, inputs, ts, data, sigma, name="chirp")], fps, max_iterations=80)
+    assert res.converged and res.cost_final < 0.2 * res.cost_initial
+    assert res.residual_variance == pytest.approx(1.0, abs=0.1)  # fitted down to the noise
+    for p, x, se in zip(PATHS, res.estimates, res.std_errors):
+        tv = get(truth, p)
+        assert abs(x - tv) <= 0.03 * tv, (p, x, tv)
+        assert abs(x - tv) <= 3 * se, (p, x, tv, se)
+
+
+def test_sampled_signal_interpolates_a_logged_column():
+    from fcsjax.signals import Sampled
+
+    s = Sampled(times=jnp.array([0.0, 0.1, 0.2]), values=jnp.array([0.0, 2e-3, -1e-3]))
+    assert float(s(0.05)) == pytest.approx(1e-3) and float(s(0.15)) == pytest.approx(0.5e-3)
+    assert float(s(-1.0)) == 0.0 and float(s(1.0)) == -1e-3  # held outside the record
+    assert s.jump_times().shape == (0,)
