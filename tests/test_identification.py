@@ -109,3 +109,36 @@ def test_sampled_signal_interpolates_a_logged_column():
     assert float(s(0.05)) == pytest.approx(1e-3) and float(s(0.15)) == pytest.approx(0.5e-3)
     assert float(s(-1.0)) == 0.0 and float(s(1.0)) == -1e-3  # held outside the record
     assert s.jump_times().shape == (0,)
+
+
+@pytest.mark.slow
+def test_jacobian_matches_central_differences():
+    """The forward-mode Jacobian of the residuals against central differences in the fitted coordinates
+    (at rtol 1e-9, where the differences are accurate to ~1e-5 of the column)."""
+    import jax
+
+    from identification.fit import residual_function
+
+    truth = replace(RigParams(), "load.stiffness", 2e6)
+    ts = jnp.linspace(0.0, 0.08, 161)
+    inputs = RigInputs(current=Sum((Step(0.01, 1e-3), Chirp(amplitude=1.5e-3, f0=20.0, f1=300.0, duration=0.05,
+                                                            start=0.02))))
+    data, sigma = synthetic_record(2, truth, ts, inputs)
+    fps = [FitParameter(p, 1.1 * get(truth, p), 0.2 * get(truth, p), 5 * get(truth, p)) for p in PATHS]
+    config = SolverConfig(rtol=1e-9, atol=1e-9, max_steps=200_000, adjoint="forward")
+    residuals, _ = residual_function([Experiment(Rig(), truth, inputs, ts, data, sigma)], fps, config)
+    u = jnp.asarray([fp.to_u(fp.initial) for fp in fps])
+    r_ok = jax.jit(residuals)
+
+    def r(v):
+        out, ok = r_ok(v)
+        assert bool(ok)
+        return np.asarray(out)
+
+    jac = np.asarray(jax.jit(jax.jacfwd(lambda v: residuals(v)[0]))(u))
+    h = 1e-4
+    for j in range(len(fps)):
+        e = np.zeros(len(fps))
+        e[j] = h
+        fd = (r(u + e) - r(u - e)) / (2 * h)
+        np.testing.assert_allclose(jac[:, j], fd, rtol=0, atol=2e-4 * np.max(np.abs(fd)), err_msg=PATHS[j])
