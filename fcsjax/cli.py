@@ -5,6 +5,7 @@
     fcsjax paper --out DIR [--quick] [--parameters P.toml]   # the paper's Section 4, reproduced
     fcsjax simulate [SCENARIO.toml] --csv OUT.csv [--plot OUT.png] [--traceback]
     fcsjax scenario            # print the built-in scenario as TOML (a template for your own)
+    fcsjax fit EXPERIMENT.toml --out DIR [--traceback]        # fit parameters to bench records
 
 ``paper`` runs the closed-loop analyses of :mod:`fcsjax.paper` (steps, margins, frequency responses,
 EHSV, force fight, a failure case) and writes ``DIR/metrics.json``, ``DIR/report.md`` and figures.
@@ -14,6 +15,14 @@ writes the outputs in the bench schema (:mod:`fcsjax.io`) and prints a short sum
 is kept in a persistent cache, ``$FCSJAX_CACHE_DIR`` or ``~/.cache/fcsjax/jax`` (set
 ``FCSJAX_CACHE_DIR=`` to an empty value to turn it off), so that running the same scenario
 *structure* again does not compile again.
+
+``fit`` reads an experiment file (:mod:`identification.experiment`: bench-record CSVs, the fitted
+parameters with their bounds, the noise levels), fits the parameters through the simulator
+(:func:`identification.fit.fit`, printing the cost of every iteration) and writes ``DIR/fit.json``
+(estimates, standard errors, correlations, costs, residuals, identifiability),
+``DIR/fitted_parameters.toml`` (the rig's defaults, the fixed overrides common to all experiments
+and the shared estimates), and plots ``DIR/fit_<experiment>.png`` and ``DIR/cost.png``. The files
+are written in a temporary folder beside DIR and moved in at the end.
 
 Every expected failure (a wrong scenario, parameter or unit, an unreadable or unwritable file, a
 solver failure) prints one line ``fcsjax: error: ...`` to stderr and exits with status 2; output
@@ -213,6 +222,193 @@ def _cmd_paper(args) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------------------------------
+# fit
+# --------------------------------------------------------------------------------------------------
+
+
+def _check_output_folder(out: Path, arg: str) -> None:
+    """Fail early where the output folder ``out`` cannot be made or written."""
+    if out.exists() and not out.is_dir():
+        raise OSError(f"cannot write {arg}: it exists and is not a folder")
+    parent = out.resolve().parent
+    if not parent.is_dir():
+        raise OSError(f"cannot write {arg}: folder {str(parent)!r} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK) or (out.is_dir() and not os.access(out, os.W_OK | os.X_OK)):
+        raise OSError(f"cannot write {arg}: not writable")
+
+
+def _finite_or_none(x):
+    """JSON-ready: floats (non-finite as None), lists and dicts of them, numpy scalars and arrays."""
+    if isinstance(x, dict):
+        return {str(k): _finite_or_none(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite_or_none(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _finite_or_none(x.tolist())
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
+    if isinstance(x, (int, np.integer)):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        return float(x) if np.isfinite(x) else None
+    return x
+
+
+def _fit_json(setup, res, names, unit_list) -> dict:
+    fitted = setup.fitted()
+    parameters = {}
+    for k, (name, fp, unit) in enumerate(zip(names, fitted, unit_list)):
+        parameters[name] = dict(estimate=res.estimates[k], unit=unit, std_error=res.std_errors[k],
+                                initial=res.initial[k], lower=fp.lower, upper=fp.upper, paths=list(fp.paths))
+    return _finite_or_none(dict(
+        source=setup.source, rig=setup.rig, method=setup.options.method, parameters=parameters,
+        correlation=dict(names=names, matrix=np.asarray(res.correlation)),
+        cost_initial=res.cost_initial, cost_final=res.cost_final, iterations=res.iterations, converged=res.converged,
+        stopped=res.stopped, wall_s=res.wall_s, history=list(res.history), rms_residual=res.rms_residual,
+        residual_variance=res.residual_variance, n_residuals=res.n_residuals, identifiability=list(res.identifiability),
+    ))
+
+
+def _plot_experiment(path: Path, e, fitted: dict, title: str) -> None:
+    """Measured and fitted channels of one experiment, each with its residual beneath."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from . import units
+
+    chans = e.channels()
+    t = np.asarray(e.ts)
+    fig = Figure(figsize=(8.0, 2.6 * len(chans) + 0.6), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(2 * len(chans), 1, sharex=True, squeeze=False,
+                        gridspec_kw=dict(height_ratios=[3, 1.3] * len(chans)))[:, 0]
+    for k, c in enumerate(chans):
+        ch = io.CHANNELS[c]
+        meas = units.from_si(np.asarray(e.data[c], dtype=float), ch.si_unit, ch.unit)
+        sim = units.from_si(np.asarray(fitted[c], dtype=float), ch.si_unit, ch.unit)
+        ax, axr = axes[2 * k], axes[2 * k + 1]
+        ax.plot(t, meas, lw=0.8, color="0.45", label="measured")
+        ax.plot(t, sim, lw=1.1, color="C0", label="fitted")
+        ax.set_ylabel(f"{c} [{ch.unit}]")
+        ax.grid(True, lw=0.3)
+        ax.legend(loc="best", fontsize="small")
+        sigma = units.from_si(float(e.sigma[c]), ch.si_unit, ch.unit)
+        axr.plot(t, sim - meas, lw=0.7, color="C3")
+        axr.axhline(sigma, lw=0.6, ls="--", color="0.5")
+        axr.axhline(-sigma, lw=0.6, ls="--", color="0.5")
+        axr.set_ylabel(f"residual [{ch.unit}]", fontsize="small")
+        axr.grid(True, lw=0.3)
+    axes[-1].set_xlabel("time [s]")
+    fig.suptitle(title, fontsize="medium")
+    fig.savefig(path, format="png", dpi=100)
+
+
+def _plot_cost(path: Path, history) -> None:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.0, 3.6), layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    h = np.asarray(history, dtype=float)
+    it = np.arange(h.size)
+    ok = np.isfinite(h) & (h > 0)
+    ax.semilogy(it[ok], h[ok], "o-", ms=3, lw=1.0)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("cost 0.5 sum r^2")
+    ax.grid(True, which="both", lw=0.3)
+    ax.set_title("fit cost by iteration", fontsize="medium")
+    fig.savefig(path, format="png", dpi=100)
+
+
+def _move_into(tmp: Path, out: Path) -> None:
+    """Move the files of ``tmp`` into ``out``: a rename of the folder where ``out`` does not exist yet."""
+    if not out.exists():
+        os.rename(tmp, out)
+        return
+    for f in sorted(tmp.iterdir()):
+        os.replace(f, out / f.name)
+    tmp.rmdir()
+
+
+def _cmd_fit(args) -> int:
+    import json
+    import shutil
+    import tempfile
+
+    from identification.experiment import load_experiments
+
+    out = Path(args.out)
+    _check_output_folder(out, args.out)
+    setup = load_experiments(args.experiments)  # every input error before any compile
+    names, unit_list = setup.names(), setup.units()
+    n_data = sum(int(e.data[c].shape[0]) for e in setup.experiments for c in e.channels())
+    print(f"{PROG}: fit: {setup.source}: {setup.rig}, {len(setup.experiments)} experiment(s), {n_data} samples, "
+          f"{len(names)} parameter(s) by {setup.options.method}", flush=True)
+
+    import jax
+
+    from identification.fit import fit
+
+    from .params import replace
+    from .simulate import SolverConfig, simulate
+
+    enable_compilation_cache()
+    progress = lambda it, cost: print(f"{PROG}: fit: iteration {it} cost {cost:.3e}", flush=True)  # noqa: E731
+    with _cacheable_error_checks():
+        res = fit(setup.experiments, setup.shared, method=setup.options.method,
+                  max_iterations=setup.options.max_iterations, rtol=setup.options.rtol, progress=progress)
+        fitted_outputs = []
+        k = len(setup.shared)
+        for e in setup.experiments:
+            p = e.params
+            values = list(res.estimates[: len(setup.shared)]) + list(res.estimates[k:k + len(e.local)])
+            for fp, v in zip(list(setup.shared) + list(e.local), values):
+                for path in fp.paths:
+                    p = replace(p, path, float(v))
+            k += len(e.local)
+            tr = simulate(p, e.inputs, e.ts, system=e.system, config=SolverConfig())
+            jax.block_until_ready(tr.outputs)
+            fitted_outputs.append({c: np.asarray(tr.outputs[c]) for c in e.channels()})
+    if not (np.all(np.isfinite(res.estimates)) and np.isfinite(res.cost_final)):
+        raise SimulationError(f"the fit failed: {res.stopped} (final cost {res.cost_final:g}); check the initial "
+                              "values, the inputs and the window")
+
+    from .params import dumps
+
+    report = _fit_json(setup, res, names, unit_list)
+    parent = out.resolve().parent
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=parent))
+    try:
+        (tmp / "fit.json").write_text(json.dumps(report, indent=2, allow_nan=False) + "\n")
+        (tmp / "fitted_parameters.toml").write_text(
+            f"# fitted by fcsjax fit from {setup.source}: the {setup.rig} rig's parameters (defaults and the fixed "
+            "overrides common to all experiments) with the shared estimates\n"
+            + dumps(setup.with_estimates(res.estimates)))
+        for e, fo in zip(setup.experiments, fitted_outputs):
+            _plot_experiment(tmp / f"fit_{e.name}.png", e, fo, f"{setup.rig}: experiment {e.name}, measured and fitted")
+        _plot_cost(tmp / "cost.png", res.history)
+        os.chmod(tmp, 0o777 & ~io._umask())
+        _move_into(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+    for name, unit, entry in zip(names, unit_list, report["parameters"].values()):
+        se = entry["std_error"]
+        se_text = f"{se:.3g}" if se is not None else "inf"
+        print(f"{PROG}: fit: {name} = {entry['estimate']:.6g} +- {se_text} {unit} (initial {entry['initial']:.6g})")
+    state = "converged" if res.converged else "NOT converged"
+    print(f"{PROG}: fit: {state} after {res.iterations} iterations ({res.stopped}); cost {res.cost_initial:.4g} -> "
+          f"{res.cost_final:.4g}, residual variance {res.residual_variance:.3g}, {res.wall_s:.1f} s")
+    for line in res.identifiability:
+        print(f"{PROG}: fit: identifiability: {line}")
+    print(f"{PROG}: wrote {out}/fit.json, fitted_parameters.toml, cost.png and "
+          f"{', '.join(f'fit_{e.name}.png' for e in setup.experiments)}")
+    return 0
+
+
 def _cmd_scenario(args) -> int:
     sys.stdout.write(DEFAULT_SCENARIO_TOML)
     return 0
@@ -252,6 +448,15 @@ def _parser() -> argparse.ArgumentParser:
     scen = sub.add_parser("scenario", parents=[common], help="print the built-in scenario as TOML",
                           description="Print the built-in scenario as TOML, a template for scenario files.")
     scen.set_defaults(func=_cmd_scenario)
+    fit = sub.add_parser(
+        "fit", parents=[common], help="fit parameters to bench records (an experiment file)",
+        description="Fit model parameters to bench-record CSVs as an experiment file describes them "
+                    "(identification.experiment), and write DIR/fit.json, DIR/fitted_parameters.toml and plots.",
+        epilog="Compiled code is cached in $FCSJAX_CACHE_DIR (default ~/.cache/fcsjax/jax; empty: off).",
+    )
+    fit.add_argument("experiments", metavar="EXPERIMENT.toml", help="experiment file")
+    fit.add_argument("--out", required=True, metavar="DIR", help="output folder (created; files in it replaced)")
+    fit.set_defaults(func=_cmd_fit)
     return parser
 
 

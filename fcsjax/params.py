@@ -371,8 +371,10 @@ def validate(params: Params) -> Params:
     """Check every (scalar) parameter against its physical bounds and the cross-field rules."""
     for path, value, meta in leaves_with_meta(params):
         check_value(path, float(value), meta)
-    for k in ("actuator_1", "actuator_2"):
-        a = getattr(params, k)
+    for k in ("actuator_1", "actuator_2", "actuator"):  # the active-active tree, or a rig's one actuator
+        a = getattr(params, k, None)
+        if not isinstance(a, Actuator):
+            continue
         if float(a.mode_valve.switch_high) <= float(a.mode_valve.switch_low):
             raise ParameterError(f"{k}.mode_valve.switch_high must exceed {k}.mode_valve.switch_low")
         if float(a.reservoir.full_pressure) <= float(a.reservoir.precharge):
@@ -440,7 +442,8 @@ def from_dict(table: dict, base: Params | None = None, source: str = "parameters
     # "actuator.x" first, so that "actuator_1.x" overrides it whatever the file's order.
     items.sort(key=lambda kv: 0 if kv[0].startswith("actuator.") else 1)
     for key, raw in items:
-        targets = [key.replace("actuator.", f"actuator_{k}.", 1) for k in (1, 2)] if key.startswith("actuator.") else [key]
+        both = key.startswith("actuator.") and hasattr(params, "actuator_1")  # a rig's tree has one "actuator"
+        targets = [key.replace("actuator.", f"actuator_{k}.", 1) for k in (1, 2)] if both else [key]
         for path in targets:
             try:
                 meta = field_meta(params, path)

@@ -1,0 +1,574 @@
+"""Experiment files: which bench records to fit, which parameters, and how (the ``fcsjax fit`` input).
+
+An experiment file is TOML; every dimensional value carries its unit::
+
+    [fit]                       # optional
+    method = "lm"               # lm | lbfgs | adam (default lm)
+    max_iterations = 50         # default 50
+    rtol = 1e-9                 # stop when the cost changes by less than this fraction (default 1e-9)
+
+    [parameters."actuator.fluid.bulk_modulus"]     # shared fitted parameters, by path in the rig's tree
+    initial = "1.0 GPa"
+    lower = "0.3 GPa"
+    upper = "5 GPa"
+
+    [[experiment]]
+    name = "step"                    # optional (default "experiment1", ...): letters, digits, _ . -
+    csv = "step.csv"                 # a bench-schema CSV (fcsjax.io), relative to this file's folder
+    rig = "single-actuator"          # or "active-active" (open loop, both currents from the CSV)
+    window = ["0 s", "0.3 s"]        # optional: the samples used (at least 10)
+    inputs = { current_1 = "current_1" }        # model input <- CSV column
+    fit = { xp_1 = "0.01 mm", p_a_1 = "1 %" }   # fitted channel -> noise sigma
+    [experiment.parameters]          # this experiment's fixed overrides (the parameter TOML form)
+    actuator.supply.pressure = "2000 psi"
+    [experiment.local."actuator.lvdt.offset"]   # this experiment's own fitted parameter (optional)
+    initial = "0 mm"
+    lower = "-1 mm"
+    upper = "1 mm"
+
+The parameter tree is the rig's: for ``single-actuator`` :class:`fcsjax.RigParams` (paths
+``actuator.<group>.<name>`` and ``load.<name>``), for ``active-active`` :class:`fcsjax.Params`
+(``actuator_1.*``, ``actuator_2.*``, ``surface.*``), where ``actuator.<group>.<name>`` ties both
+actuators to one fitted value. All experiments of a file use the same rig. A fitted parameter's
+``initial``, ``lower`` and ``upper`` are converted to SI by the parameter's own unit; the bounds must
+be within the parameter's physical bounds and ``lower < initial < upper``.
+
+Inputs: ``single-actuator`` has ``current_1`` (a current) and ``external_force`` (a force);
+``active-active`` has ``current_1``, ``current_2`` and ``hinge_moment`` (a torque). Each named input
+is driven by linear interpolation of its CSV column over the whole record
+(:class:`fcsjax.signals.Sampled`); an input not named stays zero. The model starts from its
+equilibrium at the window's first sample.
+
+Fitted channels are outputs of the rig (:data:`fcsjax.io.CHANNELS`) that the CSV records. A sigma is
+the channel's noise standard deviation, either absolute in a unit of the channel's dimension
+(``"0.01 mm"``) or a percentage of the channel's peak-to-peak within the window (``"1 %"``); it
+must be positive.
+
+Every problem raises :class:`ExperimentError` (a ``ValueError``): one line naming the file and the
+key, or, for a CSV that does not follow the bench schema, read_csv's message naming the CSV file and
+line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+
+from fcsjax import io as _io
+from fcsjax import params as _params
+from fcsjax import units
+from fcsjax.signals import Constant, Sampled
+from fcsjax.system import ActiveActive, PlantInputs, Rig, RigInputs, RigParams
+
+from .fit import Experiment, FitParameter
+
+ACTIVE_ACTIVE = "active-active"
+SINGLE_ACTUATOR = "single-actuator"
+RIGS = (SINGLE_ACTUATOR, ACTIVE_ACTIVE)
+METHODS = ("lm", "lbfgs", "adam")
+MIN_SAMPLES = 10
+
+# model input -> (kind, SI unit)
+INPUTS = {
+    SINGLE_ACTUATOR: {"current_1": "A", "external_force": "N"},
+    ACTIVE_ACTIVE: {"current_1": "A", "current_2": "A", "hinge_moment": "N m"},
+}
+
+_RIG_OUTPUTS = ("current_1", "xp_1", "vp_1", "xv_1", "p_a_1", "p_b_1", "p_supply_1", "p_inlet_1", "p_return_1",
+                "q_supply_1", "q_return_1", "force_1", "mode_1", "x_load", "external_force")
+OUTPUTS = {
+    SINGLE_ACTUATOR: _RIG_OUTPUTS,
+    ACTIVE_ACTIVE: tuple(n for n in _io.CHANNELS if n not in ("x_load", "external_force")),
+}
+
+_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
+
+
+class ExperimentError(ValueError):
+    """An experiment file (or one of its CSV records) that is unreadable or wrong: one line."""
+
+
+class ExperimentParameterError(ExperimentError, _params.ParameterError):
+    """A wrong parameter path or value in an experiment file."""
+
+
+class ExperimentCsvError(ExperimentError, _io.CsvError):
+    """A CSV record that does not follow the bench schema (read_csv's message, naming file and line)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class FitOptions:
+    method: str = "lm"
+    max_iterations: int = 50
+    rtol: float = 1e-9
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Setup:
+    """A loaded experiment file.
+
+    ``shared`` are the shared :class:`FitParameter` (SI), ``shared_keys`` their paths as written in
+    the file (``actuator.x`` for a tied pair); each experiment's ``local`` fitted parameters are in
+    ``experiments[k].local`` and their keys in ``local_keys[k]``. ``defaults`` is the rig's default
+    parameter tree; the fitted parameter file is :meth:`with_estimates`.
+    """
+
+    experiments: list
+    shared: list
+    options: FitOptions
+    rig: str
+    source: str
+    shared_keys: list = dataclasses.field(default_factory=list)
+    local_keys: list = dataclasses.field(default_factory=list)
+    defaults: Any = None
+
+    def names(self) -> list[str]:
+        """Display names of all fitted parameters in the fit's order (shared, then each experiment's own
+        as ``key@experiment``)."""
+        out = list(self.shared_keys)
+        for e, keys in zip(self.experiments, self.local_keys):
+            out += [f"{k}@{e.name}" for k in keys]
+        return out
+
+    def fitted(self) -> list:
+        """All fitted parameters in the fit's order."""
+        return list(self.shared) + [fp for e in self.experiments for fp in e.local]
+
+    def units(self) -> list[str]:
+        """SI unit of each fitted parameter, in the fit's order."""
+        out = []
+        for fp, e in zip(self.fitted(), self._owners()):
+            out.append(_params.field_meta(e.params if e is not None else self.defaults, fp.paths[0]).get("unit", "1"))
+        return out
+
+    def _owners(self):
+        return [None] * len(self.shared) + [e for e in self.experiments for _ in e.local]
+
+    def base_params(self):
+        """The rig's defaults with every fixed override that all experiments agree on (e.g. the rig's
+        load stiffness); a value the experiments set differently (a test condition) keeps its default."""
+        p = self.defaults
+        for path, default, _ in _params.leaves_with_meta(self.defaults):
+            values = {float(_params.get(e.params, path)) for e in self.experiments}
+            if len(values) == 1 and values != {float(default)}:
+                p = _params.replace(p, path, values.pop())
+        return p
+
+    def with_estimates(self, estimates):
+        """:meth:`base_params` with the shared estimates (SI) in it: the fitted parameter file."""
+        p = self.base_params()
+        for fp, v in zip(self.shared, estimates[: len(self.shared)]):
+            for path in fp.paths:
+                p = _params.replace(p, path, float(v))
+        return p
+
+
+# --------------------------------------------------------------------------------------------------
+# Reading values
+# --------------------------------------------------------------------------------------------------
+
+
+def _describe(raw) -> str:
+    if isinstance(raw, dict):
+        return "a table"
+    if isinstance(raw, list):
+        return "an array"
+    return f"{type(raw).__name__} {raw!r}"
+
+
+def _join(prefix: str, key: str) -> str:
+    return f"{prefix}.{key}" if prefix else key
+
+
+def _key(k: str) -> str:
+    """A TOML key as written in a path: quoted where it holds dots or other characters."""
+    return k if re.match(r"^[A-Za-z0-9_-]+$", k) else f'"{k}"'
+
+
+class _Reader:
+    def __init__(self, source: str):
+        self.source = source
+
+    def error(self, key: str, msg: str) -> ExperimentError:
+        return ExperimentError(f"{self.source}: {key}: {msg}" if key else f"{self.source}: {msg}")
+
+    def table(self, key: str, raw, allowed, required=()) -> dict:
+        if not isinstance(raw, dict):
+            raise self.error(key, f"expected a table, got {_describe(raw)}")
+        for k in raw:
+            if k not in allowed:
+                raise self.error(_join(key, _key(k)), f"unknown key (allowed here: {', '.join(allowed)})")
+        for k in required:
+            if k not in raw:
+                raise self.error(_join(key, k), "missing (required)")
+        return raw
+
+    def string(self, key: str, raw, choices=None) -> str:
+        if not isinstance(raw, str):
+            raise self.error(key, f"expected a string, got {_describe(raw)}")
+        if choices is not None and raw not in choices:
+            raise self.error(key, f"{raw!r} is not one of {', '.join(choices)}")
+        return raw
+
+    def quantity(self, key: str, raw, si_unit: str) -> float:
+        """An SI value from ``"2 mA"``: refuses a missing, unknown or mis-dimensioned unit, non-finite values."""
+        dimensional = units.dimension(si_unit) != units.dimension("1")
+        if isinstance(raw, bool) or not isinstance(raw, (int, float, str)):
+            raise self.error(key, f"expected a value with a unit such as '1 {si_unit}', got {_describe(raw)}")
+        if isinstance(raw, (int, float)):
+            if dimensional:
+                raise self.error(key, f"{raw!r} has no unit, write e.g. '{raw} {si_unit}'")
+            value = float(raw)
+        else:
+            try:
+                number, unit = units.parse_quantity(raw)
+            except units.UnitError as e:
+                raise self.error(key, str(e)) from None
+            if not unit and dimensional:
+                raise self.error(key, f"{raw!r} has no unit, write e.g. '{raw} {si_unit}'")
+            try:
+                value = float(units.to_si(number, unit or "1", si_unit))
+            except units.UnitError as e:
+                raise self.error(key, f"{raw!r}: {e}") from None
+        if not math.isfinite(value):
+            raise self.error(key, f"{raw!r} is not a finite value")
+        return value
+
+
+# --------------------------------------------------------------------------------------------------
+# Parameters
+# --------------------------------------------------------------------------------------------------
+
+
+def _defaults(rig: str):
+    return RigParams() if rig == SINGLE_ACTUATOR else _params.Params()
+
+
+def _tree_paths(rig: str, path: str) -> tuple:
+    """The tree paths a file's parameter path names (``actuator.*`` is both actuators on the plant)."""
+    if rig == ACTIVE_ACTIVE and path.startswith("actuator."):
+        return tuple(path.replace("actuator.", f"actuator_{k}.", 1) for k in (1, 2))
+    return (path,)
+
+
+def _fit_parameter(r: _Reader, key: str, path: str, raw, rig: str, tree) -> FitParameter:
+    paths = _tree_paths(rig, path)
+    try:
+        metas = [_params.field_meta(tree, p) for p in paths]
+    except _params.ParameterError as e:
+        msg = str(e)
+        if len(paths) > 1:  # name the tied path as written, not actuator_1's
+            msg = msg.replace(repr(paths[0]), repr(path)).replace(" in actuator_1.", " in actuator.")
+        raise ExperimentParameterError(f"{r.source}: {key}: {msg}") from None
+    meta = metas[0]
+    unit = meta.get("unit", "1")
+    r.table(key, raw, ("initial", "lower", "upper"), ("initial", "lower", "upper"))
+    v = {k: r.quantity(_join(key, k), raw[k], unit) for k in ("initial", "lower", "upper")}
+    if not v["lower"] < v["upper"]:
+        raise r.error(key, f"lower {raw['lower']!r} must be below upper {raw['upper']!r}")
+    if not v["lower"] < v["initial"] < v["upper"]:
+        raise r.error(_join(key, "initial"), f"{raw['initial']!r} is not strictly between lower {raw['lower']!r} "
+                                             f"and upper {raw['upper']!r}")
+    lo, hi, strict = meta.get("lo"), meta.get("hi"), meta.get("strict", True)
+    if lo is not None and v["lower"] < lo:
+        raise r.error(_join(key, "lower"), f"{raw['lower']!r} is below the physical bound {lo:g} {unit}")
+    if hi is not None and v["upper"] > hi:
+        raise r.error(_join(key, "upper"), f"{raw['upper']!r} is above the physical bound {hi:g} {unit}")
+    try:
+        _params.check_value(path, v["initial"], meta)
+    except _params.ParameterError as e:
+        raise ExperimentParameterError(f"{r.source}: {_join(key, 'initial')}: {e}") from None
+    try:
+        return FitParameter(paths[0] if len(paths) == 1 else paths, v["initial"], v["lower"], v["upper"])
+    except ValueError as e:  # pragma: no cover - the checks above cover FitParameter's
+        raise r.error(key, str(e)) from None
+
+
+def _fit_parameters(r: _Reader, key: str, raw, rig: str, tree) -> tuple[list, list]:
+    if not isinstance(raw, dict):
+        raise r.error(key, f"expected a table of parameters by path, got {_describe(raw)}")
+    fps, keys = [], []
+    for path, spec in raw.items():
+        k = f'{key}."{path}"'
+        if not isinstance(spec, dict) or not ({"initial", "lower", "upper"} & set(spec)):
+            # a dotted key written bare ([parameters.actuator.fluid.bulk_modulus]) nests tables
+            raise r.error(k, 'expected a table with initial, lower, upper (quote a dotted path: '
+                             '[parameters."actuator.fluid.bulk_modulus"])')
+        fps.append(_fit_parameter(r, k, path, spec, rig, tree))
+        keys.append(path)
+    return fps, keys
+
+
+def _overrides(r: _Reader, key: str, raw, rig: str):
+    """The rig's default tree with an experiment's ``[experiment.parameters]`` overrides."""
+    source = f"{r.source}: {key}"
+    if not isinstance(raw, dict):
+        raise r.error(key, f"expected a table, got {_describe(raw)}")
+    if rig == ACTIVE_ACTIVE:
+        try:
+            return _params.from_dict(raw, _params.Params(), source=source)
+        except _params.ParameterError as e:
+            raise ExperimentParameterError(str(e)) from None
+    return rig_params_from_dict(raw, source=source)
+
+
+def rig_params_from_dict(table: dict, base: RigParams | None = None, source: str = "parameters") -> RigParams:
+    """Single-actuator rig parameters from the parameter TOML form (groups ``actuator`` and ``load``,
+    as :func:`fcsjax.params.dumps` writes a :class:`RigParams`); ExperimentParameterError naming the key."""
+    base = RigParams() if base is None else base
+    for k, v in table.items():
+        if k not in ("actuator", "load"):
+            raise ExperimentParameterError(f"{source}: {k}: not a parameter group of the {SINGLE_ACTUATOR} rig "
+                                           "(has: actuator, load)")
+        if not isinstance(v, dict):
+            raise ExperimentParameterError(f"{source}: {k}: expected a table, got {_describe(v)}")
+    # The actuator's values go through the plant's reader (units, bounds, cross-field rules).
+    plant = _params.Params(actuator_1=base.actuator, actuator_2=base.actuator)
+    try:
+        p = _params.from_dict({"actuator": table["actuator"]} if "actuator" in table else {}, plant, source=source)
+    except _params.ParameterError as e:
+        raise ExperimentParameterError(str(e)) from None
+    out = RigParams(actuator=p.actuator_1, load=base.load)
+    r = _Reader(source)
+    for k, raw in table.get("load", {}).items():
+        path = f"load.{k}"
+        try:
+            meta = _params.field_meta(out, path)
+        except _params.ParameterError as e:
+            raise ExperimentParameterError(f"{source}: {e}") from None
+        if isinstance(raw, dict):
+            raise ExperimentParameterError(f"{source}: {path!r} is a parameter, not a group")
+        value = r.quantity(path, raw, meta.get("unit", "1"))
+        try:
+            _params.check_value(path, value, meta)
+        except _params.ParameterError as e:
+            raise ExperimentParameterError(f"{source}: {e}") from None
+        out = _params.replace(out, path, value)
+    return out
+
+
+def load_rig_params(path) -> RigParams:
+    """Single-actuator rig parameters from a TOML file (e.g. ``fitted_parameters.toml`` of a rig fit)."""
+    path = Path(path)
+    try:
+        table = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ExperimentParameterError(f"{path}: no such file") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ExperimentParameterError(f"{path}: malformed TOML: {' '.join(str(e).split())}") from None
+    return rig_params_from_dict(table, source=str(path))
+
+
+# --------------------------------------------------------------------------------------------------
+# Records
+# --------------------------------------------------------------------------------------------------
+
+
+def _csv_units(path: Path) -> dict[str, str]:
+    """Column name -> unit as written in a CSV header (read_csv has already checked the header)."""
+    with open(path, newline="") as f:
+        header = f.readline()
+    out = {}
+    for cell in header.split(","):
+        m = _io._HEADER.match(cell)
+        if m:
+            out[m.group(1)] = m.group(2).strip()
+    return out
+
+
+def _read_record(r: _Reader, key: str, raw, base_dir: Path):
+    name = r.string(key, raw)
+    path = Path(name)
+    if not path.is_absolute():
+        path = base_dir / path
+    try:
+        ts, cols = _io.read_csv(path)
+    except _io.CsvError as e:
+        raise ExperimentCsvError(" ".join(str(e).split())) from None
+    except FileNotFoundError:
+        raise r.error(key, f"no such file {str(path)!r}") from None
+    except UnicodeDecodeError as e:
+        raise r.error(key, f"{str(path)!r} is not a UTF-8 text file ({e.reason} at byte {e.start})") from None
+    except OSError as e:
+        raise r.error(key, f"cannot read {str(path)!r}: {e.strerror or e}") from None
+    return path, ts, cols
+
+
+def _column_si(name: str, unit_in_csv: str) -> str:
+    chan = _io.CHANNELS.get(name)
+    return chan.si_unit if chan is not None else unit_in_csv
+
+
+def _experiment(r: _Reader, k: int, raw, base_dir: Path, names: set) -> tuple:
+    if not isinstance(raw, dict):
+        raise r.error(f"experiment[{k + 1}]", f"expected a table ([[experiment]]), got {_describe(raw)}")
+    name = raw.get("name", f"experiment{k + 1}")
+    where = f"experiment[{k + 1}]"
+    name = r.string(f"{where}.name", name)
+    if not _NAME.match(name):
+        raise r.error(f"{where}.name", f"{name!r}: use letters, digits, '_', '.' and '-' only")
+    if name in names:
+        raise r.error(f"{where}.name", f"{name!r} is used by another experiment")
+    names.add(name)
+    where = f"experiment.{name}"
+    r.table(where, raw, ("name", "csv", "rig", "window", "inputs", "fit", "parameters", "local"),
+            ("csv", "rig", "fit"))
+    rig = r.string(f"{where}.rig", raw["rig"], RIGS)
+
+    params = _overrides(r, f"{where}.parameters", raw.get("parameters", {}), rig)
+    local, local_keys = _fit_parameters(r, f"{where}.local", raw.get("local", {}), rig, params)
+
+    path, times, cols = _read_record(r, f"{where}.csv", raw["csv"], base_dir)
+    csv_units = _csv_units(path)
+
+    # window
+    lo, hi = -math.inf, math.inf
+    if "window" in raw:
+        w = raw["window"]
+        if not isinstance(w, list) or len(w) != 2:
+            raise r.error(f"{where}.window", f"expected [start, end] such as ['0 s', '0.3 s'], got {_describe(w)}")
+        lo, hi = (r.quantity(f"{where}.window", x, "s") for x in w)
+        if not lo < hi:
+            raise r.error(f"{where}.window", f"start {w[0]!r} must be before end {w[1]!r}")
+    eps = 1e-9 * float(times[-1] - times[0])  # a window edge on a sample includes it despite rounding
+    mask = (times >= lo - eps) & (times <= hi + eps)
+    n = int(np.count_nonzero(mask))
+    if n < MIN_SAMPLES:
+        raise r.error(f"{where}.window" if "window" in raw else f"{where}.csv",
+                      f"{n} samples of {str(path)!r} in the window, at least {MIN_SAMPLES} needed")
+    ts = times[mask]
+
+    # inputs
+    allowed = INPUTS[rig]
+    raw_inputs = raw.get("inputs", {})
+    r.table(f"{where}.inputs", raw_inputs, tuple(allowed))
+    signals = {}
+    for inp, col in raw_inputs.items():
+        key = f"{where}.inputs.{inp}"
+        col = r.string(key, col)
+        if col not in cols:
+            raise r.error(key, f"{str(path)!r} has no column {col!r} (has: {', '.join(cols)})")
+        si = allowed[inp]
+        have = _column_si(col, csv_units.get(col, "1"))
+        if units.dimension(have) != units.dimension(si):
+            raise r.error(key, f"column {col!r} is a {units.describe(have)}, input {inp} needs a {units.describe(si)}")
+        signals[inp] = Sampled(times=jnp.asarray(times), values=jnp.asarray(cols[col]))
+
+    # fitted channels
+    fit_raw = r.table(f"{where}.fit", raw["fit"], OUTPUTS[rig])
+    if not fit_raw:
+        raise r.error(f"{where}.fit", "no fitted channels (e.g. fit = { xp_1 = '0.01 mm' })")
+    data, sigma = {}, {}
+    for c, s in fit_raw.items():
+        key = f"{where}.fit.{c}"
+        if c not in cols:
+            raise r.error(key, f"{str(path)!r} has no column {c!r} (has: {', '.join(cols)})")
+        y = np.asarray(cols[c][mask], dtype=float)
+        si = _io.CHANNELS[c].si_unit
+        if isinstance(s, str) and s.strip().endswith("%"):
+            try:
+                pct, unit = units.parse_quantity(s)
+            except units.UnitError as e:
+                raise r.error(key, str(e)) from None
+            if unit != "%":
+                raise r.error(key, f"{s!r}: expected a percentage such as '1 %' or a value such as '1 {si}'")
+            value = pct / 100.0 * float(np.ptp(y))
+            if not value > 0:
+                raise r.error(key, f"sigma {s!r} of the channel's peak-to-peak ({float(np.ptp(y)):g} {si}) is "
+                                   f"{value:g} {si}: must be positive")
+        else:
+            value = r.quantity(key, s, si)
+            if not value > 0:
+                raise r.error(key, f"sigma {s!r}: must be positive")
+        data[c] = jnp.asarray(y)
+        sigma[c] = value
+
+    if rig == SINGLE_ACTUATOR:
+        system = Rig()
+        inputs = RigInputs(current=signals.get("current_1", Constant(0.0)),
+                           force=signals.get("external_force", Constant(0.0)))
+    else:
+        system = ActiveActive()
+        inputs = PlantInputs(current=(signals.get("current_1", Constant(0.0)), signals.get("current_2", Constant(0.0))),
+                             hinge_moment=signals.get("hinge_moment", Constant(0.0)))
+    e = Experiment(system=system, params=params, inputs=inputs, ts=jnp.asarray(ts), data=data, sigma=sigma, name=name,
+                   local=tuple(local))
+    return e, rig, local_keys
+
+
+def _options(r: _Reader, raw) -> FitOptions:
+    r.table("fit", raw, ("method", "max_iterations", "rtol"))
+    kw = {}
+    if "method" in raw:
+        kw["method"] = r.string("fit.method", raw["method"], METHODS)
+    if "max_iterations" in raw:
+        v = raw["max_iterations"]
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise r.error("fit.max_iterations", f"expected a positive integer, got {_describe(v)}")
+        kw["max_iterations"] = v
+    if "rtol" in raw:
+        v = raw["rtol"]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 < v < 1):
+            raise r.error("fit.rtol", f"expected a number between 0 and 1, got {_describe(v)}")
+        kw["rtol"] = float(v)
+    return FitOptions(**kw)
+
+
+def from_table(table: dict, source: str = "<experiments>", base_dir: str | Path = ".") -> Setup:
+    """A :class:`Setup` from a dict as read from TOML; CSV paths are relative to ``base_dir``."""
+    r = _Reader(source)
+    r.table("", table, ("fit", "parameters", "experiment"))
+    options = _options(r, table.get("fit", {}))
+    raw_exps = table.get("experiment")
+    if raw_exps is None or (isinstance(raw_exps, list) and not raw_exps):
+        raise r.error("experiment", "no experiments (add an [[experiment]] table)")
+    if not isinstance(raw_exps, list):
+        raise r.error("experiment", "expected [[experiment]] tables (an array of tables), got a single table")
+    # The shared parameters' paths are read in the experiments' rig (all must agree).
+    experiments, local_keys, names, rig = [], [], set(), None
+    for k, raw in enumerate(raw_exps):
+        e, e_rig, keys = _experiment(r, k, raw, Path(base_dir), names)
+        if rig is not None and e_rig != rig:
+            raise r.error(f"experiment.{e.name}.rig", f"{e_rig!r} differs from the first experiment's {rig!r} "
+                                                      "(one file fits one rig)")
+        rig = e_rig
+        experiments.append(e)
+        local_keys.append(keys)
+    defaults = _defaults(rig)
+    shared, shared_keys = _fit_parameters(r, "parameters", table.get("parameters", {}), rig, defaults)
+    if not shared and not any(e.local for e in experiments):
+        raise r.error("parameters", "nothing to fit: no [parameters.\"path\"] nor [experiment.local.\"path\"] tables")
+    return Setup(experiments=experiments, shared=shared, options=options, rig=rig, source=source,
+                 shared_keys=shared_keys, local_keys=local_keys, defaults=defaults)
+
+
+def loads(text: str, source: str = "<experiments>", base_dir: str | Path = ".") -> Setup:
+    """A :class:`Setup` from TOML text."""
+    try:
+        table = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ExperimentError(f"{source}: malformed TOML: {' '.join(str(e).split())}") from None
+    return from_table(table, source, base_dir)
+
+
+def load_experiments(path) -> Setup:
+    """A :class:`Setup` from an experiment file; ExperimentError (one line) if anything is wrong."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ExperimentError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise ExperimentError(f"{path}: is a folder, not an experiment file") from None
+    except UnicodeDecodeError as e:
+        raise ExperimentError(f"{path}: not a UTF-8 text file ({e.reason} at byte {e.start})") from None
+    except OSError as e:
+        raise ExperimentError(f"{path}: cannot read: {e.strerror or e}") from None
+    return loads(text, str(path), path.parent)

@@ -1,0 +1,450 @@
+"""``fcsjax fit`` and its experiment files (identification.experiment).
+
+The fast tests load experiment files and refuse bad ones before any compile (one line on stderr,
+exit 2, no output left); the write path is checked with the fit and the simulation replaced by
+stand-ins. One slow test fits a synthetic rig record end to end through the solver.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import types
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fcsjax import io
+from fcsjax.cli import main
+from fcsjax.signals import Constant, Sampled
+from fcsjax.system import ActiveActive, Rig, RigParams
+from identification.experiment import ExperimentError, load_experiments, load_rig_params
+
+PSI = 6894.757293168361
+
+
+def _record(n=101, dt=1e-3):
+    """A small single-actuator-looking record (SI), flat nowhere."""
+    ts = np.arange(n) * dt
+    return ts, {
+        "current_1": 1e-3 * np.sin(2 * np.pi * 20 * ts),
+        "xp_1": 2e-3 * (1 - np.cos(2 * np.pi * 10 * ts)),
+        "p_a_1": 1e7 + 2e6 * np.sin(2 * np.pi * 15 * ts),
+        "p_b_1": 1e7 - 2e6 * np.sin(2 * np.pi * 15 * ts),
+        "external_force": 100.0 * ts,
+        "current_2": -1e-3 * np.sin(2 * np.pi * 20 * ts),
+        "hinge_moment": 50.0 + 0 * ts,
+        "mode_1": 1.0 + 0 * ts,
+    }
+
+
+GOOD = """\
+[fit]
+method = "lm"
+max_iterations = 7
+rtol = 1e-6
+
+[parameters."actuator.fluid.bulk_modulus"]
+initial = "1.0 GPa"
+lower = "0.3 GPa"
+upper = "5 GPa"
+
+[[experiment]]
+name = "step"
+csv = "rec.csv"
+rig = "single-actuator"
+window = ["10 ms", "60 ms"]
+inputs = { current_1 = "current_1" }
+fit = { xp_1 = "0.01 mm", p_a_1 = "1 %" }
+[experiment.parameters]
+actuator.supply.pressure = "2000 psi"
+load.stiffness = "2e6 N/m"
+[experiment.local."actuator.lvdt.offset"]
+initial = "0 mm"
+lower = "-1 mm"
+upper = "1 mm"
+"""
+
+
+@pytest.fixture
+def folder(tmp_path):
+    ts, out = _record()
+    io.write_csv(tmp_path / "rec.csv", ts, out)
+    return tmp_path
+
+
+def _write(folder, text, name="exp.toml"):
+    p = folder / name
+    p.write_text(text)
+    return p
+
+
+# --------------------------------------------------------------------------------------------------
+# Loading a good file
+# --------------------------------------------------------------------------------------------------
+
+
+def test_good_file_loads_into_si_experiments(folder):
+    setup = load_experiments(_write(folder, GOOD))
+    assert setup.rig == "single-actuator" and setup.source.endswith("exp.toml")
+    assert (setup.options.method, setup.options.max_iterations, setup.options.rtol) == ("lm", 7, 1e-6)
+    (fp,) = setup.shared
+    assert fp.paths == ("actuator.fluid.bulk_modulus",)
+    assert (fp.initial, fp.lower, fp.upper) == pytest.approx((1e9, 3e8, 5e9))
+    assert setup.names() == ["actuator.fluid.bulk_modulus", "actuator.lvdt.offset@step"]
+    assert setup.units() == ["Pa", "m"]
+    (e,) = setup.experiments
+    assert isinstance(e.system, Rig) and e.name == "step"
+    # window applied: 10 ms .. 60 ms of a 1 ms record, both ends included
+    ts = np.asarray(e.ts)
+    assert ts.size == 51 and ts[0] == pytest.approx(0.010) and ts[-1] == pytest.approx(0.060)
+    ts_all, rec = io.read_csv(folder / "rec.csv")
+    mask = (ts_all >= 0.010 - 1e-12) & (ts_all <= 0.060 + 1e-12)
+    np.testing.assert_allclose(np.asarray(e.data["xp_1"]), rec["xp_1"][mask], rtol=1e-12)
+    assert sorted(e.data) == ["p_a_1", "xp_1"]
+    assert e.sigma["xp_1"] == pytest.approx(1e-5)
+    assert e.sigma["p_a_1"] == pytest.approx(0.01 * np.ptp(rec["p_a_1"][mask]))  # % of peak-to-peak in the window
+    # inputs: the current column in A over the whole record, the unnamed force zero
+    assert isinstance(e.inputs.current, Sampled)
+    np.testing.assert_allclose(np.asarray(e.inputs.current.values), rec["current_1"], rtol=1e-12)
+    assert np.asarray(e.inputs.current.times).size == 101
+    assert isinstance(e.inputs.force, Constant) and float(e.inputs.force.value) == 0.0
+    # overrides in SI, the rest defaults
+    assert float(e.params.actuator.supply.pressure) == pytest.approx(2000 * PSI)
+    assert float(e.params.load.stiffness) == 2e6
+    assert float(e.params.actuator.fluid.bulk_modulus) == RigParams().actuator.fluid.bulk_modulus
+    (lp,) = e.local
+    assert lp.paths == ("actuator.lvdt.offset",) and (lp.lower, lp.upper) == pytest.approx((-1e-3, 1e-3))
+
+
+def test_active_active_ties_both_actuators(folder):
+    text = GOOD.replace('rig = "single-actuator"', 'rig = "active-active"').replace(
+        'inputs = { current_1 = "current_1" }',
+        'inputs = { current_1 = "current_1", current_2 = "current_2", hinge_moment = "hinge_moment" }').replace(
+        'load.stiffness = "2e6 N/m"', 'surface.inertia = "3 kg m^2"')
+    text += '[parameters."surface.damping"]\ninitial = "60 N m s/rad"\nlower = "1 N m s/rad"\nupper = "500 N m s/rad"\n'
+    setup = load_experiments(_write(folder, text))
+    assert setup.rig == "active-active"
+    bulk, damping = setup.shared
+    assert bulk.paths == ("actuator_1.fluid.bulk_modulus", "actuator_2.fluid.bulk_modulus")
+    assert damping.paths == ("surface.damping",) and damping.initial == pytest.approx(60.0)
+    (e,) = setup.experiments
+    assert isinstance(e.system, ActiveActive)
+    assert e.local[0].paths == ("actuator_1.lvdt.offset", "actuator_2.lvdt.offset")
+    assert float(e.params.actuator_1.supply.pressure) == pytest.approx(2000 * PSI)
+    assert float(e.params.actuator_2.supply.pressure) == pytest.approx(2000 * PSI)
+    assert float(e.params.surface.inertia) == 3.0
+    assert all(isinstance(s, Sampled) for s in (*e.inputs.current, e.inputs.hinge_moment))
+    assert float(np.asarray(e.inputs.hinge_moment.values)[0]) == pytest.approx(50.0)
+    assert setup.with_estimates([2e9, 70.0]).actuator_2.fluid.bulk_modulus == 2e9
+
+
+def test_defaults_without_fit_table_or_window(folder):
+    text = GOOD.split("[parameters.")[0].replace("[fit]\nmethod = \"lm\"\nmax_iterations = 7\nrtol = 1e-6\n", "")
+    text += '[parameters."load.damping"]\ninitial = "900 N s/m"\nlower = "10 N s/m"\nupper = "1e5 N s/m"\n'
+    text += '[[experiment]]\ncsv = "rec.csv"\nrig = "single-actuator"\nfit = { x_load = "1 mm" }\n'
+    with pytest.raises(ExperimentError, match="has no column 'x_load'"):
+        load_experiments(_write(folder, text))
+    setup = load_experiments(_write(folder, text.replace("x_load", "xp_1")))
+    (e,) = setup.experiments
+    assert e.name == "experiment1" and np.asarray(e.ts).size == 101 and not e.local
+    assert setup.options.method == "lm" and setup.options.max_iterations == 50
+    assert isinstance(e.inputs.current, Constant)
+
+
+# --------------------------------------------------------------------------------------------------
+# Bad files: one line on stderr, exit 2, nothing written
+# --------------------------------------------------------------------------------------------------
+
+BAD = {
+    "malformed TOML": (lambda t: t.replace('method = "lm"', "method = lm"), "malformed TOML"),
+    "unknown top key": (lambda t: "colour = 1\n" + t, "colour: unknown key"),
+    "unknown experiment key": (lambda t: t.replace('name = "step"', 'name = "step"\nwindoww = 1'),
+                               "experiment.step.windoww: unknown key"),
+    "unknown fit key": (lambda t: t.replace("rtol = 1e-6", "tolerance = 1e-6"), "fit.tolerance: unknown key"),
+    "unknown method": (lambda t: t.replace('method = "lm"', 'method = "newton"'), "fit.method: 'newton' is not one"),
+    "bad max_iterations": (lambda t: t.replace("max_iterations = 7", "max_iterations = 0"), "fit.max_iterations"),
+    "unknown parameter key": (lambda t: t.replace('initial = "1.0 GPa"', 'initial = "1.0 GPa"\nstart = "1 GPa"'),
+                              'parameters."actuator.fluid.bulk_modulus".start: unknown key'),
+    "missing bound": (lambda t: t.replace('upper = "5 GPa"\n', ""),
+                      'parameters."actuator.fluid.bulk_modulus".upper: missing'),
+    "unknown parameter path": (lambda t: t.replace('"actuator.fluid.bulk_modulus"', '"actuator.fluid.bulk_modulous"'),
+                               "unknown parameter 'actuator.fluid.bulk_modulous': no 'bulk_modulous'"),
+    "unquoted dotted path": (lambda t: t.replace('[parameters."actuator.fluid.bulk_modulus"]',
+                                                 "[parameters.actuator.fluid.bulk_modulus]"), "quote a dotted path"),
+    "group, not parameter": (lambda t: t.replace('"actuator.fluid.bulk_modulus"', '"actuator.fluid"'),
+                             "is a group, not a parameter"),
+    "unknown override": (lambda t: t.replace("actuator.supply.pressure", "actuator.supply.presure"),
+                         "unknown parameter 'actuator.supply.presure'"),
+    "override without unit": (lambda t: t.replace('"2000 psi"', "2000"), "missing unit"),
+    "override bad group": (lambda t: t.replace('load.stiffness = "2e6 N/m"', 'surface.inertia = "1 kg m^2"'),
+                           "surface: not a parameter group of the single-actuator rig"),
+    "bounds inverted": (lambda t: t.replace('lower = "0.3 GPa"', 'lower = "6 GPa"'),
+                        "lower '6 GPa' must be below upper '5 GPa'"),
+    "initial outside": (lambda t: t.replace('initial = "1.0 GPa"', 'initial = "7 GPa"'),
+                        "initial: '7 GPa' is not strictly between"),
+    "initial on a bound": (lambda t: t.replace('initial = "1.0 GPa"', 'initial = "0.3 GPa"'), "not strictly between"),
+    "below physical bound": (lambda t: t.replace('lower = "0.3 GPa"', 'lower = "-1 GPa"'),
+                             "lower: '-1 GPa' is below the physical bound"),
+    "local bounds inverted": (lambda t: t.replace('lower = "-1 mm"', 'lower = "2 mm"'),
+                              'experiment.step.local."actuator.lvdt.offset": lower'),
+    "missing unit": (lambda t: t.replace('initial = "1.0 GPa"', "initial = 1.0e9"),
+                     "initial: 1000000000.0 has no unit"),
+    "missing unit in string": (lambda t: t.replace('initial = "1.0 GPa"', 'initial = "1e9"'), "'1e9' has no unit"),
+    "unknown unit": (lambda t: t.replace('initial = "1.0 GPa"', 'initial = "1.0 GPascal"'), "unknown unit 'GPascal'"),
+    "wrong dimension": (lambda t: t.replace('initial = "1.0 GPa"', 'initial = "1.0 mm"'),
+                        "initial: '1.0 mm': unit 'mm' is a length, expected a pressure"),
+    "fitted channel not in CSV": (lambda t: t.replace('p_a_1 = "1 %"', 'p_b_2 = "1 %"'),
+                                  "experiment.step.fit.p_b_2: unknown key"),
+    "fitted channel CSV lacks": (lambda t: t.replace('p_a_1 = "1 %"', 'force_1 = "1 %"'),
+                                 "experiment.step.fit.force_1:.*has no column 'force_1'"),
+    "no fitted channel": (lambda t: t.replace('fit = { xp_1 = "0.01 mm", p_a_1 = "1 %" }', "fit = {}"),
+                          "no fitted channels"),
+    "input column CSV lacks": (lambda t: t.replace('{ current_1 = "current_1" }', '{ current_1 = "i_valve" }'),
+                               "experiment.step.inputs.current_1:.*has no column 'i_valve'"),
+    "input of another rig": (lambda t: t.replace('{ current_1 = "current_1" }', '{ hinge_moment = "hinge_moment" }'),
+                             "experiment.step.inputs.hinge_moment: unknown key"),
+    "input of wrong dimension": (lambda t: t.replace('{ current_1 = "current_1" }', '{ current_1 = "xp_1" }'),
+                                 "column 'xp_1' is a length, input current_1 needs a current"),
+    "sigma zero": (lambda t: t.replace('xp_1 = "0.01 mm"', 'xp_1 = "0 mm"'), "experiment.step.fit.xp_1: sigma"),
+    "sigma negative": (lambda t: t.replace('xp_1 = "0.01 mm"', 'xp_1 = "-0.01 mm"'), "must be positive"),
+    "sigma % of a flat channel": (lambda t: t.replace('p_a_1 = "1 %"', 'mode_1 = "1 %"'),
+                                  "fit.mode_1: sigma '1 %' of the channel's peak-to-peak"),
+    "sigma without unit": (lambda t: t.replace('xp_1 = "0.01 mm"', "xp_1 = 0.01"), "0.01 has no unit"),
+    "sigma wrong dimension": (lambda t: t.replace('xp_1 = "0.01 mm"', 'xp_1 = "1 psi"'),
+                              "is a pressure, expected a length"),
+    "window too short": (lambda t: t.replace('["10 ms", "60 ms"]', '["10 ms", "18 ms"]'),
+                         "experiment.step.window: 9 samples .* at least 10"),
+    "window inverted": (lambda t: t.replace('["10 ms", "60 ms"]', '["60 ms", "10 ms"]'), "must be before end"),
+    "window without unit": (lambda t: t.replace('["10 ms", "60 ms"]', "[0.01, 0.06]"), "window: 0.01 has no unit"),
+    "window not a pair": (lambda t: t.replace('["10 ms", "60 ms"]', '["10 ms"]'), "expected \\[start, end\\]"),
+    "unknown rig": (lambda t: t.replace('rig = "single-actuator"', 'rig = "tri-actuator"'),
+                    "experiment.step.rig: 'tri-actuator' is not one of"),
+    "missing rig": (lambda t: t.replace('rig = "single-actuator"\n', ""), "experiment.step.rig: missing"),
+    "bad name": (lambda t: t.replace('name = "step"', 'name = "a/b"'), "experiment\\[1\\].name"),
+    "no experiments": (lambda t: t.split("[[experiment]]")[0], "experiment: no experiments"),
+    "missing CSV": (lambda t: t.replace('csv = "rec.csv"', 'csv = "nothere.csv"'),
+                    "experiment.step.csv: no such file .*nothere.csv"),
+}
+
+
+def _assert_refused(capsys, folder, argv, pattern, out):
+    import re
+
+    before = sorted(p.name for p in folder.iterdir())
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("fcsjax: error: "), err
+    assert re.search(pattern, lines[0]), (pattern, lines[0])
+    assert not out.exists()
+    assert sorted(p.name for p in folder.iterdir()) == before  # nothing left, not even a temporary folder
+    return lines[0]
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_experiment_file_is_one_line_and_writes_nothing(capsys, folder, case):
+    edit, pattern = BAD[case]
+    toml = _write(folder, edit(GOOD))
+    out = folder / "out"
+    line = _assert_refused(capsys, folder, ["fit", str(toml), "--out", str(out)], pattern, out)
+    if case != "missing CSV":
+        assert str(toml) in line  # names the file
+
+
+@pytest.mark.parametrize("content, pattern", [
+    ("time [s],xp_1 [mm],current_1 [mA]\n0,0,0\n0.001,nan,0\n", r"rec\.csv:3: column 'xp_1': nan is not a finite"),
+    ("time [s],xp_1 [mm],current_1 [mA]\n0,0,0\n0,1,0\n", r"rec\.csv:3: time 0.0 does not increase"),
+    ("time [s],xp_1 [furlong],current_1 [mA]\n0,0,0\n", r"rec\.csv:1: column 'xp_1': unknown unit 'furlong'"),
+    ("time [s],xp_1 [psi],current_1 [mA]\n0,0,0\n", r"rec\.csv:1: column 'xp_1': unit 'psi' is a pressure"),
+    ("time [s],xp_1,current_1 [mA]\n0,0,0\n", r"rec\.csv:1: column 2 header 'xp_1' is not 'name \[unit\]'"),
+])
+def test_bad_csv_passes_read_csv_message_through(capsys, folder, content, pattern):
+    (folder / "rec.csv").write_text(content)
+    toml = _write(folder, GOOD)
+    _assert_refused(capsys, folder, ["fit", str(toml), "--out", str(folder / "out")], pattern, folder / "out")
+
+
+def test_more_experiments_must_share_the_rig_and_have_distinct_names(capsys, folder):
+    second = GOOD[GOOD.index("[[experiment]]"):]
+    toml = _write(folder, GOOD + second)
+    _assert_refused(capsys, folder, ["fit", str(toml), "--out", str(folder / "o")], "'step' is used by another",
+                    folder / "o")
+    toml = _write(folder, GOOD + second.replace('"step"', '"two"').replace('"single-actuator"', '"active-active"')
+                  .replace('load.stiffness = "2e6 N/m"', ""))
+    _assert_refused(capsys, folder, ["fit", str(toml), "--out", str(folder / "o")],
+                    "experiment.two.rig: 'active-active' differs", folder / "o")
+
+
+def test_nothing_to_fit(capsys, folder):
+    text = GOOD.replace('[parameters."actuator.fluid.bulk_modulus"]\ninitial = "1.0 GPa"\nlower = "0.3 GPa"\n'
+                        'upper = "5 GPa"\n', "")
+    text = text.split("[experiment.local")[0]
+    toml = _write(folder, text)
+    _assert_refused(capsys, folder, ["fit", str(toml), "--out", str(folder / "o")], "nothing to fit", folder / "o")
+
+
+def test_bad_paths(capsys, folder, tmp_path):
+    toml = _write(folder, GOOD)
+    _assert_refused(capsys, folder, ["fit", str(folder / "none.toml"), "--out", str(folder / "o")],
+                    "none.toml: no such file", folder / "o")
+    _assert_refused(capsys, folder, ["fit", str(toml), "--out", str(folder / "no" / "o")], "does not exist",
+                    folder / "no" / "o")
+    (folder / "afile").write_text("x")
+    assert main(["fit", str(toml), "--out", str(folder / "afile")]) == 2
+    assert "exists and is not a folder" in capsys.readouterr().err
+    assert (folder / "afile").read_text() == "x"
+
+
+def test_traceback_flag_raises(folder):
+    toml = _write(folder, GOOD.replace('"1.0 GPa"', '"1.0 mm"'))
+    with pytest.raises(ExperimentError, match="expected a pressure"):
+        main(["fit", str(toml), "--out", str(folder / "o"), "--traceback"])
+
+
+# --------------------------------------------------------------------------------------------------
+# The write path, with the fit and the simulation replaced by stand-ins (no compile)
+# --------------------------------------------------------------------------------------------------
+
+
+def _fake_fit(experiments, shared, **kw):
+    from identification.fit import FitResult
+
+    everything = list(shared) + [fp for e in experiments for fp in e.local]
+    n = len(everything)
+    for it, c in enumerate([100.0, 10.0, 1.0]):
+        kw["progress"](it, c)
+    return FitResult(
+        names=[fp.name for fp in everything], estimates=np.array([1.4e9, 1e-4][:n]), initial=np.array(
+            [fp.initial for fp in everything]), std_errors=np.array([1e7, math.inf][:n]),
+        correlation=np.full((n, n), np.nan), cost_initial=100.0, cost_final=1.0, iterations=3, converged=True,
+        wall_s=0.1, history=[100.0, 10.0, 1.0], rms_residual={"step/xp_1": 1e-5, "step/p_a_1": 1e3},
+        residual_variance=1.01, n_residuals=102, stopped="cost changed less than rtol",
+        identifiability=["actuator.lvdt.offset@step is poorly determined (standard error inf against 0.0001)"])
+
+
+def _fake_simulate(params, inputs, ts, *, system=None, config=None):
+    n = np.asarray(ts).size
+    outputs = {c: jnp.zeros(n) + 1e-3 for c in io.CHANNELS}
+    return types.SimpleNamespace(outputs=outputs, ok=jnp.asarray(True))
+
+
+@pytest.fixture
+def stand_ins(monkeypatch):
+    import sys
+
+    import identification.fit
+
+    monkeypatch.setattr(identification.fit, "fit", _fake_fit)
+    monkeypatch.setattr(sys.modules["fcsjax.simulate"], "simulate", _fake_simulate)  # the module, not the function
+    monkeypatch.setenv("FCSJAX_CACHE_DIR", "")
+
+
+def test_writes_results_together(capsys, folder, stand_ins):
+    toml = _write(folder, GOOD)
+    out = folder / "results"
+    assert main(["fit", str(toml), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "fcsjax: fit: iteration 1 cost 1.000e+01" in printed
+    assert "actuator.fluid.bulk_modulus = 1.4e+09 +- 1e+07 Pa" in printed and "converged" in printed
+    assert "identifiability: actuator.lvdt.offset@step is poorly determined" in printed
+    assert sorted(p.name for p in out.iterdir()) == ["cost.png", "fit.json", "fit_step.png", "fitted_parameters.toml"]
+    assert sorted(p.name for p in folder.iterdir()) == ["exp.toml", "rec.csv", "results"]  # no temporary left
+    rep = json.loads((out / "fit.json").read_text())
+    for key in ("parameters", "correlation", "cost_initial", "cost_final", "iterations", "converged", "stopped",
+                "wall_s", "rms_residual", "residual_variance", "identifiability"):
+        assert key in rep
+    bm = rep["parameters"]["actuator.fluid.bulk_modulus"]
+    assert bm == {**bm, "estimate": 1.4e9, "unit": "Pa", "std_error": 1e7, "initial": 1e9}
+    assert rep["parameters"]["actuator.lvdt.offset@step"]["std_error"] is None  # inf -> null
+    assert rep["correlation"]["names"] == ["actuator.fluid.bulk_modulus", "actuator.lvdt.offset@step"]
+    assert rep["correlation"]["matrix"] == [[None, None], [None, None]]
+    assert rep["rms_residual"]["step/xp_1"] == 1e-5
+    assert (out / "fit_step.png").read_bytes()[:4] == b"\x89PNG"
+    fitted = load_rig_params(out / "fitted_parameters.toml")
+    assert float(fitted.actuator.fluid.bulk_modulus) == 1.4e9
+    assert float(fitted.load.stiffness) == 2e6  # the overrides all experiments agree on
+    assert float(fitted.actuator.supply.pressure) == pytest.approx(2000 * PSI)
+    assert float(fitted.actuator.lvdt.offset) == 0.0  # a local estimate is the experiment's own
+    # again into the existing folder: files replaced
+    assert main(["fit", str(toml), "--out", str(out)]) == 0
+    assert sorted(p.name for p in folder.iterdir()) == ["exp.toml", "rec.csv", "results"]
+
+
+def test_failure_while_writing_leaves_nothing(capsys, folder, stand_ins, monkeypatch):
+    import fcsjax.cli
+
+    def broken(path, history):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(fcsjax.cli, "_plot_cost", broken)
+    toml = _write(folder, GOOD)
+    assert main(["fit", str(toml), "--out", str(folder / "results")]) == 2
+    assert capsys.readouterr().err.strip() == "fcsjax: error: disk full"
+    assert sorted(p.name for p in folder.iterdir()) == ["exp.toml", "rec.csv"]
+
+
+def test_help_lists_fit(capsys):
+    assert main(["fit", "--help"]) == 0
+    assert "EXPERIMENT.toml" in capsys.readouterr().out
+
+
+# --------------------------------------------------------------------------------------------------
+# End to end (slow: compiles the forward-mode Jacobian of the rig simulation)
+# --------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_fit_recovers_a_synthetic_rig_record(tmp_path, capsys):
+    from fcsjax import params as fparams
+    from fcsjax.params import get, replace
+    from fcsjax.signals import Chirp, Step, Sum
+    from fcsjax.simulate import SolverConfig
+    from fcsjax.system import RigInputs
+    from identification.fit import Experiment, simulate_experiment
+
+    truth = replace(RigParams(), "load.stiffness", 2e6)
+    ts = jnp.linspace(0.0, 0.15, 601)  # 0.25 ms
+    inputs = RigInputs(current=Sum((Step(0.01, 1e-3), Chirp(amplitude=1.5e-3, f0=10.0, f1=300.0, duration=0.1,
+                                                            start=0.04))))
+    tr = simulate_experiment(Experiment(Rig(), truth, inputs, ts, {}, {}), truth, SolverConfig(adjoint="forward"))
+    assert bool(tr.ok)
+    rng = np.random.default_rng(7)
+    record = {c: np.asarray(v) for c, v in tr.outputs.items()}
+    for c in ("xp_1", "p_a_1", "p_b_1"):
+        record[c] = record[c] + 0.01 * np.ptp(record[c]) * rng.normal(size=record[c].shape)
+    io.write_csv(tmp_path / "chirp.csv", np.asarray(ts), record)
+
+    paths = ["actuator.fluid.bulk_modulus", "actuator.ehsv.area_gradient"]
+    si = {"actuator.fluid.bulk_modulus": "Pa", "actuator.ehsv.area_gradient": "m"}
+    text = "[fit]\nmax_iterations = 40\n\n"
+    for p in paths:
+        v = get(truth, p)
+        text += (f'[parameters."{p}"]\ninitial = "{1.3 * v!r} {si[p]}"\nlower = "{0.2 * v!r} {si[p]}"\n'
+                 f'upper = "{5 * v!r} {si[p]}"\n\n')
+    text += ('[[experiment]]\nname = "chirp"\ncsv = "chirp.csv"\nrig = "single-actuator"\n'
+             'inputs = { current_1 = "current_1" }\nfit = { xp_1 = "1 %", p_a_1 = "1 %", p_b_1 = "1 %" }\n'
+             '[experiment.parameters]\nload.stiffness = "2e6 N/m"\n')
+    toml = tmp_path / "exp.toml"
+    toml.write_text(text)
+    out = tmp_path / "fit"
+    assert main(["fit", str(toml), "--out", str(out)]) == 0, capsys.readouterr().err
+    printed = capsys.readouterr().out
+    assert "fcsjax: fit: iteration 0 cost" in printed
+    rep = json.loads((out / "fit.json").read_text())
+    assert rep["converged"] and rep["cost_final"] < 0.2 * rep["cost_initial"]
+    for p in paths:
+        entry, tv = rep["parameters"][p], get(truth, p)
+        assert abs(entry["estimate"] - tv) <= 0.03 * tv, (p, entry, tv)
+        assert entry["unit"] == si[p] and entry["std_error"] > 0
+    assert set(rep["rms_residual"]) == {"chirp/xp_1", "chirp/p_a_1", "chirp/p_b_1"}
+    assert sorted(p.name for p in out.iterdir()) == ["cost.png", "fit.json", "fit_chirp.png", "fitted_parameters.toml"]
+    fitted = load_rig_params(out / "fitted_parameters.toml")
+    for p in paths:
+        assert float(get(fitted, p)) == pytest.approx(rep["parameters"][p]["estimate"], rel=1e-12)
+    assert float(fitted.load.stiffness) == 2e6
+    back = fparams.load(out / "fitted_parameters.toml", RigParams())
+    for p in paths:
+        assert float(get(back, p)) == pytest.approx(rep["parameters"][p]["estimate"], rel=1e-12)
