@@ -198,13 +198,7 @@ def _cmd_paper(args) -> int:
     from .params import load
 
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise OSError(f"cannot write {args.out}: it exists and is not a folder")
-    parent = out.resolve().parent
-    if not parent.is_dir():
-        raise OSError(f"cannot write {args.out}: folder {str(parent)!r} does not exist")
-    if not os.access(parent, os.W_OK | os.X_OK) or (out.is_dir() and not os.access(out, os.W_OK | os.X_OK)):
-        raise OSError(f"cannot write {args.out}: not writable")
+    _check_output_folder(out, args.out)
     params = load(args.parameters) if args.parameters else None
 
     enable_compilation_cache()
