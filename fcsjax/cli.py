@@ -232,30 +232,13 @@ def _check_output_folder(out: Path, arg: str) -> None:
         raise OSError(f"cannot write {arg}: not writable")
 
 
-def _finite_or_none(x):
-    """JSON-ready: floats (non-finite as None), lists and dicts of them, numpy scalars and arrays."""
-    if isinstance(x, dict):
-        return {str(k): _finite_or_none(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_finite_or_none(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _finite_or_none(x.tolist())
-    if isinstance(x, (bool, np.bool_)):
-        return bool(x)
-    if isinstance(x, (int, np.integer)):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        return float(x) if np.isfinite(x) else None
-    return x
-
-
 def _fit_json(setup, res, names, unit_list) -> dict:
     fitted = setup.fitted()
     parameters = {}
     for k, (name, fp, unit) in enumerate(zip(names, fitted, unit_list)):
         parameters[name] = dict(estimate=res.estimates[k], unit=unit, std_error=res.std_errors[k],
                                 initial=res.initial[k], lower=fp.lower, upper=fp.upper, paths=list(fp.paths))
-    return _finite_or_none(dict(
+    return io.jsonable(dict(
         source=setup.source, rig=setup.rig, method=setup.options.method, parameters=parameters,
         correlation=dict(names=names, matrix=np.asarray(res.correlation)),
         cost_initial=res.cost_initial, cost_final=res.cost_final, iterations=res.iterations, converged=res.converged,
@@ -343,9 +326,8 @@ def _cmd_fit(args) -> int:
 
     import jax
 
-    from identification.fit import fit
+    from identification.fit import fit, with_values
 
-    from .params import replace
     from .simulate import SolverConfig, simulate
 
     enable_compilation_cache()
@@ -356,11 +338,8 @@ def _cmd_fit(args) -> int:
         fitted_outputs = []
         k = len(setup.shared)
         for e in setup.experiments:
-            p = e.params
             values = list(res.estimates[: len(setup.shared)]) + list(res.estimates[k:k + len(e.local)])
-            for fp, v in zip(list(setup.shared) + list(e.local), values):
-                for path in fp.paths:
-                    p = replace(p, path, float(v))
+            p = with_values(e.params, list(setup.shared) + list(e.local), [float(v) for v in values])
             k += len(e.local)
             tr = simulate(p, e.inputs, e.ts, system=e.system, config=SolverConfig())
             jax.block_until_ready(tr.outputs)

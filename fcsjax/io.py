@@ -283,3 +283,20 @@ def write_outputs(ts, outputs, csv=None, png=None, title: str | None = None) -> 
     with atomic_paths(*[p for p, _ in jobs]) as temps:
         for (_, write), tmp in zip(jobs, temps):
             write(tmp)
+
+
+def jsonable(x):
+    """JSON-ready: floats (non-finite as None), lists and dicts of them, numpy scalars and arrays."""
+    if isinstance(x, dict):
+        return {str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return jsonable(x.tolist())
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
+    if isinstance(x, (int, np.integer)):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        return float(x) if np.isfinite(x) else None
+    return x

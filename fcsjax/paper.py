@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import analysis
+from . import analysis, io
 from .closed_loop import ClosedLoop, ClosedLoopInputs, simulate_closed_loop, samples
 from .linear import linearise
 from .params import Params, as_arrays, get, replace
@@ -362,20 +362,6 @@ def _notes(m: dict, fa: dict, loop: ClosedLoop) -> list[str]:
     ]
 
 
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.floating, float)):
-        return None if not math.isfinite(float(x)) else float(x)
-    if isinstance(x, (np.integer, int)) and not isinstance(x, bool):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
-
-
 def run(out: str | Path, *, params: Params | None = None, quick: bool = False, progress=print) -> dict:
     """Compute everything and write ``out/metrics.json``, ``out/report.md`` and the figures.
 
@@ -394,7 +380,7 @@ def run(out: str | Path, *, params: Params | None = None, quick: bool = False, p
     try:
         figures = report.write_figures(results, tmp)
         report.write_report(results, tmp, figures)
-        (tmp / "metrics.json").write_text(json.dumps(_jsonable(results["metrics"]), indent=2) + "\n")
+        (tmp / "metrics.json").write_text(json.dumps(io.jsonable(results["metrics"]), indent=2) + "\n")
         out.mkdir(exist_ok=True)
         for f in tmp.iterdir():
             os.replace(f, out / f.name)

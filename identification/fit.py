@@ -103,7 +103,8 @@ class Experiment(eqx.Module):
         return sorted(self.data)
 
 
-def _with_values(params, fit_params, values):
+def with_values(params, fit_params, values):
+    """``params`` with each FitParameter's paths set to its value."""
     for fp, v in zip(fit_params, values):
         for path in fp.paths:
             params = replace(params, path, v)
@@ -135,7 +136,7 @@ def residual_function(experiments, shared, config: SolverConfig) -> Callable:
         rs, ok = [], jnp.asarray(True)
         for e, idx in zip(experiments, layout):
             fps = [everything[j] for j in idx]
-            tr = simulate_experiment(e, _with_values(e.params, fps, [x[j] for j in idx]), config)
+            tr = simulate_experiment(e, with_values(e.params, fps, [x[j] for j in idx]), config)
             ok = ok & tr.ok
             for c in e.channels():
                 rs.append((tr.outputs[c] - e.data[c]) / e.sigma[c])
