@@ -170,28 +170,10 @@ class _Reader:
 
     def quantity(self, key: str, raw, si_unit: str, example_unit: str) -> float:
         """An SI value from ``"2 mA"``; refuses a missing or mis-dimensioned unit and non-finite values."""
-        dimensional = units.dimension(si_unit) != units.dimension("1")
-        hint = f"e.g. '{_example(raw)} {example_unit}'"
-        if isinstance(raw, bool) or not isinstance(raw, (int, float, str)):
-            raise self.error(key, f"expected a value with a unit such as '1 {example_unit}', got {_describe(raw)}")
-        if isinstance(raw, (int, float)):
-            if dimensional:
-                raise self.error(key, f"{raw!r} has no unit, write {hint}")
-            value = float(raw)
-        else:
-            try:
-                number, unit = units.parse_quantity(raw)
-            except units.UnitError as e:
-                raise self.error(key, str(e)) from None
-            if not unit and dimensional:
-                raise self.error(key, f"{raw!r} has no unit, write {hint}")
-            try:
-                value = float(units.to_si(number, unit or "1", si_unit))
-            except units.UnitError as e:
-                raise self.error(key, f"{raw!r}: {e}") from None
-        if not math.isfinite(value):
-            raise self.error(key, f"{raw!r} is not a finite value")
-        return value
+        try:
+            return units.toml_quantity(raw, si_unit, example_unit)
+        except units.UnitError as e:
+            raise self.error(key, str(e)) from None
 
     def kind(self, key: str, raw, kind: str) -> float:
         return self.quantity(key, raw, *_KINDS[kind])
@@ -201,18 +183,7 @@ def _join(prefix: str, key: str) -> str:
     return f"{prefix}.{key}" if prefix else key
 
 
-def _describe(raw) -> str:
-    if isinstance(raw, dict):
-        return "a table"
-    if isinstance(raw, list):
-        return "an array"
-    return f"{type(raw).__name__} {raw!r}"
-
-
-def _example(raw) -> str:
-    if isinstance(raw, (int, float)) and not isinstance(raw, bool):
-        return f"{raw}"
-    return "1"
+_describe = units.describe_toml
 
 
 # --------------------------------------------------------------------------------------------------

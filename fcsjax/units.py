@@ -139,3 +139,37 @@ def parse_quantity(text: str) -> tuple[float, str]:
     if not m:
         raise UnitError(f"{text!r} is not a number followed by a unit (e.g. '3000 psi')")
     return float(m.group(1)), m.group(2).strip()
+
+
+def describe_toml(raw) -> str:
+    """How a TOML value reads in an error message: ``a table``, ``an array``, or its type and value."""
+    if isinstance(raw, dict):
+        return "a table"
+    if isinstance(raw, list):
+        return "an array"
+    return f"{type(raw).__name__} {raw!r}"
+
+
+def toml_quantity(raw, si_unit: str, example_unit: str | None = None) -> float:
+    """The value in ``si_unit`` of a TOML value: ``"2 mA"``, or a bare number where ``si_unit`` is
+    dimensionless. Raises UnitError (a one-line message, without the key) for another type, a missing,
+    unknown or mis-dimensioned unit, or a non-finite value; ``example_unit`` is the unit its hints name."""
+    example_unit = example_unit or si_unit
+    dimensional = dimension(si_unit) != dimension("1")
+    if isinstance(raw, bool) or not isinstance(raw, (int, float, str)):
+        raise UnitError(f"expected a value with a unit such as '1 {example_unit}', got {describe_toml(raw)}")
+    if isinstance(raw, (int, float)):
+        if dimensional:
+            raise UnitError(f"{raw!r} has no unit, write e.g. '{raw} {example_unit}'")
+        value = float(raw)
+    else:
+        number, unit = parse_quantity(raw)
+        if not unit and dimensional:
+            raise UnitError(f"{raw!r} has no unit, write e.g. '{number:g} {example_unit}'")
+        try:
+            value = float(to_si(number, unit or "1", si_unit))
+        except UnitError as e:
+            raise UnitError(f"{raw!r}: {e}") from None
+    if not math.isfinite(value):
+        raise UnitError(f"{raw!r} is not a finite value")
+    return value

@@ -175,12 +175,7 @@ class Setup:
 # --------------------------------------------------------------------------------------------------
 
 
-def _describe(raw) -> str:
-    if isinstance(raw, dict):
-        return "a table"
-    if isinstance(raw, list):
-        return "an array"
-    return f"{type(raw).__name__} {raw!r}"
+_describe = units.describe_toml
 
 
 def _join(prefix: str, key: str) -> str:
@@ -219,27 +214,10 @@ class _Reader:
 
     def quantity(self, key: str, raw, si_unit: str) -> float:
         """An SI value from ``"2 mA"``: refuses a missing, unknown or mis-dimensioned unit, non-finite values."""
-        dimensional = units.dimension(si_unit) != units.dimension("1")
-        if isinstance(raw, bool) or not isinstance(raw, (int, float, str)):
-            raise self.error(key, f"expected a value with a unit such as '1 {si_unit}', got {_describe(raw)}")
-        if isinstance(raw, (int, float)):
-            if dimensional:
-                raise self.error(key, f"{raw!r} has no unit, write e.g. '{raw} {si_unit}'")
-            value = float(raw)
-        else:
-            try:
-                number, unit = units.parse_quantity(raw)
-            except units.UnitError as e:
-                raise self.error(key, str(e)) from None
-            if not unit and dimensional:
-                raise self.error(key, f"{raw!r} has no unit, write e.g. '{raw} {si_unit}'")
-            try:
-                value = float(units.to_si(number, unit or "1", si_unit))
-            except units.UnitError as e:
-                raise self.error(key, f"{raw!r}: {e}") from None
-        if not math.isfinite(value):
-            raise self.error(key, f"{raw!r} is not a finite value")
-        return value
+        try:
+            return units.toml_quantity(raw, si_unit)
+        except units.UnitError as e:
+            raise self.error(key, str(e)) from None
 
 
 # --------------------------------------------------------------------------------------------------
