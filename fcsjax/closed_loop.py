@@ -86,8 +86,9 @@ class ClosedLoop(eqx.Module):
     """The closed active-active system. ``sample_rate`` (Hz) is the lanes' frame rate.
 
     1 kHz: actuator control electronics close the ram loop at 1 to 2 kHz; 1 kHz is 10x the 100 Hz of
-    the force-fight analysis and 12x the pilot stage's 79.8 Hz, and its hold and sample delay (0.5 +
-    up to 1 ms) cost 5 to 8 deg of phase at the loop's 7 Hz crossover.
+    the force-fight analysis and 12x the pilot stage's 79.8 Hz, and the hold's half-period delay
+    (0.5 ms) costs 360 f T / 2: 0.65 deg at the loop's 3.6 Hz gain crossover, 9 deg at its 50 Hz
+    phase crossover.
     ``max_steps_per_sample`` bounds the solver's steps within one period.
     """
 

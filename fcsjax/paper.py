@@ -36,7 +36,7 @@ PSI = 6894.757293168361
 DEG = math.pi / 180.0
 
 # The closed loop's solver tolerance: against rtol 1e-8 on the 1.5 s +15 deg step, 2e-4 deg of surface,
-# 7 N of lug force and 0.2 psi (benchmarks/run.py); 1e-6 takes 3x the steps for 1e-4 deg.
+# 7 N of lug force and 0.2 psi (a tolerance sweep on that step); 1e-6 takes 3.3x the steps for 1e-4 deg.
 CONFIG = SolverConfig(rtol=1e-5, atol=1e-5)
 
 T_STEP = 0.1  # s, the command steps here (the loop sits at its trim before)

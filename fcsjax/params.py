@@ -232,7 +232,7 @@ class Controller(eqx.Module):
     # together to the paper's Section 4 (every figure of MODEL.md's table; `fcsjax paper` reports them).
     kp: float = param(2.76, "A/m", "proportional gain, 2.76 mA per mm of ram error (calibrated)", lo=0.0, strict=False)
     ki: float = param(14.2, "A/m/s", "integral gain: PI zero at ki/kp = 5.1 rad/s (calibrated)", lo=0.0, strict=False)
-    kd: float = param(4.6e-3, "A s/m", "derivative gain: a little lead at the 5 Hz crossover (calibrated)", lo=0.0, strict=False)
+    kd: float = param(4.6e-3, "A s/m", "derivative gain: a little lead near the crossover (calibrated)", lo=0.0, strict=False)
     derivative_filter: float = param(3.7e-3, "s", "time constant of the derivative's low-pass (calibrated)", lo=0.0)
     integrator_limit: float = param(
         1.78e-3, "A", "integrator clamp: 18 % of rated, covers null bias and load leakage, bounds the overshoot after "
