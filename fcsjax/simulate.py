@@ -27,6 +27,7 @@ from jax.flatten_util import ravel_pytree
 
 from .params import as_arrays
 from .rosenbrock import Rodas3
+from .signals import max_step
 from .system import ActiveActive
 
 
@@ -124,8 +125,13 @@ def solve_segment(system, params, inputs, y0, t0, t1, saveat, config: SolverConf
         return ravel_pytree(field(t, unravel(z), args))[0]
 
     jumps = jnp.sort(system.jump_times(inputs))
+    # The step never exceeds what the inputs need to be resolved (fcsjax.signals: max_step), so that
+    # the solver cannot step over an input the state has not yet responded to.
+    dtmax = max_step(inputs)
+    if config.dtmax is not None:
+        dtmax = jnp.minimum(dtmax, config.dtmax)
     controller = diffrax.PIDController(rtol=config.rtol, atol=config.atol, pcoeff=0.3, icoeff=0.3,
-                                       dtmax=config.dtmax)
+                                       dtmax=dtmax)
     if jumps.shape[0]:
         controller = diffrax.ClipStepSizeController(controller, jump_ts=jumps)
     sol = diffrax.diffeqsolve(
