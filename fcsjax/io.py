@@ -6,7 +6,8 @@ its CSV column name and display unit, the units the test bench records in::
     time [s], theta_s [deg], omega_s [deg/s], hinge_moment [N m], force_fight [N],
     current_1 [mA], xp_1 [mm], vp_1 [mm/s], xv_1 [mm], p_a_1 [psi], p_b_1 [psi], p_supply_1 [psi],
     p_inlet_1 [psi], p_return_1 [psi], q_supply_1 [gpm], q_return_1 [gpm], force_1 [N], mode_1 [1],
-    ... the same for actuator 2 ..., x_load [mm], external_force [N]  (the rig's extras)
+    ... the same for actuator 2 ..., x_load [mm], external_force [N]  (the rig's extras),
+    theta_cmd [deg], theta_ref [deg], ram_cmd_k [mm], lvdt_k [mm], error_k [mm]  (the closed loop's)
 
 All conversions go through :mod:`fcsjax.units`. Every writer is atomic: it writes a temporary file
 in the target's folder and renames it onto the target, so a failure never leaves a half-written file.
@@ -73,13 +74,20 @@ def _table() -> dict[str, Channel]:
     rows += [
         ("x_load", "m", "mm", "rig load position"),
         ("external_force", "N", "N", "external force on the rig load"),
+        # the closed loop's own signals (fcsjax.closed_loop), at its sample instants
+        ("theta_cmd", "rad", "deg", "surface position command"),
+        ("theta_ref", "rad", "deg", "command after the rate and position limits"),
     ]
+    for k in (1, 2):
+        rows += [(f"ram_cmd_{k}", "m", "mm", f"lane {k} ram position command"),
+                 (f"lvdt_{k}", "m", "mm", f"lane {k} measured ram position (after the ADC)"),
+                 (f"error_{k}", "m", "mm", f"lane {k} ram position error")]
     return {n: Channel(n, si, u, d) for n, si, u, d in rows}
 
 
 TIME = Channel("time", "s", "s", "time")
 CHANNELS: dict[str, Channel] = _table()
-"""Every output name of ActiveActive.outputs and Rig.outputs, in column order."""
+"""Every output name of ActiveActive.outputs, Rig.outputs and the closed loop's, in column order."""
 
 
 def columns(outputs) -> list[Channel]:

@@ -6,7 +6,8 @@ overrides::
     [simulation]
     duration = "1.5 s"
     sample_time = "1 ms"          # spacing of the saved outputs
-    rig = "active-active"         # or "single-actuator" (one actuator on a mass/spring test rig)
+    rig = "active-active"         # or "single-actuator" (one actuator on a mass/spring test rig), or
+    #                             # "closed-loop" (the surface with both position loops closed)
     # description = "..."         # optional, shown in the plot title
     # parameters = "params.toml"  # optional base parameter file (the params TOML form), relative
     #                             # to this file; [parameters] below overrides it
@@ -19,10 +20,11 @@ overrides::
     type = "sine"
     amplitude = "2 mA"
     frequency = "1 Hz"
-    [inputs.hinge_moment]         # active-active only (a torque: "N m", "lbf in")
+    [inputs.hinge_moment]         # active-active and closed-loop (a torque: "N m", "lbf in")
     type = "constant"
     value = "500 N m"
     # [inputs.external_force]     # single-actuator only (a force: "N", "kN", "lbf")
+    # [inputs.theta_cmd]          # closed-loop only, instead of the currents (an angle: "deg", "rad")
 
     [failures]                    # onset times; a failure may be "never"
     hydraulic_loss_1 = "0.8 s"    # also hydraulic_loss_2, electrical_loss_1/2, spool_jam_1/2, transition
@@ -30,8 +32,18 @@ overrides::
     [parameters.actuator.fluid]   # overrides in the params TOML form (fcsjax.params)
     bulk_modulus = "1.2 GPa"      # the rig has [parameters.actuator.*] and [parameters.load]
 
+    [noise]                       # optional: sensor noise added to the written record
+    seed = 1                      # integer; the same seed gives the same noise
+    xp_1 = "0.005 mm"             # per output: a standard deviation in a unit of the channel's
+    p_a_1 = "1 %"                 # dimension, or a percentage of its peak-to-peak over the record
+
     [solver]                      # optional: method, rtol, atol, max_steps, dtmax
     max_steps = 50000
+
+The closed loop (``rig = "closed-loop"``) runs both actuators' flight control lanes at their sample
+rate (1 kHz) from the trim at t = 0 (:func:`fcsjax.simulate_closed_loop`); its outputs add the
+command and each lane's signals (``theta_cmd``, ``theta_ref``, ``ram_cmd_k``, ``lvdt_k``, ``error_k``)
+and its ``sample_time`` is a multiple of the loop's period.
 
 Signals and their keys (required first, then optional with default 0):
 
@@ -39,9 +51,15 @@ Signals and their keys (required first, then optional with default 0):
 * ``step``: time, after; before
 * ``sine``: amplitude, frequency; offset, start  (``offset`` applies before ``start`` too)
 * ``chirp``: amplitude, f0, f1, duration; start, offset
+* ``multisine``: amplitude (of each component), f0, f1; components (default 8), start, offset;
+  evenly spaced frequencies with Schroeder phases (:class:`fcsjax.signals.Multisine`)
 
 An input given as a plain string (``hinge_moment = "500 N m"``) is a constant; an input not given
 is zero. Every problem raises :class:`ScenarioError`, one line naming the file and the key.
+
+Noise is measurement noise: it is added to the outputs that ``fcsjax simulate`` writes (Gaussian,
+independent per sample, from ``numpy.random.default_rng(seed)``), never to the model's own states, so
+a noisy record is what a bench's sensors would log of the noise-free motion.
 """
 
 from __future__ import annotations
@@ -52,11 +70,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import equinox as eqx
+import jax
 import numpy as np
 
+from . import io as _io
 from . import params as _params
 from . import units
-from .signals import NEVER, Chirp, Constant, Failures, Sine, Step
+from .signals import NEVER, Chirp, Constant, Failures, Multisine, Sine, Step
+from .closed_loop import ClosedLoop, ClosedLoopInputs, simulate_closed_loop
 from .simulate import SolverConfig, simulate
 from .system import ActiveActive, PlantInputs, Rig, RigInputs, RigParams
 
@@ -71,8 +93,21 @@ class ScenarioParameterError(ScenarioError, _params.ParameterError):
 
 ACTIVE_ACTIVE = "active-active"
 SINGLE_ACTUATOR = "single-actuator"
-RIGS = (ACTIVE_ACTIVE, SINGLE_ACTUATOR)
+CLOSED_LOOP = "closed-loop"
+RIGS = (ACTIVE_ACTIVE, SINGLE_ACTUATOR, CLOSED_LOOP)
 MAX_SAMPLES = 10_000_000
+MAX_COMPONENTS = 1000
+
+_RIG_OUTPUTS = ("current_1", "xp_1", "vp_1", "xv_1", "p_a_1", "p_b_1", "p_supply_1", "p_inlet_1", "p_return_1",
+                "q_supply_1", "q_return_1", "force_1", "mode_1", "x_load", "external_force")
+_LOOP_OUTPUTS = ("theta_cmd", "theta_ref", "ram_cmd_1", "lvdt_1", "error_1", "ram_cmd_2", "lvdt_2", "error_2")
+_PLANT_OUTPUTS = tuple(n for n in _io.CHANNELS if n not in ("x_load", "external_force") + _LOOP_OUTPUTS)
+OUTPUTS = {
+    SINGLE_ACTUATOR: _RIG_OUTPUTS,
+    ACTIVE_ACTIVE: _PLANT_OUTPUTS,
+    CLOSED_LOOP: _PLANT_OUTPUTS + _LOOP_OUTPUTS,
+}
+"""The outputs (:data:`fcsjax.io.CHANNELS` names) that each rig's simulation gives."""
 
 DEFAULT_SOURCE = "<default scenario>"
 DEFAULT_SCENARIO_TOML = """\
@@ -107,14 +142,15 @@ after = "2000 N m"
 class Scenario:
     """A loaded scenario. Unpacks as ``system, params, inputs, ts = scenario``."""
 
-    system: Any  # ActiveActive() or Rig()
+    system: Any  # ActiveActive(), Rig() or ClosedLoop()
     params: Any  # Params or RigParams
-    inputs: Any  # PlantInputs or RigInputs
+    inputs: Any  # PlantInputs, RigInputs or ClosedLoopInputs
     ts: np.ndarray  # s, output times
     rig: str = ACTIVE_ACTIVE
     config: SolverConfig = field(default_factory=SolverConfig)
     source: str = DEFAULT_SOURCE
     description: str = ""
+    noise: "Noise" = field(default_factory=lambda: Noise())  # measurement noise of the written record
 
     def __iter__(self):
         return iter((self.system, self.params, self.inputs, self.ts))
@@ -124,8 +160,19 @@ class Scenario:
         return float(self.ts[-1] - self.ts[0])
 
     def simulate(self):
-        """Run it: :func:`fcsjax.simulate.simulate` with this scenario's system, inputs and solver."""
-        return simulate(self.params, self.inputs, self.ts, system=self.system, config=self.config)
+        """Run it: :func:`fcsjax.simulate.simulate` with this scenario's system, inputs and solver (for
+        the closed loop :func:`fcsjax.closed_loop.simulate_closed_loop`, kept at the output times)."""
+        if self.rig != CLOSED_LOOP:
+            return simulate(self.params, self.inputs, self.ts, system=self.system, config=self.config)
+        tr = simulate_closed_loop(self.params, self.inputs, self.duration, loop=self.system, config=self.config)
+        stride = _stride(self.system, self.ts)
+        keep = lambda x: x[::stride]  # noqa: E731
+        return eqx.tree_at(lambda t: (t.ts, t.states, t.outputs), tr,
+                           (keep(tr.ts), jax.tree.map(keep, tr.states), {k: keep(v) for k, v in tr.outputs.items()}))
+
+
+def _stride(loop: ClosedLoop, ts) -> int:
+    return int(round(float(ts[1] - ts[0]) * loop.sample_rate)) if len(ts) > 1 else 1
 
 
 # --------------------------------------------------------------------------------------------------
@@ -136,6 +183,7 @@ class Scenario:
 _KINDS = {
     "time": ("s", "s"),
     "frequency": ("Hz", "Hz"),
+    "angle": ("rad", "deg"),
     "current": ("A", "mA"),
     "torque": ("N m", "N m"),
     "force": ("N", "N"),
@@ -198,11 +246,14 @@ _SIGNALS = {
              ("amplitude", "frequency")),
     "chirp": (Chirp, {"amplitude": None, "f0": "frequency", "f1": "frequency", "duration": "time", "start": "time",
                       "offset": None}, ("amplitude", "f0", "f1", "duration")),
+    "multisine": (Multisine, {"amplitude": None, "f0": "frequency", "f1": "frequency", "components": "count",
+                              "start": "time", "offset": None}, ("amplitude", "f0", "f1")),
 }
 
 _INPUTS = {
     ACTIVE_ACTIVE: {"current_1": "current", "current_2": "current", "hinge_moment": "torque"},
     SINGLE_ACTUATOR: {"current_1": "current", "external_force": "force"},
+    CLOSED_LOOP: {"theta_cmd": "angle", "hinge_moment": "torque"},
 }
 
 
@@ -217,17 +268,84 @@ def _signal(r: _Reader, key: str, raw, kind: str):
     typ = r.string(_join(key, "type"), raw["type"], tuple(_SIGNALS))
     cls, fields, required = _SIGNALS[typ]
     r.table(key, raw, ("type", *fields), required)
-    values = {name: r.kind(_join(key, name), raw[name], fkind or kind) for name, fkind in fields.items() if name in raw}
+    values = {name: _count(r, _join(key, name), raw[name]) if fkind == "count" else
+              r.kind(_join(key, name), raw[name], fkind or kind) for name, fkind in fields.items() if name in raw}
     for name in ("frequency", "f0", "f1"):
         if name in values and values[name] < 0:
             raise r.error(_join(key, name), f"{raw[name]!r}: a frequency must not be negative")
     if typ == "chirp" and values["duration"] <= 0:
         raise r.error(_join(key, "duration"), f"{raw['duration']!r}: must be positive")
+    if typ == "multisine":
+        if values["f0"] <= 0 or values["f1"] < values["f0"]:
+            raise r.error(key, f"f0 = {raw['f0']!r}, f1 = {raw['f1']!r}: need 0 < f0 <= f1")
     return cls(**values)
 
 
+def _count(r: _Reader, key: str, raw) -> int:
+    if isinstance(raw, bool) or not isinstance(raw, int) or not 1 <= raw <= MAX_COMPONENTS:
+        raise r.error(key, f"expected an integer from 1 to {MAX_COMPONENTS}, got {_describe(raw)}")
+    return raw
+
+
+# --------------------------------------------------------------------------------------------------
+# Noise
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Noise:
+    """Measurement noise of a record: per output, ``(sigma, relative)`` (SI, or a fraction of the
+    channel's peak-to-peak when ``relative``), and the generator's seed."""
+
+    seed: int = 0
+    channels: dict = field(default_factory=dict)
+
+    def apply(self, outputs: dict) -> dict:
+        """``outputs`` (name -> array) with the noise added (a new dict; outputs without noise kept)."""
+        rng = np.random.default_rng(self.seed)
+        noisy = dict(outputs)
+        for name in sorted(self.channels):  # a fixed order: the same seed gives the same noise
+            sigma, relative = self.channels[name]
+            y = np.asarray(outputs[name], dtype=float)
+            s = sigma * float(np.ptp(y)) if relative else sigma
+            noisy[name] = y + s * rng.standard_normal(y.shape)
+        return noisy
+
+
+def _noise(r: _Reader, raw, rig: str) -> Noise:
+    if raw is None:
+        return Noise()
+    if not isinstance(raw, dict):
+        raise r.error("noise", f"expected a table, got {_describe(raw)}")
+    seed = raw.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise r.error("noise.seed", f"expected a non-negative integer, got {_describe(seed)}")
+    channels = {}
+    for name, v in raw.items():
+        if name == "seed":
+            continue
+        key = f"noise.{name}"
+        if name not in OUTPUTS[rig]:
+            raise r.error(key, f"not an output of the {rig} system (has: {', '.join(OUTPUTS[rig])})")
+        si = _io.CHANNELS[name].si_unit
+        if isinstance(v, str) and v.strip().endswith("%"):
+            try:
+                value, unit = units.parse_quantity(v)
+            except units.UnitError as e:
+                raise r.error(key, str(e)) from None
+            if unit != "%" or not (math.isfinite(value) and value >= 0):
+                raise r.error(key, f"{v!r}: expected a non-negative percentage such as '1 %'")
+            channels[name] = (value / 100.0, True)
+        else:
+            value = r.quantity(key, v, si, _io.CHANNELS[name].unit)
+            if value < 0:
+                raise r.error(key, f"{v!r}: a standard deviation must not be negative")
+            channels[name] = (value, False)
+    return Noise(seed=seed, channels=channels)
+
+
 def _failures(r: _Reader, raw, rig: str) -> Failures:
-    n = 2 if rig == ACTIVE_ACTIVE else 1
+    n = 1 if rig == SINGLE_ACTUATOR else 2
     kinds = ("hydraulic_loss", "electrical_loss", "spool_jam")
     allowed = [f"{k}_{i}" for k in kinds for i in range(1, n + 1)] + ["transition"]
     r.table("failures", raw, allowed)
@@ -284,7 +402,7 @@ def _parameters(r: _Reader, raw, rig: str, base: _params.Params):
     raw = {} if raw is None else raw
     if not isinstance(raw, dict):
         raise r.error("parameters", f"expected a table, got {_describe(raw)}")
-    if rig == ACTIVE_ACTIVE:
+    if rig != SINGLE_ACTUATOR:
         return _from_dict(r, raw, base)
     groups = ("actuator", "actuator_1", "load")
     for k, v in raw.items():
@@ -367,7 +485,7 @@ def from_table(table: dict, source: str = "<scenario>", base_dir: str | Path | N
     """A scenario from a dict as read from TOML; ``source`` names it in errors, ``base_dir`` is the
     folder that a relative ``simulation.parameters`` file is taken from."""
     r = _Reader(source, Path(base_dir) if base_dir is not None else None)
-    r.table("", table, ("simulation", "inputs", "failures", "parameters", "solver"), ("simulation",))
+    r.table("", table, ("simulation", "inputs", "failures", "parameters", "solver", "noise"), ("simulation",))
     sim = r.table("simulation", table["simulation"], ("duration", "sample_time", "rig", "description", "parameters"),
                   ("duration", "sample_time"))
     rig = r.string("simulation.rig", sim.get("rig", ACTIVE_ACTIVE), RIGS)
@@ -387,16 +505,24 @@ def from_table(table: dict, source: str = "<scenario>", base_dir: str | Path | N
     base = _base_params(r, sim.get("parameters"))
     p = _parameters(r, table.get("parameters"), rig, base)
     config = _solver(r, table.get("solver"))
+    noise = _noise(r, table.get("noise"), rig)
 
     if rig == ACTIVE_ACTIVE:
         system = ActiveActive()
         inputs = PlantInputs(current=(sig["current_1"], sig["current_2"]), hinge_moment=sig["hinge_moment"],
                              failures=failures)
+    elif rig == CLOSED_LOOP:
+        system = ClosedLoop()
+        stride = (ts[1] - ts[0]) * system.sample_rate if len(ts) > 1 else 1.0
+        if abs(stride - round(stride)) > 1e-6 * stride or round(stride) < 1:
+            raise r.error("simulation.sample_time", f"{sim['sample_time']!r}: the closed loop's outputs are at its "
+                                                    f"samples; use a multiple of {1e3 / system.sample_rate:g} ms")
+        inputs = ClosedLoopInputs(theta_cmd=sig["theta_cmd"], hinge_moment=sig["hinge_moment"], failures=failures)
     else:
         system = Rig()
         inputs = RigInputs(current=sig["current_1"], force=sig["external_force"], failures=failures)
     return Scenario(system=system, params=p, inputs=inputs, ts=ts, rig=rig, config=config, source=source,
-                    description=description)
+                    description=description, noise=noise)
 
 
 def loads(text: str, source: str = "<scenario>", base_dir: str | Path | None = None) -> Scenario:

@@ -115,7 +115,8 @@ def _output_names(system, p, inputs):
 def test_channel_table_covers_every_output():
     aa = _output_names(fcsjax.ActiveActive(), fcsjax.Params(), fcsjax.PlantInputs())
     rig = _output_names(fcsjax.Rig(), fcsjax.RigParams(), fcsjax.RigInputs())
-    assert aa | rig == set(io.CHANNELS)
+    loop = {"theta_cmd", "theta_ref"} | {f"{n}_{k}" for n in ("ram_cmd", "lvdt", "error") for k in (1, 2)}
+    assert aa | rig | loop == set(io.CHANNELS)
     assert [c.column for c in io.columns(aa)] == EXPECTED_HEADER[1:]
     assert [c.column for c in io.columns(rig)][-2:] == ["x_load [mm]", "external_force [N]"]
     for c in io.CHANNELS.values():  # display and SI units of the same dimension
@@ -170,6 +171,32 @@ def test_parameter_override_changes_result(tmp_path, capsys, default_run):
     assert np.max(np.abs(b["force_fight"] - a["force_fight"])) > 500.0
 
 
+def test_noise_is_added_to_the_written_record(tmp_path, capsys, default_run):
+    """[noise] perturbs the written channels by the stated sigma, reproducibly per seed, and nothing else."""
+    def simulate(name, noise):
+        path = tmp_path / f"{name}.toml"
+        path.write_text(scenario_text(extra=noise))
+        rc, out, err = run(["simulate", path, "--csv", tmp_path / f"{name}.csv"], capsys)
+        assert rc == 0, err
+        return out, io.read_csv(tmp_path / f"{name}.csv")[1]
+
+    _, clean = simulate("clean", "")
+    noise = '[noise]\nseed = 3\nxp_1 = "0.01 mm"\np_a_1 = "1 %"\n'
+    out, noisy = simulate("noisy", noise)
+    assert "measurement noise (seed 3) on p_a_1, xp_1" in out
+    _, again = simulate("again", noise)
+    _, other = simulate("other", noise.replace("seed = 3", "seed = 4"))
+    d_xp, d_pa = noisy["xp_1"] - clean["xp_1"], noisy["p_a_1"] - clean["p_a_1"]
+    assert np.std(d_xp) == pytest.approx(1e-5, rel=0.1)  # 1501 samples: the std to ~2 %
+    assert np.std(d_pa) == pytest.approx(0.01 * np.ptp(clean["p_a_1"]), rel=0.1)
+    assert abs(np.corrcoef(d_xp, d_pa)[0, 1]) < 0.1  # independent channels
+    for c in clean:
+        if c not in ("xp_1", "p_a_1"):
+            np.testing.assert_array_equal(noisy[c], clean[c], err_msg=c)
+        np.testing.assert_array_equal(again[c], noisy[c], err_msg=c)
+    assert not np.array_equal(other["xp_1"], noisy["xp_1"])
+
+
 def test_compilation_cache_and_error_checks(default_run, cache_dir):
     # the CLI pointed JAX's persistent cache at $FCSJAX_CACHE_DIR before compiling
     assert jax.config.jax_compilation_cache_dir == str(cache_dir)
@@ -191,6 +218,7 @@ def test_compilation_cache_and_error_checks(default_run, cache_dir):
 # Errors: exit 2, one line naming the file and the key, no output file
 # --------------------------------------------------------------------------------------------------
 
+STEP = 'type = "step"\ntime = "0.1 s"\nafter = "1000 N m"'  # the hinge moment of SCENARIO
 ERROR_CASES = {
     "unknown key in an input": ({"c1": 'amplitud = "2 mA"'}, ["inputs.current_1.amplitud", "unknown key"]),
     "unknown parameter": ({"extra": '[parameters.actuator.fluid]\nbulk_modulu = "1.2 GPa"'},
@@ -215,6 +243,17 @@ ERROR_CASES = {
     "hinge moment on the rig": ({"replace": {'rig = "active-active"': 'rig = "single-actuator"'}},
                                 ["inputs.current_2", "single-actuator"]),
     "unknown failure": ({"extra": '[failures]\nhydraulic_loss_3 = "0.1 s"'}, ["failures.hydraulic_loss_3"]),
+    "noise on an unknown output": ({"extra": '[noise]\nx_load = "1 mm"'}, ["noise.x_load", "not an output"]),
+    "negative noise": ({"extra": '[noise]\nxp_1 = "-1 mm"'}, ["noise.xp_1", "negative"]),
+    "noise in the wrong unit": ({"extra": '[noise]\np_a_1 = "1 mm"'}, ["noise.p_a_1", "pressure"]),
+    "noise seed not an integer": ({"extra": '[noise]\nseed = 1.5'}, ["noise.seed", "integer"]),
+    "multisine without f1": ({"replace": {STEP: 'type = "multisine"\namplitude = "1 N m"\nf0 = "1 Hz"'}},
+                             ["inputs.hinge_moment.f1", "missing"]),
+    "multisine with f0 = 0": ({"replace": {STEP: 'type = "multisine"\namplitude = "1 N m"\nf0 = "0 Hz"\nf1 = "5 Hz"'}},
+                              ["inputs.hinge_moment", "0 < f0 <= f1"]),
+    "multisine components": ({"replace": {STEP: 'type = "multisine"\namplitude = "1 N m"\nf0 = "1 Hz"\nf1 = "5 Hz"\n'
+                                                'components = 0'}},
+                             ["inputs.hinge_moment.components", "integer from 1"]),
 }
 
 
