@@ -15,9 +15,11 @@ An experiment file is TOML; every dimensional value carries its unit::
     [[experiment]]
     name = "step"                    # optional (default "experiment1", ...): letters, digits, _ . -
     csv = "step.csv"                 # a bench-schema CSV (fcsjax.io), relative to this file's folder
-    rig = "single-actuator"          # or "active-active" (open loop, both currents from the CSV)
+    rig = "single-actuator"          # or "active-active" (open loop, both currents from the CSV), or
+    #                                # "closed-loop" (both position loops closed, from theta_cmd)
     window = ["0 s", "0.3 s"]        # optional: the samples used (at least 10)
     inputs = { current_1 = "current_1" }        # model input <- CSV column
+    interpolation = "cubic"          # optional: how the inputs are read between samples (cubic | linear)
     fit = { xp_1 = "0.01 mm", p_a_1 = "1 %" }   # fitted channel -> noise sigma
     [experiment.parameters]          # this experiment's fixed overrides (the parameter TOML form)
     actuator.supply.pressure = "2000 psi"
@@ -34,9 +36,16 @@ actuators to one fitted value. All experiments of a file use the same rig. A fit
 be within the parameter's physical bounds and ``lower < initial < upper``.
 
 Inputs: ``single-actuator`` has ``current_1`` (a current) and ``external_force`` (a force);
-``active-active`` has ``current_1``, ``current_2`` and ``hinge_moment`` (a torque). Each named input
-is driven by linear interpolation of its CSV column over the whole record
-(:class:`fcsjax.signals.Sampled`); an input not named stays zero. The model starts from its
+``active-active`` has ``current_1``, ``current_2`` and ``hinge_moment`` (a torque); ``closed-loop``
+has ``theta_cmd`` (an angle) and ``hinge_moment``. A closed-loop record is one the flight control
+computer logs: its samples are the loop's (1 kHz), the model starts from the closed-loop trim at the
+window's first sample and is compared at every sample, and its channels include the lanes' own
+(``lvdt_k``, ``error_k``, ``ram_cmd_k``, ``theta_ref``); the parameter tree is the surface's. Each named input
+is driven by its CSV column over the whole record (:class:`fcsjax.signals.Sampled`), between samples
+by the not-a-knot cubic spline through them (``interpolation = "cubic"``, the default: for a smooth
+signal such as a coil's current it is accurate to O(h^4); linear interpolation of a 100 Hz sine
+logged at 1 kHz is 5 % off between samples, enough to bias a fit by several standard errors) or
+piecewise linearly (``"linear"``: no overshoot at a sharp step); an input not named stays zero. The model starts from its
 equilibrium at the window's first sample.
 
 Fitted channels are outputs of the rig (:data:`fcsjax.io.CHANNELS`) that the CSV records. A sigma is
@@ -64,28 +73,26 @@ import numpy as np
 from fcsjax import io as _io
 from fcsjax import params as _params
 from fcsjax import units
+from fcsjax.scenario import OUTPUTS
 from fcsjax.signals import Constant, Sampled
+from fcsjax.closed_loop import ClosedLoop, ClosedLoopInputs
 from fcsjax.system import ActiveActive, PlantInputs, Rig, RigInputs, RigParams
 
 from .fit import Experiment, FitParameter
 
 ACTIVE_ACTIVE = "active-active"
 SINGLE_ACTUATOR = "single-actuator"
-RIGS = (SINGLE_ACTUATOR, ACTIVE_ACTIVE)
+CLOSED_LOOP = "closed-loop"
+RIGS = (SINGLE_ACTUATOR, ACTIVE_ACTIVE, CLOSED_LOOP)
 METHODS = ("lm", "lbfgs", "adam")
+INTERPOLATIONS = ("cubic", "linear")
 MIN_SAMPLES = 10
 
 # model input -> (kind, SI unit)
 INPUTS = {
     SINGLE_ACTUATOR: {"current_1": "A", "external_force": "N"},
     ACTIVE_ACTIVE: {"current_1": "A", "current_2": "A", "hinge_moment": "N m"},
-}
-
-_RIG_OUTPUTS = ("current_1", "xp_1", "vp_1", "xv_1", "p_a_1", "p_b_1", "p_supply_1", "p_inlet_1", "p_return_1",
-                "q_supply_1", "q_return_1", "force_1", "mode_1", "x_load", "external_force")
-OUTPUTS = {
-    SINGLE_ACTUATOR: _RIG_OUTPUTS,
-    ACTIVE_ACTIVE: tuple(n for n in _io.CHANNELS if n not in ("x_load", "external_force")),
+    CLOSED_LOOP: {"theta_cmd": "rad", "hinge_moment": "N m"},
 }
 
 _NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
@@ -231,7 +238,7 @@ def _defaults(rig: str):
 
 def _tree_paths(rig: str, path: str) -> tuple:
     """The tree paths a file's parameter path names (``actuator.*`` is both actuators on the plant)."""
-    if rig == ACTIVE_ACTIVE and path.startswith("actuator."):
+    if rig != SINGLE_ACTUATOR and path.startswith("actuator."):
         return tuple(path.replace("actuator.", f"actuator_{k}.", 1) for k in (1, 2))
     return (path,)
 
@@ -289,7 +296,7 @@ def _overrides(r: _Reader, key: str, raw, rig: str):
     source = f"{r.source}: {key}"
     if not isinstance(raw, dict):
         raise r.error(key, f"expected a table, got {_describe(raw)}")
-    if rig == ACTIVE_ACTIVE:
+    if rig != SINGLE_ACTUATOR:
         try:
             return _params.from_dict(raw, _params.Params(), source=source)
         except _params.ParameterError as e:
@@ -396,9 +403,10 @@ def _experiment(r: _Reader, k: int, raw, base_dir: Path, names: set) -> tuple:
         raise r.error(f"{where}.name", f"{name!r} is used by another experiment")
     names.add(name)
     where = f"experiment.{name}"
-    r.table(where, raw, ("name", "csv", "rig", "window", "inputs", "fit", "parameters", "local"),
+    r.table(where, raw, ("name", "csv", "rig", "window", "inputs", "interpolation", "fit", "parameters", "local"),
             ("csv", "rig", "fit"))
     rig = r.string(f"{where}.rig", raw["rig"], RIGS)
+    interpolation = r.string(f"{where}.interpolation", raw.get("interpolation", "cubic"), INTERPOLATIONS)
 
     params = _overrides(r, f"{where}.parameters", raw.get("parameters", {}), rig)
     local, local_keys = _fit_parameters(r, f"{where}.local", raw.get("local", {}), rig, params)
@@ -437,7 +445,10 @@ def _experiment(r: _Reader, k: int, raw, base_dir: Path, names: set) -> tuple:
         have = _column_si(col, csv_units.get(col, "1"))
         if units.dimension(have) != units.dimension(si):
             raise r.error(key, f"column {col!r} is a {units.describe(have)}, input {inp} needs a {units.describe(si)}")
-        signals[inp] = Sampled(times=jnp.asarray(times), values=jnp.asarray(cols[col]))
+        if interpolation == "cubic":
+            signals[inp] = Sampled.spline(times, cols[col])
+        else:
+            signals[inp] = Sampled(times=jnp.asarray(times), values=jnp.asarray(cols[col]))
 
     # fitted channels
     fit_raw = r.table(f"{where}.fit", raw["fit"], OUTPUTS[rig])
@@ -472,6 +483,16 @@ def _experiment(r: _Reader, k: int, raw, base_dir: Path, names: set) -> tuple:
         system = Rig()
         inputs = RigInputs(current=signals.get("current_1", Constant(0.0)),
                            force=signals.get("external_force", Constant(0.0)))
+    elif rig == CLOSED_LOOP:
+        system = ClosedLoop()
+        period = 1.0 / system.sample_rate
+        steps = np.diff(ts)
+        if ts.size > 1 and np.max(np.abs(steps - period)) > 1e-6 * period:
+            raise r.error(f"{where}.csv", f"{str(path)!r}: a closed-loop record is compared at the loop's samples, "
+                                          f"so its time axis must step by {period * 1e3:g} ms (it steps by "
+                                          f"{np.min(steps) * 1e3:g} to {np.max(steps) * 1e3:g} ms)")
+        inputs = ClosedLoopInputs(theta_cmd=signals.get("theta_cmd", Constant(0.0)),
+                                  hinge_moment=signals.get("hinge_moment", Constant(0.0)))
     else:
         system = ActiveActive()
         inputs = PlantInputs(current=(signals.get("current_1", Constant(0.0)), signals.get("current_2", Constant(0.0))),

@@ -26,14 +26,16 @@ import math
 import time
 from typing import Callable
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
+from fcsjax.closed_loop import ClosedLoop
 from fcsjax.params import as_arrays, field_meta, get, replace
-from fcsjax.simulate import SolverConfig, _simulate
+from fcsjax.simulate import SolverConfig, Trajectory, _simulate
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,30 +120,152 @@ def check_paths(params, fit_params) -> None:
             field_meta(params, path)  # ParameterError (a ValueError) names the path and the options
 
 
+def _trajectory(system, params, inputs, ts, config: SolverConfig):
+    """The system's outputs at ``ts``: an open-loop plant from its equilibrium at ``ts[0]``, the closed
+    loop from its trim there, sampled at its own instants (``ts`` steps by its period). For the closed
+    loop ``ok`` includes the trim's success."""
+    if isinstance(system, ClosedLoop):
+        tts, states, outputs, result, steps, trim_ok = system.run(params, inputs, ts.shape[0], config, None, ts[0])
+        return Trajectory(ts=tts, states=states, outputs=outputs, result=diffrax.RESULTS.where(
+            trim_ok, result, diffrax.RESULTS.nonlinear_divergence), num_steps=steps, equilibrium_ok=trim_ok)
+    return _simulate(system, params, inputs, ts, None, config)
+
+
 def simulate_experiment(e: Experiment, params, config: SolverConfig):
-    return _simulate(e.system, as_arrays(params), as_arrays(e.inputs), e.ts, None, config)
+    """Simulate ``e``'s system with ``params`` (jitted once per structure)."""
+    return _simulate_jit(e.system, as_arrays(params), as_arrays(e.inputs), jnp.asarray(e.ts), config)
+
+
+_simulate_jit = eqx.filter_jit(_trajectory)
+
+
+class _Group(eqx.Module):
+    """Experiments of one structure (system, input and parameter trees, record length, fitted channels,
+    own parameters), stacked on a leading axis so that one vmapped simulation serves them all."""
+
+    system: object = eqx.field(static=True)
+    channels: tuple = eqx.field(static=True)
+    local: tuple = eqx.field(static=True)  # the members' own FitParameters (same paths and bounds)
+    members: tuple = eqx.field(static=True)  # index of each member in the experiment list
+    local_index: tuple = eqx.field(static=True)  # per member, the positions of its own parameters in u
+    params: object
+    inputs: object
+    ts: jax.Array
+    data: dict
+    sigma: dict
+
+
+def _canonical(fp: FitParameter) -> FitParameter:
+    """``fp`` with its initial value replaced by the middle of its bounds: what the compiled
+    residuals depend on (the transform), so that other starting values reuse them."""
+    mid = math.sqrt(fp.lower * fp.upper) if fp.log else 0.5 * (fp.lower + fp.upper)
+    return FitParameter(fp.path, mid, fp.lower, fp.upper)
+
+
+def _structure(e: Experiment):
+    arrays = as_arrays((e.params, e.inputs))
+    leaves, treedef = jax.tree.flatten(arrays)
+    shapes = tuple(jnp.shape(x) for x in leaves) + (tuple(e.ts.shape),)
+    shapes += tuple((c, tuple(jnp.shape(e.data[c]))) for c in e.channels())
+    local = tuple((fp.paths, fp.lower, fp.upper) for fp in e.local)
+    return (type(e.system), e.system, treedef, shapes, tuple(e.channels()), local)
+
+
+def _groups(experiments, n_shared: int) -> tuple:
+    """Stack the experiments into :class:`_Group` s (in order of first appearance)."""
+    keys, members, k = [], [], n_shared
+    local_index = []
+    for i, e in enumerate(experiments):
+        local_index.append(tuple(range(k, k + len(e.local))))
+        k += len(e.local)
+        key = _structure(e)
+        for j, other in enumerate(keys):
+            if other == key:
+                members[j].append(i)
+                break
+        else:
+            keys.append(key)
+            members.append([i])
+    groups = []
+    for idx in members:
+        es = [experiments[i] for i in idx]
+
+        def stack(get):
+            return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x, dtype=float) for x in xs]),
+                                *[as_arrays(get(e)) for e in es])
+
+        groups.append(_Group(
+            system=es[0].system, channels=tuple(es[0].channels()), local=tuple(es[0].local), members=tuple(idx),
+            local_index=tuple(local_index[i] for i in idx), params=stack(lambda e: e.params),
+            inputs=stack(lambda e: e.inputs), ts=stack(lambda e: e.ts), data=stack(lambda e: e.data),
+            sigma=stack(lambda e: {c: e.sigma[c] for c in e.channels()})))
+    return tuple(groups)
+
+
+def _group_residuals(u, g: _Group, shared: tuple, config: SolverConfig):
+    """Residuals (members, channels x samples) and success (members,) of one group at ``u``."""
+    x_shared = [fp.to_x(u[j]) for j, fp in enumerate(shared)]
+    x_local = jnp.stack([jnp.stack([fp.to_x(u[j]) for fp, j in zip(g.local, idx)]) if idx else jnp.zeros((0,))
+                         for idx in g.local_index])
+
+    def one(params, inputs, ts, data, sigma, xl):
+        p = with_values(params, list(shared) + list(g.local), x_shared + [xl[k] for k in range(len(g.local))])
+        tr = _trajectory(g.system, p, inputs, ts, config)
+        r = jnp.concatenate([(tr.outputs[c] - data[c]) / sigma[c] for c in g.channels])
+        return r, tr.ok
+
+    return jax.vmap(one)(g.params, g.inputs, g.ts, g.data, g.sigma, x_local)
+
+
+def _residuals_impl(u, groups: tuple, shared: tuple, config: SolverConfig, n_experiments: int):
+    per = [None] * n_experiments
+    ok = jnp.asarray(True)
+    for g in groups:
+        r, ok_g = _group_residuals(u, g, shared, config)
+        ok = ok & jnp.all(ok_g)
+        for k, i in enumerate(g.members):
+            per[i] = r[k]
+    return jnp.concatenate(per), ok
+
+
+_residuals = eqx.filter_jit(_residuals_impl)
+
+
+@eqx.filter_jit
+def _residuals_and_jacobian(u, groups: tuple, shared: tuple, config: SolverConfig, n_experiments: int):
+    """``(r, ok, dr/du)``: one forward-mode pass (jacfwd, one tangent per parameter) gives all three."""
+
+    def f(v):
+        r, ok = _residuals_impl(v, groups, shared, config, n_experiments)
+        return r, (r, ok)
+
+    jac, (r, ok) = jax.jacfwd(f, has_aux=True)(u)
+    return r, ok, jac
 
 
 def residual_function(experiments, shared, config: SolverConfig) -> Callable:
-    """``u -> (r, ok)``: all normalised residuals, concatenated, for unconstrained coordinates ``u``
-    (the shared parameters first, then each experiment's own in order)."""
-    layout, k = [], len(shared)
-    for e in experiments:
-        layout.append(list(range(len(shared))) + list(range(k, k + len(e.local))))
-        k += len(e.local)
+    """``u -> (r, ok)``: all normalised residuals, concatenated in the order of the experiments and,
+    within one, of its channels, for unconstrained coordinates ``u`` (the shared parameters first,
+    then each experiment's own in order). Also returns the list of all fitted parameters.
+
+    Experiments of the same structure (system, input kinds, record length, channels) are simulated
+    together by one vmapped solve, and the compiled code is cached on that structure: a second fit of
+    records shaped like the first (other noise, other parameter values, other bounds of the same
+    paths) does not compile again.
+    """
+    experiments = list(experiments)
     everything = list(shared) + [fp for e in experiments for fp in e.local]
+    groups = _groups([dataclasses.replace(e, local=tuple(_canonical(fp) for fp in e.local), name="")
+                      for e in experiments], len(shared))
+    shared = tuple(_canonical(fp) for fp in shared)
 
     def residuals(u):
-        x = [fp.to_x(u[j]) for j, fp in enumerate(everything)]
-        rs, ok = [], jnp.asarray(True)
-        for e, idx in zip(experiments, layout):
-            fps = [everything[j] for j in idx]
-            tr = simulate_experiment(e, with_values(e.params, fps, [x[j] for j in idx]), config)
-            ok = ok & tr.ok
-            for c in e.channels():
-                rs.append((tr.outputs[c] - e.data[c]) / e.sigma[c])
-        return jnp.concatenate(rs), ok
+        return _residuals(u, groups, shared, config, len(experiments))
 
+    def residuals_and_jacobian(u):
+        return _residuals_and_jacobian(u, groups, shared, config, len(experiments))
+
+    residuals.with_jacobian = residuals_and_jacobian
     return residuals, everything
 
 
@@ -169,7 +293,7 @@ class FitResult:
                 for n, x, s, i in zip(self.names, self.estimates, self.std_errors, self.initial)}
 
 
-def _identifiability(names, est, se, corr, threshold=0.95, rel=0.5) -> list[str]:
+def identifiability_report(names, est, se, corr, threshold=0.95, rel=0.5) -> list[str]:
     lines = []
     for i in range(len(names)):
         for j in range(i + 1, len(names)):
@@ -198,21 +322,16 @@ def fit(experiments, shared, *, method: str = "lm", max_iterations: int = 100, r
     for e in experiments:
         check_paths(e.params, list(shared) + list(e.local))
     residuals, everything = residual_function(experiments, shared, config)
+    value_jac = residuals.with_jacobian
     u0 = jnp.asarray([fp.to_u(fp.initial) for fp in everything])
 
     def cost(u):
         r, ok = residuals(u)
         return jnp.where(ok, 0.5 * jnp.sum(r * r), jnp.inf)
 
-    @jax.jit
-    def value_jac(u):
-        r, ok = residuals(u)
-        jac = jax.jacfwd(lambda v: residuals(v)[0])(u)
-        return r, ok, jac
-
     if method == "lm":
-        return _finish(experiments, shared, everything, value_jac, *_levenberg_marquardt(
-            value_jac, jax.jit(cost), u0, max_iterations, rtol, gtol, progress))
+        return _finish(experiments, shared, everything, value_jac, *levenberg_marquardt(
+            value_jac, u0, max_iterations, rtol, gtol, progress))
     if method == "lbfgs":
         opt = optax.lbfgs(linesearch=optax.scale_by_backtracking_linesearch(max_backtracking_steps=20))
     elif method == "adam":
@@ -262,14 +381,26 @@ def fit(experiments, shared, *, method: str = "lm", max_iterations: int = 100, r
     return _finish(experiments, shared, everything, value_jac, best_u, history, stopped, t0)
 
 
-def _levenberg_marquardt(value_jac, cost, u0, max_iterations, rtol, gtol, progress):
+COST_ATOL = 1e-3
+"""An improvement of the cost below this is no progress: the cost is half the sum of squared
+normalised residuals, and moving a parameter by one standard error changes it by 0.5."""
+
+
+def levenberg_marquardt(value_jac, u0, max_iterations, rtol, gtol, progress):
     """Levenberg-Marquardt on the exact Jacobian (Marquardt's diagonal scaling; the damping halves on
-    success and grows 4x on failure). Returns ``(u, history, stopped, t0)``."""
+    success and grows 4x on failure). Each trial point is evaluated with its Jacobian, which an
+    accepted step then reuses (one compiled function instead of two). Returns ``(u, history, stopped, t0)``."""
     t0 = time.perf_counter()
     u, history, lam, stopped = u0, [], 1e-3, f"{max_iterations} iterations"
+
+    def evaluate(v):
+        r, ok, jac = value_jac(v)
+        r, jac = np.asarray(r), np.asarray(jac)
+        ok = bool(ok) and bool(np.all(np.isfinite(r)))
+        return r, jac, 0.5 * float(r @ r) if ok else math.inf
+
     try:
-        r, ok, jac = value_jac(u)
-        value = float(0.5 * jnp.sum(r * r)) if bool(ok) else math.inf
+        r, jac, value = evaluate(u)
         for it in range(max_iterations):
             history.append(value)
             if progress is not None:
@@ -277,18 +408,17 @@ def _levenberg_marquardt(value_jac, cost, u0, max_iterations, rtol, gtol, progre
             if not math.isfinite(value):
                 stopped = "the simulation failed at the initial parameters"
                 break
-            jn, rn = np.asarray(jac), np.asarray(r)
-            g = jn.T @ rn
+            g = jac.T @ r
             if np.linalg.norm(g) < gtol:
                 stopped = "gradient below gtol"
                 break
-            h = jn.T @ jn
+            h = jac.T @ jac
             d = np.diag(h).copy()
             d[d <= 0] = 1.0
             for _ in range(12):
                 step = -np.linalg.solve(h + lam * np.diag(d), g)
                 trial = u + jnp.asarray(step)
-                c = float(cost(trial))
+                r_t, jac_t, c = evaluate(trial)
                 if c < value:
                     lam = max(lam / 2.0, 1e-9)
                     break
@@ -297,10 +427,8 @@ def _levenberg_marquardt(value_jac, cost, u0, max_iterations, rtol, gtol, progre
                 stopped = "no step lowers the cost (at a minimum to the solver's accuracy)"
                 break
             improvement = value - c
-            u = trial
-            r, ok, jac = value_jac(u)
-            value = float(0.5 * jnp.sum(r * r))
-            if improvement < rtol * value:
+            u, r, jac, value = trial, r_t, jac_t, c
+            if improvement < max(rtol * value, COST_ATOL):
                 history.append(value)
                 stopped = "cost changed less than rtol"
                 break
@@ -316,7 +444,7 @@ def _finish(experiments, shared, everything, value_jac, best_u, history, stopped
     jac_x = jac / dxdu  # residuals per SI unit of each parameter
     n, p = r.size, x.size
     s2 = float(r @ r) / max(n - p, 1)
-    cov, se, corr = _covariance(jac_x, x, s2)
+    cov, se, corr = covariance(jac_x, x, s2)
 
     # rms of the physical misfit per experiment and channel
     rms, offset = {}, 0
@@ -333,11 +461,11 @@ def _finish(experiments, shared, everything, value_jac, best_u, history, stopped
         correlation=corr, cost_initial=history[0] if history else float("nan"), cost_final=0.5 * float(r @ r),
         iterations=len(history), converged=converged, wall_s=time.perf_counter() - t0, history=history,
         rms_residual=rms, residual_variance=s2, n_residuals=n, stopped=stopped,
-        identifiability=_identifiability(names, x, se, corr),
+        identifiability=identifiability_report(names, x, se, corr),
     )
 
 
-def _covariance(jac_x, x, s2, max_condition=1e12):
+def covariance(jac_x, x, s2, max_condition=1e12):
     """Gauss-Newton covariance ``s2 (J^T J)^-1``, computed on parameters scaled by their values; where
     ``J^T J`` is singular or nearly so (a parameter the data do not see), infinite standard errors."""
     p = x.size

@@ -140,6 +140,29 @@ def test_active_active_ties_both_actuators(folder):
     assert setup.with_estimates([2e9, 70.0]).actuator_2.fluid.bulk_modulus == 2e9
 
 
+def test_closed_loop_record_drives_the_loop_from_its_command(folder):
+    ts, out = _record()
+    out["theta_cmd"] = 0.05 * np.sin(2 * np.pi * 3 * ts)
+    out["lvdt_1"] = out["xp_1"]
+    io.write_csv(folder / "loop.csv", ts, out)
+    text = GOOD.replace('rig = "single-actuator"', 'rig = "closed-loop"').replace('csv = "rec.csv"', 'csv = "loop.csv"').replace(
+        'inputs = { current_1 = "current_1" }', 'inputs = { theta_cmd = "theta_cmd", hinge_moment = "hinge_moment" }').replace(
+        'fit = { xp_1 = "0.01 mm", p_a_1 = "1 %" }', 'fit = { lvdt_1 = "0.01 mm", current_2 = "1 %" }').replace(
+        'load.stiffness = "2e6 N/m"', 'surface.inertia = "3 kg m^2"')
+    setup = load_experiments(_write(folder, text))
+    (e,) = setup.experiments
+    from fcsjax.closed_loop import ClosedLoop, ClosedLoopInputs
+
+    assert setup.rig == "closed-loop" and isinstance(e.system, ClosedLoop) and isinstance(e.inputs, ClosedLoopInputs)
+    assert setup.shared[0].paths == ("actuator_1.fluid.bulk_modulus", "actuator_2.fluid.bulk_modulus")
+    np.testing.assert_allclose(np.asarray(e.inputs.theta_cmd.values), out["theta_cmd"], rtol=1e-12)
+    assert sorted(e.data) == ["current_2", "lvdt_1"]
+    # a record not at the loop's 1 kHz samples is refused, naming the file
+    io.write_csv(folder / "loop.csv", ts * 2, out)
+    with pytest.raises(ExperimentError, match=r"loop.csv.*must step by 1 ms"):
+        load_experiments(_write(folder, text))
+
+
 def test_defaults_without_fit_table_or_window(folder):
     text = GOOD.split("[parameters.")[0].replace("[fit]\nmethod = \"lm\"\nmax_iterations = 7\nrtol = 1e-6\n", "")
     text += '[parameters."load.damping"]\ninitial = "900 N s/m"\nlower = "10 N s/m"\nupper = "1e5 N s/m"\n'
@@ -448,3 +471,58 @@ def test_fit_recovers_a_synthetic_rig_record(tmp_path, capsys):
     back = fparams.load(out / "fitted_parameters.toml", RigParams())
     for p in paths:
         assert float(get(back, p)) == pytest.approx(rep["parameters"][p]["estimate"], rel=1e-12)
+
+
+@pytest.mark.slow
+def test_fit_of_a_closed_loop_record(tmp_path, capsys):
+    """A record of the closed surface (what a flight control computer logs, at its 1 kHz samples) made
+    by `fcsjax simulate`, then `fcsjax fit` of the valves' area gradient (both actuators tied) from
+    30 % off: through the trim, the lanes and the held currents."""
+    scen = tmp_path / "loop.toml"
+    scen.write_text("""
+[simulation]
+rig = "closed-loop"
+duration = "0.3 s"
+sample_time = "1 ms"
+[inputs.theta_cmd]
+type = "step"
+time = "0.05 s"
+after = "1.5 deg"
+[inputs]
+hinge_moment = "2000 N m"
+[parameters.actuator_1.ehsv]
+area_gradient = "12 mm"
+[parameters.actuator_2.ehsv]
+area_gradient = "12 mm"
+[noise]
+seed = 4
+theta_s = "1 %"
+current_1 = "1 %"
+current_2 = "1 %"
+""")
+    assert main(["simulate", str(scen), "--csv", str(tmp_path / "loop.csv")]) == 0, capsys.readouterr().err
+    _, rec = io.read_csv(tmp_path / "loop.csv")
+    assert {"theta_cmd", "lvdt_1", "error_2", "ram_cmd_1"} <= set(rec)
+    exp = tmp_path / "exp.toml"
+    exp.write_text("""
+[fit]
+max_iterations = 20
+[parameters."actuator.ehsv.area_gradient"]
+initial = "15.6 mm"
+lower = "3 mm"
+upper = "50 mm"
+[[experiment]]
+name = "step"
+csv = "loop.csv"
+rig = "closed-loop"
+interpolation = "linear"
+inputs = { theta_cmd = "theta_cmd", hinge_moment = "hinge_moment" }
+fit = { theta_s = "1 %", current_1 = "1 %", current_2 = "1 %" }
+""")
+    out = tmp_path / "fit"
+    assert main(["fit", str(exp), "--out", str(out)]) == 0, capsys.readouterr().err
+    rep = json.loads((out / "fit.json").read_text())
+    entry = rep["parameters"]["actuator.ehsv.area_gradient"]
+    assert rep["converged"]
+    assert abs(entry["estimate"] - 0.012) <= 0.03 * 0.012, entry
+    assert abs(entry["estimate"] - 0.012) <= 3 * entry["std_error"], entry

@@ -13,7 +13,7 @@ from fcsjax import Rig, RigInputs, RigParams
 from fcsjax.params import ParameterError, get, replace
 from fcsjax.signals import Chirp, Step, Sum
 from fcsjax.simulate import SolverConfig
-from identification.fit import Experiment, FitParameter, _covariance, _identifiability, check_paths, fit, simulate_experiment
+from identification.fit import Experiment, FitParameter, covariance, identifiability_report, check_paths, fit, simulate_experiment
 
 
 @pytest.mark.parametrize("lo, hi, x", [(1e8, 1e10, 1.4e9), (-0.01, 0.01, 0.003), (0.0, 1.0, 0.25)])
@@ -46,7 +46,7 @@ def test_covariance_of_a_linear_least_squares_problem():
     est, *_ = np.linalg.lstsq(a, y, rcond=None)
     r = a @ est - y
     s2 = float(r @ r) / (200 - 3)
-    cov, se, corr = _covariance(a, est, s2)
+    cov, se, corr = covariance(a, est, s2)
     want = s2 * np.linalg.inv(a.T @ a)
     np.testing.assert_allclose(cov, want, rtol=1e-8)
     np.testing.assert_allclose(np.diag(corr), 1.0, rtol=1e-12)
@@ -54,15 +54,15 @@ def test_covariance_of_a_linear_least_squares_problem():
 
 def test_unseen_parameter_gets_an_infinite_standard_error():
     a = np.column_stack([np.linspace(0, 1, 50), np.zeros(50)])
-    _, se, _ = _covariance(a, np.array([1.0, 2.0]), 1.0)
+    _, se, _ = covariance(a, np.array([1.0, 2.0]), 1.0)
     assert np.isinf(se[1]) and np.isfinite(se[0])
-    lines = _identifiability(["a", "b"], np.array([1.0, 2.0]), se, np.full((2, 2), np.nan))
+    lines = identifiability_report(["a", "b"], np.array([1.0, 2.0]), se, np.full((2, 2), np.nan))
     assert any("b is poorly determined" in ln for ln in lines)
 
 
 def test_identifiability_names_correlated_pairs():
     corr = np.array([[1.0, 0.97, 0.1], [0.97, 1.0, 0.2], [0.1, 0.2, 1.0]])
-    lines = _identifiability(["a", "b", "c"], np.ones(3), np.full(3, 0.01), corr)
+    lines = identifiability_report(["a", "b", "c"], np.ones(3), np.full(3, 0.01), corr)
     assert len(lines) == 1 and "a and b are strongly correlated" in lines[0]
 
 
@@ -100,6 +100,29 @@ def test_fit_recovers_rig_parameters_from_30_percent_off():
         tv = get(truth, p)
         assert abs(x - tv) <= 0.03 * tv, (p, x, tv)
         assert abs(x - tv) <= 3 * se, (p, x, tv, se)
+
+
+@pytest.mark.slow
+def test_standard_errors_match_the_spread_over_noise_seeds():
+    """The Gauss-Newton standard errors against the actual scatter of the estimates over eight noise
+    realisations of the same record: within a factor of 2 (the scatter of 8 is itself uncertain by
+    about 25 %). The fits reuse one compiled program (same record structure)."""
+    truth = replace(RigParams(), "load.stiffness", 2e6)
+    ts = jnp.linspace(0.0, 0.3, 1201)  # as test_fit_recovers_rig_parameters_from_30_percent_off
+    inputs = RigInputs(current=Sum((Step(0.02, 1e-3), Chirp(amplitude=1.5e-3, f0=5.0, f1=300.0, duration=0.18,
+                                                            start=0.1))))
+    fps = [FitParameter(p, 1.1 * get(truth, p), 0.2 * get(truth, p), 5 * get(truth, p)) for p in PATHS]
+    estimates, ses = [], []
+    for seed in range(10, 18):
+        data, sigma = synthetic_record(seed, truth, ts, inputs)
+        res = fit([Experiment(Rig(), truth, inputs, ts, data, sigma, name="chirp")], fps, max_iterations=40)
+        assert res.converged, res.stopped
+        estimates.append(res.estimates)
+        ses.append(res.std_errors)
+    spread = np.std(np.asarray(estimates), axis=0, ddof=1)
+    se = np.mean(np.asarray(ses), axis=0)
+    for p, a, b in zip(PATHS, spread, se):
+        assert 0.5 < a / b < 2.0, (p, a, b)
 
 
 def test_sampled_signal_interpolates_a_logged_column():
