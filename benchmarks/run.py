@@ -1,6 +1,6 @@
 """Benchmarks of fcsjax against the tools a Python user would pick instead.
 
-    python benchmarks/run.py --json PATH [--quick] [--closed-loop-only]
+    python benchmarks/run.py --json PATH [--quick] [--closed-loop-only] [--fit-only] [--fit-valve-only]
 
 Main scenario, the closed loop (``closed_loop_*``): the paper's +15 deg step, 1.5 s simulated, both
 position loops sampled at 1 kHz with the plant integrated between samples
@@ -9,6 +9,21 @@ position loops sampled at 1 kHz with the plant integrated between samples
 - ``closed_loop_scipy_lsoda_s``, ``closed_loop_scipy_bdf_s``: scipy's solve_ivp driving the *same*
   sampled-data loop (:mod:`fcsjax.reference`: the same jitted lanes, vector field and Jacobian, one
   solve_ivp per sample at the same tolerances); ``closed_loop_max_abs_diff_deg`` against them.
+
+Identification (``fit_*``): the shipped example, identification/example/experiment.toml: three
+parameters (bulk modulus, internal leak area, valve area gradient) fitted to three 1 s records of the
+single-actuator rig sampled at 1 kHz (a step, two sine sweeps at 3000 and 2000 psi), 1 % noise:
+- ``fit_s``: :func:`identification.fit.fit` (Levenberg-Marquardt) once its code is compiled;
+  ``fit_compile_s``: compiling the residuals and their forward-mode Jacobian (a first run's extra
+  cost, paid once per record structure and kept by the persistent cache of the command line);
+  ``fit_iterations``, ``fit_max_rel_error`` (of the estimates against the true values);
+- ``fit_residuals_s``: one evaluation of all residuals (the three forward solves, vmapped);
+  ``fit_jacobian_s``: the residuals with their 3-column Jacobian (one jacfwd pass), and
+  ``fit_jacobian_vs_residuals``, the price of the derivatives in forward solves.
+
+Servovalve acceptance fit (``fit_valve_*``, :mod:`benchmarks.fit_valve`): ``fcsjax fit-valve``'s fit
+of the four static curves, 200,000 synthetic points made by the model: ``fit_valve_s`` compiled,
+``fit_valve_compile_s``, ``fit_valve_iterations``, ``fit_valve_max_rel_error``.
 
 Open-loop plant (the built-in open-loop scenario), on this machine and in one run:
 - ``compile_s``: first call of the built-in open-loop scenario (1.5 s simulated), compile included,
@@ -138,17 +153,72 @@ def closed_loop_section(res, repeats):
     res["ratio_closed_loop_vs_lsoda"] = res["closed_loop_sim_s"] / res["closed_loop_scipy_lsoda_s"]
 
 
+def fit_section(res, repeats):
+    from pathlib import Path
+
+    from fcsjax.params import get
+    from fcsjax.scenario import load_scenario
+    from identification.experiment import load_experiments
+    from identification.fit import fit, residual_function
+
+    example = Path(__file__).resolve().parent.parent / "identification" / "example"
+    setup = load_experiments(example / "experiment.toml")
+    truth = load_scenario(example / "step_3000psi.toml").params
+    config = fcsjax.SolverConfig(adjoint="forward")
+    residuals, everything = residual_function(setup.experiments, setup.shared, config)
+    u0 = jnp.asarray([fp.to_u(fp.initial) for fp in everything])
+    t = time.perf_counter()
+    jax.block_until_ready(residuals.with_jacobian(u0))
+    first = time.perf_counter() - t
+    jax.block_until_ready(residuals(u0))
+    res["fit_residuals_s"] = _timed(lambda: residuals(u0)[0], repeats)
+    res["fit_jacobian_s"] = _timed(lambda: residuals.with_jacobian(u0)[2], repeats)
+    res["fit_jacobian_vs_residuals"] = res["fit_jacobian_s"] / res["fit_residuals_s"]
+    res["fit_compile_s"] = first - res["fit_jacobian_s"]
+    r = fit(setup.experiments, setup.shared, method=setup.options.method, max_iterations=setup.options.max_iterations,
+            rtol=setup.options.rtol)
+    res["fit_s"] = r.wall_s
+    res["fit_iterations"] = r.iterations
+    res["fit_converged"] = bool(r.converged)
+    errors = [abs(x / float(get(truth, fp.paths[0])) - 1) for x, fp in zip(r.estimates, setup.shared)]
+    res["fit_max_rel_error"] = max(errors)
+    n = sum(int(e.data[c].shape[0]) for e in setup.experiments for c in e.channels())
+    print(f"fit of the example ({len(setup.experiments)} records, {n} residuals, {len(everything)} parameters): "
+          f"{r.wall_s:.1f} s compiled, {r.iterations} iterations, max error {res['fit_max_rel_error']:.2%}; "
+          f"compile {res['fit_compile_s']:.1f} s; residuals {res['fit_residuals_s']:.2f} s, with Jacobian "
+          f"{res['fit_jacobian_s']:.2f} s (x{res['fit_jacobian_vs_residuals']:.2f})")
+
+
+def fit_valve_section_into(res):
+    from fit_valve import fit_valve_section  # benchmarks/fit_valve.py, beside this script
+
+    res.update(fit_valve_section())
+    print(f"fit-valve, {res['fit_valve_n_points']} points: {res['fit_valve_s']:.2f} s compiled, "
+          f"{res['fit_valve_iterations']} iterations, max error {res['fit_valve_max_rel_error']:.2%}; "
+          f"compile {res['fit_valve_compile_s']:.1f} s")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", help="write the figures to this JSON file")
     ap.add_argument("--quick", action="store_true", help="fewer repeats, a batch of 32 instead of 256")
     ap.add_argument("--closed-loop-only", action="store_true", help="only the closed-loop (main) scenario")
+    ap.add_argument("--fit-only", action="store_true", help="only the identification example")
+    ap.add_argument("--fit-valve-only", action="store_true", help="only the servovalve acceptance fit")
     args = ap.parse_args(argv)
     repeats = 2 if args.quick else 5
     nbatch = 32 if args.quick else 256
 
     res = {"machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
            "cpu_count": os.cpu_count(), "jax_devices": jax.local_device_count(), "jax": jax.__version__}
+    if args.fit_only:
+        fit_section(res, repeats)
+        _finish(res, args)
+        return
+    if args.fit_valve_only:
+        fit_valve_section_into(res)
+        _finish(res, args)
+        return
     closed_loop_section(res, repeats)
     if args.closed_loop_only:
         _finish(res, args)
@@ -237,6 +307,9 @@ def main(argv=None):
     res["grad_finite"] = bool(all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(g)))
     print(f"loss forward {res['fwd_s']:.3f} s, value_and_grad {res['grad_s']:.3f} s "
           f"(ratio {res['grad_s'] / res['fwd_s']:.2f}), finite {res['grad_finite']}")
+
+    fit_section(res, repeats)
+    fit_valve_section_into(res)
 
     res["ratio_sim_vs_lsoda"] = res["sim_s"] / res["scipy_lsoda_s"]
     res["ratio_batch_vs_single"] = res["batch256_per_sample_s"] / res["single_s"]

@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from . import io
-from .scenario import ACTIVE_ACTIVE, DEFAULT_SCENARIO_TOML, default_scenario, load_scenario
+from .scenario import CLOSED_LOOP, DEFAULT_SCENARIO_TOML, SINGLE_ACTUATOR, default_scenario, load_scenario
 
 PROG = "fcsjax"
 
@@ -175,20 +175,24 @@ def _cmd_simulate(args) -> int:
         bad = ~np.isfinite(v)
         if bad.any():
             raise SimulationError(f"the simulation produced a non-finite {name} at t = {ts[np.argmax(bad)]:g} s")
+    written = sc.noise.apply(outputs)  # the sensors' view; the summary below is of the motion itself
 
     dt = float(ts[1] - ts[0]) if ts.size > 1 else 0.0
+    start = "closed-loop trim" if sc.rig == CLOSED_LOOP else "initial equilibrium"
     eq = "converged" if bool(np.asarray(tr.equilibrium_ok)) else "NOT converged (started from the initial guess)"
     print(f"{PROG}: {sc.source}: {sc.rig}, {_fmt_time(sc.duration)}, {ts.size} samples every {_fmt_time(dt)}")
-    print(f"{PROG}: {steps} solver steps in {wall:.2f} s wall time (with any compiling); initial equilibrium {eq}")
-    if sc.rig == ACTIVE_ACTIVE:
+    print(f"{PROG}: {steps} solver steps in {wall:.2f} s wall time (with any compiling); {start} {eq}")
+    if sc.rig != SINGLE_ACTUATOR:
         name, what = "force_fight", "force fight"
     else:
         name, what = "force_1", "lug force"
     k = int(np.argmax(np.abs(outputs[name])))
     print(f"{PROG}: peak {what} {abs(outputs[name][k]):.1f} N at t = {ts[k]:g} s")
 
+    if sc.noise.channels:
+        print(f"{PROG}: measurement noise (seed {sc.noise.seed}) on {', '.join(sorted(sc.noise.channels))}")
     title = sc.description or sc.source
-    io.write_outputs(ts, outputs, csv=args.csv, png=args.plot, title=f"{sc.rig}: {title}")
+    io.write_outputs(ts, written, csv=args.csv, png=args.plot, title=f"{sc.rig}: {title}")
     print(f"{PROG}: wrote {', '.join(outs)}")
     return 0
 
@@ -326,9 +330,9 @@ def _cmd_fit(args) -> int:
 
     import jax
 
-    from identification.fit import fit, with_values
+    from identification.fit import fit, simulate_experiment, with_values
 
-    from .simulate import SolverConfig, simulate
+    from .simulate import SolverConfig
 
     enable_compilation_cache()
     progress = lambda it, cost: print(f"{PROG}: fit: iteration {it} cost {cost:.3e}", flush=True)  # noqa: E731
@@ -341,7 +345,7 @@ def _cmd_fit(args) -> int:
             values = list(res.estimates[: len(setup.shared)]) + list(res.estimates[k:k + len(e.local)])
             p = with_values(e.params, list(setup.shared) + list(e.local), [float(v) for v in values])
             k += len(e.local)
-            tr = simulate(p, e.inputs, e.ts, system=e.system, config=SolverConfig())
+            tr = simulate_experiment(e, p, SolverConfig())
             jax.block_until_ready(tr.outputs)
             fitted_outputs.append({c: np.asarray(tr.outputs[c]) for c in e.channels()})
     if not (np.all(np.isfinite(res.estimates)) and np.isfinite(res.cost_final)):
@@ -430,6 +434,9 @@ def _parser() -> argparse.ArgumentParser:
     fit.add_argument("experiments", metavar="EXPERIMENT.toml", help="experiment file")
     fit.add_argument("--out", required=True, metavar="DIR", help="output folder (created; files in it replaced)")
     fit.set_defaults(func=_cmd_fit)
+    from identification.valve_fit import add_parser as add_fit_valve
+
+    add_fit_valve(sub, common)
     return parser
 
 
