@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import math
 import os
 import sys
 import time
@@ -335,7 +336,16 @@ def _cmd_fit(args) -> int:
     from .simulate import SolverConfig
 
     enable_compilation_cache()
-    progress = lambda it, cost: print(f"{PROG}: fit: iteration {it} cost {cost:.3e}", flush=True)  # noqa: E731
+    first = []
+
+    def progress(it, cost):
+        first.append(cost)
+        width, n = 20, setup.options.max_iterations
+        done = min(width, round(width * (it + 1) / n))
+        drop = f", {cost / first[0]:.2e} of the initial" if it and math.isfinite(first[0]) and first[0] > 0 else ""
+        print(f"{PROG}: fit: iteration {it} cost {cost:.3e} [{'#' * done}{'.' * (width - done)}] "
+              f"{it + 1}/{n}{drop}", flush=True)
+
     with _cacheable_error_checks():
         res = fit(setup.experiments, setup.shared, method=setup.options.method,
                   max_iterations=setup.options.max_iterations, rtol=setup.options.rtol, progress=progress)
