@@ -42,7 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from . import io
-from .scenario import CLOSED_LOOP, DEFAULT_SCENARIO_TOML, SINGLE_ACTUATOR, default_scenario, load_scenario
+from .scenario import DEFAULT_SCENARIO_TOML, LOOPS, RIG_TREES, default_scenario, load_scenario
 
 PROG = "fcsjax"
 
@@ -179,11 +179,11 @@ def _cmd_simulate(args) -> int:
     written = sc.noise.apply(outputs)  # the sensors' view; the summary below is of the motion itself
 
     dt = float(ts[1] - ts[0]) if ts.size > 1 else 0.0
-    start = "closed-loop trim" if sc.rig == CLOSED_LOOP else "initial equilibrium"
+    start = "closed-loop trim" if sc.rig in LOOPS else "initial equilibrium"
     eq = "converged" if bool(np.asarray(tr.equilibrium_ok)) else "NOT converged (started from the initial guess)"
     print(f"{PROG}: {sc.source}: {sc.rig}, {_fmt_time(sc.duration)}, {ts.size} samples every {_fmt_time(dt)}")
     print(f"{PROG}: {steps} solver steps in {wall:.2f} s wall time (with any compiling); {start} {eq}")
-    if sc.rig != SINGLE_ACTUATOR:
+    if sc.rig not in RIG_TREES:
         name, what = "force_fight", "force fight"
     else:
         name, what = "force_1", "lug force"

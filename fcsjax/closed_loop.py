@@ -29,7 +29,7 @@ from . import fcc
 from .params import Params, as_arrays, stack
 from .signals import Constant, Failures, Signal
 from .simulate import SolverConfig, Trajectory, _scaled_field, solve_segment
-from .system import ActiveActive, PlantInputs, State
+from .system import ActiveActive, PlantInputs, Rig, RigInputs, State
 
 
 class ClosedLoopInputs(eqx.Module):
@@ -61,24 +61,48 @@ def _actuators(params: Params):
     return stack([params.actuator_1, params.actuator_2])
 
 
+class RigClosedLoopInputs(eqx.Module):
+    """Inputs of one actuator's closed loop on the test rig: the lane's command (rad, the surface angle
+    it stands for: the lane turns it into a ram position with its horn radius), the external force on
+    the rig load (N), failures (index 0) and the LVDT noise seed."""
+
+    theta_cmd: Signal = Constant(0.0)
+    force: Signal = Constant(0.0)
+    failures: Failures = Failures()
+    seed: float = 0.0
+
+
+def _rig_held_inputs(inputs: RigClosedLoopInputs, currents) -> RigInputs:
+    return RigInputs(current=Constant(currents[0]), force=inputs.force, failures=inputs.failures)
+
+
+def _lane_actuators(plant, params):
+    """The actuators the lanes close their loops on, stacked (a leading axis of 2, or 1 on the rig)."""
+    return stack([params.actuator]) if isinstance(plant, Rig) else _actuators(params)
+
+
+def _ram_positions(plant, y):
+    return jnp.atleast_1d(y.actuator.x_p) if isinstance(plant, Rig) else y.actuators.x_p
+
+
 class HeldPlant(eqx.Module):
-    """The plant with its LVDTs, driven by held currents: what is integrated between two samples."""
+    """The plant with its LVDTs, driven by held currents: what is integrated between two samples (the
+    active-active surface, or one actuator on the test rig)."""
 
-    plant: ActiveActive = ActiveActive()
+    plant: ActiveActive | Rig = ActiveActive()
 
-    def rates(self, t, y: HeldState, params: Params, inputs: PlantInputs) -> HeldState:
-        acts = _actuators(params)
-        lv = acts.lvdt
-        sensed = (1.0 + lv.gain_error) * y.plant.actuators.x_p + lv.offset
+    def rates(self, t, y: HeldState, params, inputs) -> HeldState:
+        lv = _lane_actuators(self.plant, params).lvdt
+        sensed = (1.0 + lv.gain_error) * _ram_positions(self.plant, y.plant) + lv.offset
         return HeldState(self.plant.rates(t, y.plant, params, inputs), (sensed - y.lvdt) / lv.time_constant)
 
-    def scales(self, params: Params) -> HeldState:
-        return HeldState(self.plant.scales(params), _actuators(params).cylinder.half_stroke)
+    def scales(self, params) -> HeldState:
+        return HeldState(self.plant.scales(params), _lane_actuators(self.plant, params).cylinder.half_stroke)
 
-    def outputs(self, t, y: HeldState, params: Params, inputs: PlantInputs) -> dict:
+    def outputs(self, t, y: HeldState, params, inputs) -> dict:
         return self.plant.outputs(t, y.plant, params, inputs)
 
-    def jump_times(self, inputs: PlantInputs):
+    def jump_times(self, inputs):
         return inputs.jump_times()
 
 
@@ -101,7 +125,17 @@ class ClosedLoop(eqx.Module):
         return 1.0 / self.sample_rate
 
     def lanes(self, params: Params) -> fcc.Controller:
-        return _actuators(params).controller
+        return _lane_actuators(self.held.plant, params).controller
+
+    @property
+    def n_lanes(self) -> int:
+        return 1 if isinstance(self.held.plant, Rig) else 2
+
+    def held_inputs(self, inputs, currents):
+        """The plant's inputs over one period with the lanes' ``currents`` held."""
+        if isinstance(self.held.plant, Rig):
+            return _rig_held_inputs(inputs, currents)
+        return held_inputs(inputs, currents)
 
     def trim(self, params: Params, inputs: ClosedLoopInputs, t0=0.0):
         """Closed-loop steady state at ``t0``: ``(HeldState, LaneState (stacked), ok)``.
@@ -114,30 +148,32 @@ class ClosedLoop(eqx.Module):
         scale = held.scales(params)
         theta_cmd = inputs.theta_cmd(t0)
         x_cmd = jax.vmap(lambda c: fcc.reference_to_ram(c, jnp.clip(theta_cmd, -c.angle_limit, c.angle_limit)))(lanes)
-        rated = _actuators(params).ehsv.rated_current
+        acts = _lane_actuators(held.plant, params)
+        rated = acts.ehsv.rated_current
+        n = self.n_lanes
 
-        plant_in = held_inputs(inputs, jnp.zeros(2))
+        plant_in = self.held_inputs(inputs, jnp.zeros(n))
         guess_plant = held.plant.guess(t0, params, plant_in)
-        lv = _actuators(params).lvdt
-        guess = HeldState(guess_plant, (1.0 + lv.gain_error) * guess_plant.actuators.x_p + lv.offset)
+        lv = acts.lvdt
+        guess = HeldState(guess_plant, (1.0 + lv.gain_error) * _ram_positions(held.plant, guess_plant) + lv.offset)
         z0, unravel = ravel_pytree(jax.tree.map(jnp.divide, guess, scale))
         field = _scaled_field(held)
 
         def residual(w, _):
-            z, u = w[:-2], w[-2:] * rated
+            z, u = w[:-n], w[-n:] * rated
             y = unravel(z)
-            dz = ravel_pytree(field(t0, y, (params, held_inputs(inputs, u), scale)))[0]
+            dz = ravel_pytree(field(t0, y, (params, self.held_inputs(inputs, u), scale)))[0]
             error = x_cmd - y.lvdt * scale.lvdt
             closing = jnp.where(lanes.ki > 0, error / scale.lvdt, (u - lanes.kp * error) / rated)
             return jnp.concatenate([dz, closing])
 
         newton = optx.Newton(rtol=1e-10, atol=1e-10, linear_solver=lx.AutoLinearSolver(well_posed=False))
-        w0 = jnp.concatenate([z0, jnp.zeros(2)])
+        w0 = jnp.concatenate([z0, jnp.zeros(n)])
         sol = optx.root_find(residual, newton, w0, None, max_steps=60, throw=False)
         ok = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.value))
         w = jnp.where(ok, sol.value, w0)
-        y = jax.tree.map(jnp.multiply, unravel(w[:-2]), scale)
-        u = w[-2:] * rated
+        y = jax.tree.map(jnp.multiply, unravel(w[:-n]), scale)
+        u = w[-n:] * rated
         error = x_cmd - y.lvdt
         # A lane whose integrator would have to hold more than its clamp has no steady state.
         ok = ok & jnp.all(jnp.abs(u - lanes.kp * error) <= lanes.integrator_limit * (1 + 1e-9))
@@ -145,9 +181,9 @@ class ClosedLoop(eqx.Module):
         return y, lane, ok
 
     def noise(self, params: Params, inputs: ClosedLoopInputs, n: int):
-        """LVDT noise (m) per sample and lane, shape (n, 2)."""
+        """LVDT noise (m) per sample and lane, shape (n, lanes)."""
         key = jax.random.PRNGKey(jnp.asarray(inputs.seed).astype(jnp.uint32))
-        return jax.random.normal(key, (n, 2)) * _actuators(params).lvdt.noise
+        return jax.random.normal(key, (n, self.n_lanes)) * _lane_actuators(self.held.plant, params).lvdt.noise
 
     def run(self, params: Params, inputs: ClosedLoopInputs, n: int, config: SolverConfig, start=None, t0=0.0):
         """Run ``n`` samples from ``t0``. Returns ``(ts, states, outputs, result, num_steps, trim_ok)``."""
@@ -166,12 +202,13 @@ class ClosedLoop(eqx.Module):
             t = t0 + k * T
             theta_cmd = inputs.theta_cmd(t)
             lane, sig = jax.vmap(fcc.lane_step, (0, 0, None, 0, 0, None))(lanes, lane, theta_cmd, y.lvdt, noise[k], T)
-            plant_in = held_inputs(inputs, sig.current)
+            plant_in = self.held_inputs(inputs, sig.current)
             out = self.held.outputs(t, y, params, plant_in)
             out["theta_cmd"] = theta_cmd
             out["theta_ref"] = sig.reference[0]
             for name, v in (("ram_cmd", sig.ram_command), ("lvdt", sig.measured), ("error", sig.error)):
-                out[f"{name}_1"], out[f"{name}_2"] = v[0], v[1]
+                for j in range(self.n_lanes):
+                    out[f"{name}_{j + 1}"] = v[j]
             sol = solve_segment(self.held, params, plant_in, y, t, t + T, diffrax.SaveAt(t1=True), seg_config, dt0=T)
             y_next = jax.tree.map(lambda a: a[0], sol.ys)
             failed = result != diffrax.RESULTS.successful
@@ -182,6 +219,13 @@ class ClosedLoop(eqx.Module):
         (_, _, result, steps), (states, outputs) = jax.lax.scan(sample, init, jnp.arange(n))
         ts = t0 + T * jnp.arange(n)
         return ts, states, outputs, result, steps, trim_ok
+
+
+def rig_loop(sample_rate: float = 1000.0) -> ClosedLoop:
+    """One actuator's position loop closed on the single-actuator test rig (:class:`fcsjax.Rig`): its
+    lane reads :class:`RigClosedLoopInputs`' command and its LVDT, and drives its valve; the rig's
+    parameters are :class:`fcsjax.RigParams` (the lane is ``actuator.controller``)."""
+    return ClosedLoop(sample_rate=sample_rate, held=HeldPlant(Rig()))
 
 
 @eqx.filter_jit

@@ -16,14 +16,16 @@ from jax.flatten_util import ravel_pytree
 from scipy.integrate import solve_ivp
 
 from . import fcc
-from .closed_loop import ClosedLoop, ClosedLoopInputs, held_inputs, samples
+from .closed_loop import ClosedLoop, ClosedLoopInputs, samples
 from .params import as_arrays
 from .simulate import _scaled_field
 
 
 def scipy_closed_loop(params, inputs: ClosedLoopInputs, duration: float, *, method: str = "LSODA",
                       rtol: float = 1e-5, atol: float = 1e-5, loop: ClosedLoop | None = None, compiled=None):
-    """Simulate like :func:`~fcsjax.closed_loop.simulate_closed_loop`; returns ``(ts, theta_s, n_rhs, compiled)``.
+    """Simulate like :func:`~fcsjax.closed_loop.simulate_closed_loop`; returns ``(ts, position, n_rhs,
+    compiled)`` with ``position`` the surface angle ``theta_s`` (rad), or on the rig's loop
+    (:func:`~fcsjax.closed_loop.rig_loop`) the ram position ``xp_1`` (m).
 
     ``compiled`` (returned by a first call) reuses the jitted functions for another run of the same
     structure, so that a timing excludes compilation.
@@ -43,15 +45,16 @@ def scipy_closed_loop(params, inputs: ClosedLoopInputs, duration: float, *, meth
         field = _scaled_field(held)
 
         def rhs(t, z, u):
-            return ravel_pytree(field(t, unravel(z), (params, held_inputs(inputs, u), scale)))[0]
+            return ravel_pytree(field(t, unravel(z), (params, loop.held_inputs(inputs, u), scale)))[0]
 
         def lane(c, t, z):
             y = jax.tree.map(jnp.multiply, unravel(z), scale)
             return jax.vmap(fcc.lane_step, (0, 0, None, 0, 0, None))(lanes, c, inputs.theta_cmd(t), y.lvdt,
-                                                                   jnp.zeros(2), T)
+                                                                   jnp.zeros(loop.n_lanes), T)
 
         def theta(z):
-            return unravel(z).plant.surface.theta * scale.plant.surface.theta
+            y = jax.tree.map(jnp.multiply, unravel(z), scale)
+            return y.plant.actuator.x_p if loop.n_lanes == 1 else y.plant.surface.theta
 
         compiled = (jax.jit(rhs), jax.jit(jax.jacfwd(rhs, 1)), jax.jit(lane), jax.jit(theta))
     f, jac, lane_fn, theta_fn = compiled

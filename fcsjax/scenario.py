@@ -7,7 +7,8 @@ overrides::
     duration = "1.5 s"
     sample_time = "1 ms"          # spacing of the saved outputs
     rig = "active-active"         # or "single-actuator" (one actuator on a mass/spring test rig), or
-    #                             # "closed-loop" (the surface with both position loops closed)
+    #                             # "closed-loop" (the surface with both position loops closed), or
+    #                             # "single-actuator-closed-loop" (the rig under its actuator's loop)
     # description = "..."         # optional, shown in the plot title
     # parameters = "params.toml"  # optional base parameter file (the params TOML form), relative
     #                             # to this file; [parameters] below overrides it
@@ -24,7 +25,8 @@ overrides::
     type = "constant"
     value = "500 N m"
     # [inputs.external_force]     # single-actuator only (a force: "N", "kN", "lbf")
-    # [inputs.theta_cmd]          # closed-loop only, instead of the currents (an angle: "deg", "rad")
+    # [inputs.theta_cmd]          # the closed loops, instead of the currents (an angle: "deg", "rad";
+    #                             # on the rig, the surface angle the lane turns into a ram position)
 
     [failures]                    # onset times; a failure may be "never"
     hydraulic_loss_1 = "0.8 s"    # also hydraulic_loss_2, electrical_loss_1/2, spool_jam_1/2, transition
@@ -43,7 +45,9 @@ overrides::
 The closed loop (``rig = "closed-loop"``) runs both actuators' flight control lanes at their sample
 rate (1 kHz) from the trim at t = 0 (:func:`fcsjax.simulate_closed_loop`); its outputs add the
 command and each lane's signals (``theta_cmd``, ``theta_ref``, ``ram_cmd_k``, ``lvdt_k``, ``error_k``)
-and its ``sample_time`` is a multiple of the loop's period.
+and its ``sample_time`` is a multiple of the loop's period. ``single-actuator-closed-loop`` is one
+actuator on the test rig under its own lane (:func:`fcsjax.closed_loop.rig_loop`; inputs
+``theta_cmd`` and ``external_force``, the rig's parameter groups).
 
 Signals and their keys (required first, then optional with default 0):
 
@@ -78,7 +82,7 @@ from . import io as _io
 from . import params as _params
 from . import units
 from .signals import NEVER, Chirp, Constant, Failures, Multisine, Sine, Step
-from .closed_loop import ClosedLoop, ClosedLoopInputs, simulate_closed_loop
+from .closed_loop import ClosedLoop, ClosedLoopInputs, RigClosedLoopInputs, rig_loop, simulate_closed_loop
 from .simulate import SolverConfig, simulate
 from .system import ActiveActive, PlantInputs, Rig, RigInputs, RigParams
 
@@ -94,7 +98,10 @@ class ScenarioParameterError(ScenarioError, _params.ParameterError):
 ACTIVE_ACTIVE = "active-active"
 SINGLE_ACTUATOR = "single-actuator"
 CLOSED_LOOP = "closed-loop"
-RIGS = (ACTIVE_ACTIVE, SINGLE_ACTUATOR, CLOSED_LOOP)
+RIG_CLOSED_LOOP = "single-actuator-closed-loop"
+RIGS = (ACTIVE_ACTIVE, SINGLE_ACTUATOR, CLOSED_LOOP, RIG_CLOSED_LOOP)
+LOOPS = (CLOSED_LOOP, RIG_CLOSED_LOOP)
+RIG_TREES = (SINGLE_ACTUATOR, RIG_CLOSED_LOOP)  # the rigs whose parameters are RigParams
 MAX_SAMPLES = 10_000_000
 MAX_COMPONENTS = 1000
 
@@ -106,6 +113,7 @@ OUTPUTS = {
     SINGLE_ACTUATOR: _RIG_OUTPUTS,
     ACTIVE_ACTIVE: _PLANT_OUTPUTS,
     CLOSED_LOOP: _PLANT_OUTPUTS + _LOOP_OUTPUTS,
+    RIG_CLOSED_LOOP: _RIG_OUTPUTS + tuple(n for n in _LOOP_OUTPUTS if not n.endswith("_2")),
 }
 """The outputs (:data:`fcsjax.io.CHANNELS` names) that each rig's simulation gives."""
 
@@ -162,7 +170,7 @@ class Scenario:
     def simulate(self):
         """Run it: :func:`fcsjax.simulate.simulate` with this scenario's system, inputs and solver (for
         the closed loop :func:`fcsjax.closed_loop.simulate_closed_loop`, kept at the output times)."""
-        if self.rig != CLOSED_LOOP:
+        if self.rig not in LOOPS:
             return simulate(self.params, self.inputs, self.ts, system=self.system, config=self.config)
         tr = simulate_closed_loop(self.params, self.inputs, self.duration, loop=self.system, config=self.config)
         stride = _stride(self.system, self.ts)
@@ -254,6 +262,7 @@ _INPUTS = {
     ACTIVE_ACTIVE: {"current_1": "current", "current_2": "current", "hinge_moment": "torque"},
     SINGLE_ACTUATOR: {"current_1": "current", "external_force": "force"},
     CLOSED_LOOP: {"theta_cmd": "angle", "hinge_moment": "torque"},
+    RIG_CLOSED_LOOP: {"theta_cmd": "angle", "external_force": "force"},
 }
 
 
@@ -345,7 +354,7 @@ def _noise(r: _Reader, raw, rig: str) -> Noise:
 
 
 def _failures(r: _Reader, raw, rig: str) -> Failures:
-    n = 1 if rig == SINGLE_ACTUATOR else 2
+    n = 1 if rig in RIG_TREES else 2
     kinds = ("hydraulic_loss", "electrical_loss", "spool_jam")
     allowed = [f"{k}_{i}" for k in kinds for i in range(1, n + 1)] + ["transition"]
     r.table("failures", raw, allowed)
@@ -402,7 +411,7 @@ def _parameters(r: _Reader, raw, rig: str, base: _params.Params):
     raw = {} if raw is None else raw
     if not isinstance(raw, dict):
         raise r.error("parameters", f"expected a table, got {_describe(raw)}")
-    if rig != SINGLE_ACTUATOR:
+    if rig not in RIG_TREES:
         return _from_dict(r, raw, base)
     groups = ("actuator", "actuator_1", "load")
     for k, v in raw.items():
@@ -511,13 +520,16 @@ def from_table(table: dict, source: str = "<scenario>", base_dir: str | Path | N
         system = ActiveActive()
         inputs = PlantInputs(current=(sig["current_1"], sig["current_2"]), hinge_moment=sig["hinge_moment"],
                              failures=failures)
-    elif rig == CLOSED_LOOP:
-        system = ClosedLoop()
+    elif rig in LOOPS:
+        system = ClosedLoop() if rig == CLOSED_LOOP else rig_loop()
         stride = (ts[1] - ts[0]) * system.sample_rate if len(ts) > 1 else 1.0
         if abs(stride - round(stride)) > 1e-6 * stride or round(stride) < 1:
             raise r.error("simulation.sample_time", f"{sim['sample_time']!r}: the closed loop's outputs are at its "
                                                     f"samples; use a multiple of {1e3 / system.sample_rate:g} ms")
-        inputs = ClosedLoopInputs(theta_cmd=sig["theta_cmd"], hinge_moment=sig["hinge_moment"], failures=failures)
+        if rig == CLOSED_LOOP:
+            inputs = ClosedLoopInputs(theta_cmd=sig["theta_cmd"], hinge_moment=sig["hinge_moment"], failures=failures)
+        else:
+            inputs = RigClosedLoopInputs(theta_cmd=sig["theta_cmd"], force=sig["external_force"], failures=failures)
     else:
         system = Rig()
         inputs = RigInputs(current=sig["current_1"], force=sig["external_force"], failures=failures)

@@ -16,7 +16,8 @@ An experiment file is TOML; every dimensional value carries its unit::
     name = "step"                    # optional (default "experiment1", ...): letters, digits, _ . -
     csv = "step.csv"                 # a bench-schema CSV (fcsjax.io), relative to this file's folder
     rig = "single-actuator"          # or "active-active" (open loop, both currents from the CSV), or
-    #                                # "closed-loop" (both position loops closed, from theta_cmd)
+    #                                # "closed-loop" (both position loops closed, from theta_cmd), or
+    #                                # "single-actuator-closed-loop" (the rig under its own lane)
     window = ["0 s", "0.3 s"]        # optional: the samples used (at least 10)
     inputs = { current_1 = "current_1" }        # model input <- CSV column
     interpolation = "cubic"          # optional: how the inputs are read between samples (cubic | linear)
@@ -40,7 +41,9 @@ Inputs: ``single-actuator`` has ``current_1`` (a current) and ``external_force``
 has ``theta_cmd`` (an angle) and ``hinge_moment``. A closed-loop record is one the flight control
 computer logs: its samples are the loop's (1 kHz), the model starts from the closed-loop trim at the
 window's first sample and is compared at every sample, and its channels include the lanes' own
-(``lvdt_k``, ``error_k``, ``ram_cmd_k``, ``theta_ref``); the parameter tree is the surface's. Each named input
+(``lvdt_k``, ``error_k``, ``ram_cmd_k``, ``theta_ref``); the parameter tree is the surface's.
+``single-actuator-closed-loop`` is the same for one actuator on the rig under its own lane
+(inputs ``theta_cmd``, ``external_force``; the rig's tree). Each named input
 is driven by its CSV column over the whole record (:class:`fcsjax.signals.Sampled`), between samples
 by the not-a-knot cubic spline through them (``interpolation = "cubic"``, the default: for a smooth
 signal such as a coil's current it is accurate to O(h^4); linear interpolation of a 100 Hz sine
@@ -73,17 +76,14 @@ import numpy as np
 from fcsjax import io as _io
 from fcsjax import params as _params
 from fcsjax import units
-from fcsjax.scenario import OUTPUTS
+from fcsjax.scenario import (ACTIVE_ACTIVE, CLOSED_LOOP, OUTPUTS, RIG_CLOSED_LOOP, RIG_TREES, RIGS,  # noqa: F401
+                             SINGLE_ACTUATOR)
 from fcsjax.signals import Constant, Sampled
-from fcsjax.closed_loop import ClosedLoop, ClosedLoopInputs
+from fcsjax.closed_loop import ClosedLoop, ClosedLoopInputs, RigClosedLoopInputs, rig_loop
 from fcsjax.system import ActiveActive, PlantInputs, Rig, RigInputs, RigParams
 
 from .fit import Experiment, FitParameter
 
-ACTIVE_ACTIVE = "active-active"
-SINGLE_ACTUATOR = "single-actuator"
-CLOSED_LOOP = "closed-loop"
-RIGS = (SINGLE_ACTUATOR, ACTIVE_ACTIVE, CLOSED_LOOP)
 METHODS = ("lm", "lbfgs", "adam")
 INTERPOLATIONS = ("cubic", "linear")
 MIN_SAMPLES = 10
@@ -93,6 +93,7 @@ INPUTS = {
     SINGLE_ACTUATOR: {"current_1": "A", "external_force": "N"},
     ACTIVE_ACTIVE: {"current_1": "A", "current_2": "A", "hinge_moment": "N m"},
     CLOSED_LOOP: {"theta_cmd": "rad", "hinge_moment": "N m"},
+    RIG_CLOSED_LOOP: {"theta_cmd": "rad", "external_force": "N"},
 }
 
 _NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
@@ -233,12 +234,12 @@ class _Reader:
 
 
 def _defaults(rig: str):
-    return RigParams() if rig == SINGLE_ACTUATOR else _params.Params()
+    return RigParams() if rig in RIG_TREES else _params.Params()
 
 
 def _tree_paths(rig: str, path: str) -> tuple:
     """The tree paths a file's parameter path names (``actuator.*`` is both actuators on the plant)."""
-    if rig != SINGLE_ACTUATOR and path.startswith("actuator."):
+    if rig not in RIG_TREES and path.startswith("actuator."):
         return tuple(path.replace("actuator.", f"actuator_{k}.", 1) for k in (1, 2))
     return (path,)
 
@@ -296,7 +297,7 @@ def _overrides(r: _Reader, key: str, raw, rig: str):
     source = f"{r.source}: {key}"
     if not isinstance(raw, dict):
         raise r.error(key, f"expected a table, got {_describe(raw)}")
-    if rig != SINGLE_ACTUATOR:
+    if rig not in RIG_TREES:
         try:
             return _params.from_dict(raw, _params.Params(), source=source)
         except _params.ParameterError as e:
@@ -483,16 +484,20 @@ def _experiment(r: _Reader, k: int, raw, base_dir: Path, names: set) -> tuple:
         system = Rig()
         inputs = RigInputs(current=signals.get("current_1", Constant(0.0)),
                            force=signals.get("external_force", Constant(0.0)))
-    elif rig == CLOSED_LOOP:
-        system = ClosedLoop()
+    elif rig in (CLOSED_LOOP, RIG_CLOSED_LOOP):
+        system = ClosedLoop() if rig == CLOSED_LOOP else rig_loop()
         period = 1.0 / system.sample_rate
         steps = np.diff(ts)
         if ts.size > 1 and np.max(np.abs(steps - period)) > 1e-6 * period:
             raise r.error(f"{where}.csv", f"{str(path)!r}: a closed-loop record is compared at the loop's samples, "
                                           f"so its time axis must step by {period * 1e3:g} ms (it steps by "
                                           f"{np.min(steps) * 1e3:g} to {np.max(steps) * 1e3:g} ms)")
-        inputs = ClosedLoopInputs(theta_cmd=signals.get("theta_cmd", Constant(0.0)),
-                                  hinge_moment=signals.get("hinge_moment", Constant(0.0)))
+        if rig == CLOSED_LOOP:
+            inputs = ClosedLoopInputs(theta_cmd=signals.get("theta_cmd", Constant(0.0)),
+                                      hinge_moment=signals.get("hinge_moment", Constant(0.0)))
+        else:
+            inputs = RigClosedLoopInputs(theta_cmd=signals.get("theta_cmd", Constant(0.0)),
+                                         force=signals.get("external_force", Constant(0.0)))
     else:
         system = ActiveActive()
         inputs = PlantInputs(current=(signals.get("current_1", Constant(0.0)), signals.get("current_2", Constant(0.0))),

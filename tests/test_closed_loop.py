@@ -144,3 +144,35 @@ def test_trim_beyond_the_integrator_clamp_is_reported(params):
     assert bool(ok_default) and float(lane_ok.pid.integrator[0]) == pytest.approx(-1e-4, rel=0.05)
     with pytest.raises(RuntimeError, match="trim"):
         paper.step_case(p, 1.0)
+
+
+# --------------------------------------------------------------------------------------------------
+# One actuator's loop on the test rig (fcsjax.closed_loop.rig_loop)
+# --------------------------------------------------------------------------------------------------
+
+
+def test_rig_loop_tracks_its_command_and_matches_scipy():
+    """The rig under its actuator's own lane: from its trim at 1 deg, a 1 deg step of the command
+    moves the ram to R sin 2 deg (within 0.1 % after 1 s), at the lane's rate limit, and the same
+    sampled loop driven by scipy's Radau (rtol 1e-8) agrees over the first 0.1 s. (The loop is tuned
+    for the surface: on the 50 kg rig it overshoots by about 9 % and the integrator settles slowly.)"""
+    from fcsjax.closed_loop import RigClosedLoopInputs, rig_loop
+    from fcsjax.signals import Constant
+
+    loop = rig_loop()
+    p = replace(fcsjax.RigParams(), "load.stiffness", 2e5)
+    inputs = RigClosedLoopInputs(theta_cmd=Step(0.02, 2 * DEG, 1 * DEG), force=Constant(-500.0))
+    tr = simulate_closed_loop(p, inputs, 1.0, loop=loop, config=paper.CONFIG).check()
+    assert bool(tr.equilibrium_ok)
+    o = {k: np.asarray(v) for k, v in tr.outputs.items()}
+    r = float(p.actuator.controller.horn_radius)
+    x1, x2 = r * np.sin(1 * DEG), r * np.sin(2 * DEG)
+    assert o["xp_1"][0] == pytest.approx(x1, rel=1e-3)  # the trim holds the command against the load
+    assert o["xp_1"][-1] == pytest.approx(x2, rel=1e-3)
+    assert np.max(o["xp_1"]) < x2 + 0.15 * (x2 - x1)
+    ramp = np.diff(np.rad2deg(o["theta_ref"]))
+    assert np.max(ramp) == pytest.approx(40.0 * 1e-3, rel=1e-3)  # the lane's 40 deg/s rate limit
+    assert {"lvdt_1", "error_1", "ram_cmd_1", "x_load"} <= set(o) and "lvdt_2" not in o
+    ts, xp, _, _ = scipy_closed_loop(p, inputs, 0.1, method="Radau", rtol=1e-8, atol=1e-8, loop=loop)
+    assert np.ptp(xp) > 0.5 * (x2 - x1)  # it moved
+    np.testing.assert_allclose(o["xp_1"][: ts.size], xp, rtol=0, atol=2e-7)  # m

@@ -526,3 +526,24 @@ fit = { theta_s = "1 %", current_1 = "1 %", current_2 = "1 %" }
     assert rep["converged"]
     assert abs(entry["estimate"] - 0.012) <= 0.03 * 0.012, entry
     assert abs(entry["estimate"] - 0.012) <= 3 * entry["std_error"], entry
+
+
+def test_rig_closed_loop_record_loads(folder):
+    ts, out = _record()
+    out["theta_cmd"] = 0.05 * np.sin(2 * np.pi * 3 * ts)
+    out["lvdt_1"] = out["xp_1"]
+    io.write_csv(folder / "rigloop.csv", ts, out)
+    text = GOOD.replace('rig = "single-actuator"', 'rig = "single-actuator-closed-loop"').replace(
+        'csv = "rec.csv"', 'csv = "rigloop.csv"').replace(
+        'inputs = { current_1 = "current_1" }', 'inputs = { theta_cmd = "theta_cmd", external_force = "external_force" }'
+    ).replace('fit = { xp_1 = "0.01 mm", p_a_1 = "1 %" }', 'fit = { lvdt_1 = "0.01 mm", current_1 = "1 %" }')
+    setup = load_experiments(_write(folder, text))
+    (e,) = setup.experiments
+    from fcsjax.closed_loop import ClosedLoop, RigClosedLoopInputs
+
+    assert isinstance(e.system, ClosedLoop) and e.system.n_lanes == 1 and isinstance(e.inputs, RigClosedLoopInputs)
+    assert setup.shared[0].paths == ("actuator.fluid.bulk_modulus",)
+    assert float(e.params.load.stiffness) == 2e6
+    bad = text.replace('lvdt_1 = "0.01 mm"', 'lvdt_2 = "0.01 mm"')
+    with pytest.raises(ExperimentError, match="fit.lvdt_2: unknown key"):
+        load_experiments(_write(folder, bad))

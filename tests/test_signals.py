@@ -111,3 +111,32 @@ def test_a_sweep_from_zero_hz_is_not_stepped_over():
     tr = sc.simulate().check()
     assert int(tr.num_steps) > 1600  # at least a tenth of a 100 Hz period per step over 0.8 s
     assert np.ptp(np.asarray(tr.outputs["xp_1"])) > 0.3e-3
+
+
+def test_scenario_reads_both_closed_loops():
+    from fcsjax.closed_loop import ClosedLoopInputs, RigClosedLoopInputs
+
+    base = """
+[simulation]
+duration = "0.5 s"
+sample_time = "2 ms"
+rig = "{rig}"
+[inputs.theta_cmd]
+type = "step"
+time = "0.1 s"
+after = "3 deg"
+{extra}
+"""
+    sc = scenario.loads(base.format(rig="closed-loop", extra='[inputs]\nhinge_moment = "500 N m"'))
+    assert isinstance(sc.inputs, ClosedLoopInputs) and sc.system.n_lanes == 2
+    assert float(sc.inputs.theta_cmd.after) == pytest.approx(np.deg2rad(3.0))
+    assert float(sc.inputs.hinge_moment.value) == 500.0
+    sc = scenario.loads(base.format(rig="single-actuator-closed-loop",
+                                    extra='[inputs]\nexternal_force = "-2 kN"\n[parameters.load]\nstiffness = "1e6 N/m"'))
+    assert isinstance(sc.inputs, RigClosedLoopInputs) and sc.system.n_lanes == 1
+    assert float(sc.inputs.force.value) == -2000.0 and float(sc.params.load.stiffness) == 1e6
+    with pytest.raises(scenario.ScenarioError, match="multiple of 1 ms"):
+        scenario.loads(base.format(rig="closed-loop", extra="").replace('"2 ms"', '"1.5 ms"'))
+    with pytest.raises(scenario.ScenarioError, match="inputs.current_1: not an input"):
+        scenario.loads(base.format(rig="single-actuator-closed-loop", extra='[inputs.current_1]\ntype = "constant"\n'
+                                                                            'value = "1 mA"'))
