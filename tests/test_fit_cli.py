@@ -547,3 +547,59 @@ def test_rig_closed_loop_record_loads(folder):
     bad = text.replace('lvdt_1 = "0.01 mm"', 'lvdt_2 = "0.01 mm"')
     with pytest.raises(ExperimentError, match="fit.lvdt_2: unknown key"):
         load_experiments(_write(folder, bad))
+
+
+@pytest.mark.slow
+def test_fit_of_a_rig_closed_loop_record(tmp_path, capsys):
+    """The same for one actuator on the rig under its own lane: the bulk modulus from 30 % off, seen in
+    the loop's response to a command step against the rig's spring."""
+    scen = tmp_path / "rigloop.toml"
+    scen.write_text("""
+[simulation]
+rig = "single-actuator-closed-loop"
+duration = "0.3 s"
+sample_time = "1 ms"
+[inputs.theta_cmd]
+type = "step"
+time = "0.05 s"
+after = "1 deg"
+[inputs]
+external_force = "-1 kN"
+[parameters.actuator.fluid]
+bulk_modulus = "1.1 GPa"
+[parameters.load]
+stiffness = "2e6 N/m"
+mass = "20 kg"
+[noise]
+seed = 5
+xp_1 = "1 %"
+p_a_1 = "1 %"
+p_b_1 = "1 %"
+""")
+    assert main(["simulate", str(scen), "--csv", str(tmp_path / "rigloop.csv")]) == 0, capsys.readouterr().err
+    exp = tmp_path / "exp.toml"
+    exp.write_text("""
+[fit]
+max_iterations = 20
+[parameters."actuator.fluid.bulk_modulus"]
+initial = "1.43 GPa"
+lower = "0.3 GPa"
+upper = "5 GPa"
+[[experiment]]
+name = "step"
+csv = "rigloop.csv"
+rig = "single-actuator-closed-loop"
+interpolation = "linear"
+inputs = { theta_cmd = "theta_cmd", external_force = "external_force" }
+fit = { xp_1 = "1 %", p_a_1 = "1 %", p_b_1 = "1 %" }
+[experiment.parameters]
+load.stiffness = "2e6 N/m"
+load.mass = "20 kg"
+""")
+    out = tmp_path / "fit"
+    assert main(["fit", str(exp), "--out", str(out)]) == 0, capsys.readouterr().err
+    rep = json.loads((out / "fit.json").read_text())
+    entry = rep["parameters"]["actuator.fluid.bulk_modulus"]
+    assert rep["converged"]
+    assert abs(entry["estimate"] - 1.1e9) <= 0.03 * 1.1e9, entry
+    assert abs(entry["estimate"] - 1.1e9) <= 3 * entry["std_error"], entry
