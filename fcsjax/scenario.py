@@ -336,20 +336,10 @@ def _noise(r: _Reader, raw, rig: str) -> Noise:
         key = f"noise.{name}"
         if name not in OUTPUTS[rig]:
             raise r.error(key, f"not an output of the {rig} system (has: {', '.join(OUTPUTS[rig])})")
-        si = _io.CHANNELS[name].si_unit
-        if isinstance(v, str) and v.strip().endswith("%"):
-            try:
-                value, unit = units.parse_quantity(v)
-            except units.UnitError as e:
-                raise r.error(key, str(e)) from None
-            if unit != "%" or not (math.isfinite(value) and value >= 0):
-                raise r.error(key, f"{v!r}: expected a non-negative percentage such as '1 %'")
-            channels[name] = (value / 100.0, True)
-        else:
-            value = r.quantity(key, v, si, _io.CHANNELS[name].unit)
-            if value < 0:
-                raise r.error(key, f"{v!r}: a standard deviation must not be negative")
-            channels[name] = (value, False)
+        try:
+            channels[name] = units.toml_spread(v, _io.CHANNELS[name].si_unit, _io.CHANNELS[name].unit)
+        except units.UnitError as e:
+            raise r.error(key, str(e)) from None
     return Noise(seed=seed, channels=channels)
 
 

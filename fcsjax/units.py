@@ -173,3 +173,19 @@ def toml_quantity(raw, si_unit: str, example_unit: str | None = None) -> float:
     if not math.isfinite(value):
         raise UnitError(f"{raw!r} is not a finite value")
     return value
+
+
+def toml_spread(raw, si_unit: str, example_unit: str | None = None) -> tuple[float, bool]:
+    """A noise level from TOML: ``("1 %")`` -> ``(0.01, True)``, a fraction of a range; else the value
+    in ``si_unit`` as :func:`toml_quantity` reads it -> ``(value, False)``. Refuses a negative or
+    non-finite value (UnitError, one line, without the key)."""
+    if isinstance(raw, str) and raw.strip().endswith("%"):
+        value, unit = parse_quantity(raw)
+        if unit != "%" or not (math.isfinite(value) and value >= 0):
+            raise UnitError(f"{raw!r}: expected a non-negative percentage such as '1 %' or a value such as "
+                            f"'1 {example_unit or si_unit}'")
+        return value / 100.0, True
+    value = toml_quantity(raw, si_unit, example_unit)
+    if value < 0:
+        raise UnitError(f"{raw!r}: a standard deviation must not be negative")
+    return value, False

@@ -462,21 +462,17 @@ def _experiment(r: _Reader, k: int, raw, base_dir: Path, names: set) -> tuple:
             raise r.error(key, f"{str(path)!r} has no column {c!r} (has: {', '.join(cols)})")
         y = np.asarray(cols[c][mask], dtype=float)
         si = _io.CHANNELS[c].si_unit
-        if isinstance(s, str) and s.strip().endswith("%"):
-            try:
-                pct, unit = units.parse_quantity(s)
-            except units.UnitError as e:
-                raise r.error(key, str(e)) from None
-            if unit != "%":
-                raise r.error(key, f"{s!r}: expected a percentage such as '1 %' or a value such as '1 {si}'")
-            value = pct / 100.0 * float(np.ptp(y))
+        try:
+            value, relative = units.toml_spread(s, si, _io.CHANNELS[c].unit)
+        except units.UnitError as e:
+            raise r.error(key, str(e)) from None
+        if relative:
+            value *= float(np.ptp(y))
             if not value > 0:
                 raise r.error(key, f"sigma {s!r} of the channel's peak-to-peak ({float(np.ptp(y)):g} {si}) is "
                                    f"{value:g} {si}: must be positive")
-        else:
-            value = r.quantity(key, s, si)
-            if not value > 0:
-                raise r.error(key, f"sigma {s!r}: must be positive")
+        elif not value > 0:
+            raise r.error(key, f"sigma {s!r}: must be positive")
         data[c] = jnp.asarray(y)
         sigma[c] = value
 

@@ -14,9 +14,9 @@ otherwise. The Jacobian of the residuals is exact, by forward-mode differentiati
 solve (``jax.jacfwd``: one tangent per fitted parameter, cheaper than reverse mode for a handful of
 them). The default optimiser is Levenberg-Marquardt on that Jacobian, the natural method for a
 least-squares cost; optax's L-BFGS (backtracking line search) and Adam take the gradient ``J^T r``
-instead (``method="lbfgs"`` / ``"adam"``; on the rig example below L-BFGS stalls in the bounded
-coordinates where LM converges in a few iterations). At the end the Gauss-Newton covariance is
-``s^2 (J^T J)^-1`` with the residual variance ``s^2 = sum r^2 / (n - p)``.
+instead (``method="lbfgs"`` / ``"adam"``). On the shipped example (identification/example) both
+reach the same minimum: LM in 6 iterations, L-BFGS in 19 (each with line-search evaluations).
+At the end the Gauss-Newton covariance is ``s^2 (J^T J)^-1`` with the residual variance ``s^2 = sum r^2 / (n - p)``.
 """
 
 from __future__ import annotations
@@ -266,6 +266,7 @@ def residual_function(experiments, shared, config: SolverConfig) -> Callable:
         return _residuals_and_jacobian(u, groups, shared, config, len(experiments))
 
     residuals.with_jacobian = residuals_and_jacobian
+    residuals.data = (groups, shared, len(experiments))  # for a caller that jits around them (optax path)
     return residuals, everything
 
 
@@ -325,10 +326,6 @@ def fit(experiments, shared, *, method: str = "lm", max_iterations: int = 100, r
     value_jac = residuals.with_jacobian
     u0 = jnp.asarray([fp.to_u(fp.initial) for fp in everything])
 
-    def cost(u):
-        r, ok = residuals(u)
-        return jnp.where(ok, 0.5 * jnp.sum(r * r), jnp.inf)
-
     if method == "lm":
         return _finish(experiments, shared, everything, value_jac, *levenberg_marquardt(
             value_jac, u0, max_iterations, rtol, gtol, progress))
@@ -339,13 +336,21 @@ def fit(experiments, shared, *, method: str = "lm", max_iterations: int = 100, r
     else:
         raise ValueError(f"unknown optimiser {method!r} (choose lm, lbfgs or adam)")
 
-    @jax.jit
-    def step(u, state):
-        r, ok, jac = value_jac(u)
+    groups, canonical, n_exp = residuals.data
+
+    # The records go in as arguments, not as constants of the jitted step: XLA would constant-fold
+    # every operation on them at compile time.
+    @eqx.filter_jit
+    def step(u, state, groups):
+        r, ok, jac = _residuals_and_jacobian(u, groups, canonical, config, n_exp)
         value = jnp.where(ok, 0.5 * jnp.sum(r * r), jnp.inf)
         g = jac.T @ r
         if method == "lbfgs":
-            updates, state = opt.update(g, state, u, value=value, grad=g, value_fn=cost)
+            def cost_of(v):
+                rv, okv = _residuals_impl(v, groups, canonical, config, n_exp)
+                return jnp.where(okv, 0.5 * jnp.sum(rv * rv), jnp.inf)
+
+            updates, state = opt.update(g, state, u, value=value, grad=g, value_fn=cost_of)
         else:
             updates, state = opt.update(g, state, u)
         return optax.apply_updates(u, updates), state, value, g
@@ -356,7 +361,7 @@ def fit(experiments, shared, *, method: str = "lm", max_iterations: int = 100, r
     history, stopped, quiet = [], f"{max_iterations} iterations", 0
     try:
         for it in range(max_iterations):
-            u_next, state, value, g = step(u, state)
+            u_next, state, value, g = step(u, state, groups)
             value = float(value)
             history.append(value)
             if progress is not None:

@@ -231,7 +231,7 @@ BAD = {
     "input of wrong dimension": (lambda t: t.replace('{ current_1 = "current_1" }', '{ current_1 = "xp_1" }'),
                                  "column 'xp_1' is a length, input current_1 needs a current"),
     "sigma zero": (lambda t: t.replace('xp_1 = "0.01 mm"', 'xp_1 = "0 mm"'), "experiment.step.fit.xp_1: sigma"),
-    "sigma negative": (lambda t: t.replace('xp_1 = "0.01 mm"', 'xp_1 = "-0.01 mm"'), "must be positive"),
+    "sigma negative": (lambda t: t.replace('xp_1 = "0.01 mm"', 'xp_1 = "-0.01 mm"'), "experiment.step.fit.xp_1: '-0.01 mm': a standard deviation must not be negative"),
     "sigma % of a flat channel": (lambda t: t.replace('p_a_1 = "1 %"', 'mode_1 = "1 %"'),
                                   "fit.mode_1: sigma '1 %' of the channel's peak-to-peak"),
     "sigma without unit": (lambda t: t.replace('xp_1 = "0.01 mm"', "xp_1 = 0.01"), "0.01 has no unit"),

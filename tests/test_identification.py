@@ -125,6 +125,25 @@ def test_standard_errors_match_the_spread_over_noise_seeds():
         assert 0.5 < a / b < 2.0, (p, a, b)
 
 
+@pytest.mark.slow
+def test_optax_lbfgs_reaches_the_same_minimum_as_lm():
+    """optax's L-BFGS on the record of test_fit_recovers_rig_parameters_from_30_percent_off: the same
+    estimates as Levenberg-Marquardt to 0.1 %, within 3 % of the truth."""
+    truth = replace(RigParams(), "load.stiffness", 2e6)
+    ts = jnp.linspace(0.0, 0.3, 1201)
+    inputs = RigInputs(current=Sum((Step(0.02, 1e-3), Chirp(amplitude=1.5e-3, f0=5.0, f1=300.0, duration=0.18,
+                                                            start=0.1))))
+    data, sigma = synthetic_record(1, truth, ts, inputs)
+    fps = [FitParameter(p, 1.3 * get(truth, p), 0.2 * get(truth, p), 5 * get(truth, p)) for p in PATHS]
+    exps = [Experiment(Rig(), truth, inputs, ts, data, sigma, name="chirp")]
+    lm = fit(exps, fps, max_iterations=80)
+    bfgs = fit(exps, fps, method="lbfgs", max_iterations=80)
+    assert bfgs.cost_final < 0.2 * bfgs.cost_initial
+    np.testing.assert_allclose(bfgs.estimates, lm.estimates, rtol=1e-3)
+    for p, x in zip(PATHS, bfgs.estimates):
+        assert abs(x - get(truth, p)) <= 0.03 * get(truth, p), p
+
+
 def test_sampled_signal_interpolates_a_logged_column():
     from fcsjax.signals import Sampled
 
