@@ -1,6 +1,7 @@
 """Benchmarks of fcsjax against the tools a Python user would pick instead.
 
     python benchmarks/run.py --json PATH [--quick] [--closed-loop-only] [--fit-only] [--fit-valve-only]
+                             [--montecarlo-only]
 
 Main scenario, the closed loop (``closed_loop_*``): the paper's +15 deg step, 1.5 s simulated, both
 position loops sampled at 1 kHz with the plant integrated between samples
@@ -24,6 +25,11 @@ single-actuator rig sampled at 1 kHz (a step, two sine sweeps at 3000 and 2000 p
 Servovalve acceptance fit (``fit_valve_*``, :mod:`benchmarks.fit_valve`): ``fcsjax fit-valve``'s fit
 of the four static curves, 200,000 synthetic points made by the model: ``fit_valve_s`` compiled,
 ``fit_valve_compile_s``, ``fit_valve_iterations``, ``fit_valve_max_rel_error``.
+
+Monte Carlo (``mc_*``, :mod:`benchmarks.montecarlo`): 1000 samples of the 1.5 s closed-loop step
+with the default tolerances, chunked and vmapped: ``mc1000_s``, ``mc_per_sample_s``, ``mc_single_s``,
+``mc_batch_ratio``, ``mc_chunk_size``, ``mc_peak_memory_per_chunk_mb``. Run only with
+``--montecarlo-only`` (a few minutes on 2 cores).
 
 Open-loop plant (the built-in open-loop scenario), on this machine and in one run:
 - ``compile_s``: first call of the built-in open-loop scenario (1.5 s simulated), compile included,
@@ -205,6 +211,7 @@ def main(argv=None):
     ap.add_argument("--closed-loop-only", action="store_true", help="only the closed-loop (main) scenario")
     ap.add_argument("--fit-only", action="store_true", help="only the identification example")
     ap.add_argument("--fit-valve-only", action="store_true", help="only the servovalve acceptance fit")
+    ap.add_argument("--montecarlo-only", action="store_true", help="only the Monte Carlo of tolerances")
     args = ap.parse_args(argv)
     repeats = 2 if args.quick else 5
     nbatch = 32 if args.quick else 256
@@ -217,6 +224,12 @@ def main(argv=None):
         return
     if args.fit_valve_only:
         fit_valve_section_into(res)
+        _finish(res, args)
+        return
+    if args.montecarlo_only:
+        from montecarlo import montecarlo_section  # benchmarks/montecarlo.py
+
+        res.update(montecarlo_section())
         _finish(res, args)
         return
     closed_loop_section(res, repeats)

@@ -446,7 +446,10 @@ def _parser() -> argparse.ArgumentParser:
     fit.set_defaults(func=_cmd_fit)
     from identification.valve_fit import add_parser as add_fit_valve
 
+    from .montecarlo import add_parser as add_montecarlo
+
     add_fit_valve(sub, common)
+    add_montecarlo(sub, common)
     return parser
 
 

@@ -15,7 +15,9 @@ solve (``jax.jacfwd``: one tangent per fitted parameter, cheaper than reverse mo
 them). The default optimiser is Levenberg-Marquardt on that Jacobian, the natural method for a
 least-squares cost; optax's L-BFGS (backtracking line search) and Adam take the gradient ``J^T r``
 instead (``method="lbfgs"`` / ``"adam"``). On the shipped example (identification/example) both
-reach the same minimum: LM in 6 iterations, L-BFGS in 19 (each with line-search evaluations).
+reach the same minimum: LM in 6 iterations, L-BFGS in 19 (each with line-search evaluations); on a
+shorter 5-300 Hz chirp record L-BFGS stops 15-30 % off where LM converges (a known failure, kept as
+a strict xfail in tests/test_identification.py): LM is the default for that reason.
 At the end the Gauss-Newton covariance is ``s^2 (J^T J)^-1`` with the residual variance ``s^2 = sum r^2 / (n - p)``.
 """
 

@@ -1,0 +1,115 @@
+"""Benchmark of the Monte Carlo of actuator tolerances (:mod:`fcsjax.montecarlo`).
+
+    python benchmarks/montecarlo.py [--n 1000] [--chunk-size K] [--json PATH]
+
+``montecarlo_section()`` runs ``n`` samples (default 1000) of the 1.5 s closed-loop +15 deg step with the
+built-in tolerances (no output folder, no gradients: the force-fight statistics only) and returns:
+
+- ``mc1000_s``: wall time of the run of ``n`` samples once compiled (the first chunk's compile excluded:
+  its compile time is measured by a warm-up chunk first and reported as ``mc_compile_s``); where
+  ``n`` < 1000 it is the measured per-sample time times 1000 and ``mc1000_extrapolated`` is True;
+- ``mc_per_sample_s``: per-sample time in the batch (median chunk time / chunk size);
+- ``mc_single_s``: one unbatched call of the same step (``simulate_closed_loop``, compiled, median of 3);
+- ``mc_batch_ratio``: ``mc_per_sample_s / mc_single_s``;
+- ``mc_chunk_size``, ``mc_devices``, ``mc_failed``;
+- ``mc_peak_memory_per_chunk_mb``: XLA's own buffer accounting of the compiled chunk program
+  (``compiled.memory_analysis()``: arguments + outputs + temporaries, per device), the memory a chunk
+  needs whatever ``n`` is; ``mc_rss_growth_mb``: the growth of the process's peak RSS
+  (``resource.getrusage``) over the timed run, which stays near zero once the first chunk has run if
+  memory is bounded per chunk (100,000 samples then need the same memory as 1000).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import statistics
+import time
+
+import jax
+import numpy as np
+
+
+def _rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: kB
+
+
+def _chunk_memory_mb(spec, sc, chunk_size) -> float | None:
+    from fcsjax import montecarlo as mc
+    from fcsjax.closed_loop import ClosedLoop, samples
+    from fcsjax.paper import CONFIG
+    from fcsjax.params import as_arrays
+
+    loop = ClosedLoop()
+    nd = len(jax.devices())
+    batch = mc.batch_params(spec, np.tile(spec.nominal_values(), (chunk_size // nd, 1)))
+    prog = mc._program("chunk", loop, samples(loop, sc.duration), CONFIG, sc.name, sc.duration)
+    try:
+        m = prog.lower(batch, as_arrays(spec.nominal), as_arrays(mc.scenario_inputs(sc, spec.nominal))) \
+            .compile().memory_analysis()
+    except Exception:  # noqa: BLE001 - not every backend reports it
+        return None
+    if m is None:
+        return None
+    total = m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes - m.alias_size_in_bytes
+    return total / 2**20
+
+
+def montecarlo_section(n: int = 1000, chunk_size: int | None = None, progress=None) -> dict:
+    from fcsjax import montecarlo as mc
+    from fcsjax.cli import enable_compilation_cache
+    from fcsjax.closed_loop import simulate_closed_loop
+    from fcsjax.paper import CONFIG
+
+    enable_compilation_cache()
+    spec = mc.load_tolerances()
+    sc = spec.scenario("step")
+    nd = len(jax.devices())
+    chunk_size = mc.default_chunk_size(sc, nd) if chunk_size is None else chunk_size
+
+    inputs = mc.scenario_inputs(sc, spec.nominal)
+    jax.block_until_ready(simulate_closed_loop(spec.nominal, inputs, sc.duration, config=CONFIG).outputs)
+    singles = []
+    for _ in range(3):
+        t = time.perf_counter()
+        jax.block_until_ready(simulate_closed_loop(spec.nominal, inputs, sc.duration, config=CONFIG).outputs)
+        singles.append(time.perf_counter() - t)
+    single = statistics.median(singles)
+
+    t = time.perf_counter()  # warm-up: compile the chunk program (and run one chunk)
+    mc.run_montecarlo(spec, chunk_size, "step", None, chunk_size=chunk_size, gradients=False, progress=None)
+    warm = time.perf_counter() - t
+    rss0 = _rss_mb()
+    t = time.perf_counter()
+    res = mc.run_montecarlo(spec, n, "step", None, chunk_size=chunk_size, gradients=False, progress=progress)
+    wall = time.perf_counter() - t
+    rss1 = _rss_mb()
+    s = res["summary"]
+    per_sample = s["per_sample_s"]
+    mem = _chunk_memory_mb(spec, sc, chunk_size)
+    return dict(
+        mc1000_s=wall if n == 1000 else per_sample * 1000, mc1000_extrapolated=n != 1000, mc_n=n, mc_wall_s=wall,
+        mc_per_sample_s=per_sample, mc_single_s=single, mc_batch_ratio=per_sample / single,
+        mc_chunk_size=chunk_size, mc_devices=nd, mc_failed=s["failed"], mc_compile_s=warm - per_sample * chunk_size,
+        mc_peak_memory_per_chunk_mb=mem, mc_rss_growth_mb=rss1 - rss0, mc_rss_peak_mb=rss1,
+        mc_force_fight_peak_p99_N=s["force_fight_peak_N"]["p99"],
+    )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=1000)
+    ap.add_argument("--chunk-size", type=int, default=None)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    out = montecarlo_section(args.n, args.chunk_size, progress=__import__("fcsjax.montecarlo").montecarlo.progress_bar)
+    text = json.dumps(out, indent=2)
+    print(text)
+    if args.json:
+        with open(args.json, "w") as fh:
+            fh.write(text + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,364 @@
+"""Monte Carlo of actuator tolerances (fcsjax.montecarlo): the tolerance file, sampling, the chunked
+vmapped run with failure flags, chunk files and resume, the evidence items of the issue, and the CLI.
+
+Compile cost: every run here is the step of 0.3 s in chunks of 4 samples, so the batched loop and the
+batched trim gradient compile once for the whole file; the zero-tolerance test also compiles the
+single call. Marked slow: the sharding test (it compiles both again, once per host device, in its own
+process with two host devices) and the sine and sweep scenarios (two more programs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fcsjax import montecarlo as mc
+
+CHUNK = 4
+TEST_TOML = """\
+[sampling]
+method = "lhs"
+seed = 7
+
+[[tolerance]]
+path = "actuator.lvdt.offset"
+distribution = "truncnormal"
+sigma = "0.033 mm"
+truncate = 3
+
+[[tolerance]]
+path = "actuator.ehsv.null_bias"
+distribution = "normal"
+sigma = "0.03 mA"
+
+[[tolerance]]
+path = "actuator_1.fluid.bulk_modulus"
+distribution = "uniform"
+mode = "percent"
+half_width = "10 %"
+
+[[tolerance]]
+path = "actuator.attachment.rigging_offset"
+distribution = "uniform"
+half_width = "0.05 mm"
+
+[scenario.step]
+angle = "2 deg"
+duration = "0.3 s"
+
+[fatigue]
+reference_range = "40 kN"
+reference_cycles = 1e6
+exponent = 5
+"""
+
+
+def spec_of(text=TEST_TOML):
+    return mc.loads(text, "<test>")
+
+
+def run(spec, n, **kw):
+    kw.setdefault("chunk_size", CHUNK)
+    kw.setdefault("progress", None)
+    return mc.run_montecarlo(spec, n, "step", **kw)
+
+
+# --------------------------------------------------------------------------------------------------
+# The tolerance file and the sampling (no compile)
+# --------------------------------------------------------------------------------------------------
+
+
+def test_default_tolerances_read_and_each_is_justified():
+    spec = mc.load_tolerances()
+    assert len(spec.variables) == 16 and spec.method == "lhs"
+    assert {v.name for v in spec.variables} >= {"actuator_1.lvdt.offset", "actuator_2.ehsv.area_gradient"}
+    lines = mc.DEFAULT_TOLERANCES_TOML.splitlines()
+    for k, line in enumerate(lines):
+        if line.strip() == "[[tolerance]]":
+            assert lines[k - 1].startswith("# ") and len(lines[k - 1]) > 30, f"no justification above line {k + 1}"
+    i, j = spec.names.index("actuator_1.fluid.bulk_modulus"), spec.names.index("actuator_2.fluid.bulk_modulus")
+    assert spec.correlation[i, j] == 0.5
+    assert spec.curve is not None and spec.curve.m == 5
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda t: t.replace('distribution = "normal"', 'distribution = "lognormal"'), "tolerance[1] (actuator.ehsv.null_bias).distribution"),
+    (lambda t: t.replace('sigma = "0.03 mA"', 'sigma = "0.03 mm"'), "tolerance[1] (actuator.ehsv.null_bias).sigma"),
+    (lambda t: t.replace("actuator_1.fluid.bulk_modulus", "actuator_1.fluid.bulk_modulsu"), ".path: unknown parameter"),
+    (lambda t: t.replace('path = "actuator.attachment.rigging_offset"\ndistribution = "uniform"',
+                         'path = "actuator.attachment.rigging_offset"\ndistribution = "uniform"\nmode = "percent"')
+     .replace('half_width = "0.05 mm"', 'half_width = "5 %"'), "percent of a zero nominal"),
+    (lambda t: t + '[[correlation]]\nbetween = ["actuator_1.lvdt.offset", "actuator_2.lvdt.offset"]\ncoefficient = 1.5\n',
+     "correlation[0].coefficient"),
+    (lambda t: t.replace('method = "lhs"', 'method = "halton"'), "sampling.method"),
+    (lambda t: t.replace("seed = 7", "sead = 7"), "sampling.sead: unknown key"),
+    (lambda t: t + "[[tolerance]]\npath = \"actuator_2.lvdt.offset\"\ndistribution = \"normal\"\nsigma = \"1 um\"\n",
+     "already has a tolerance"),
+])
+def test_tolerance_errors_are_one_line_naming_file_and_key(edit, message):
+    with pytest.raises(mc.ToleranceError) as e:
+        spec_of(edit(TEST_TOML))
+    text = str(e.value)
+    assert text.startswith("<test>: ") and message in text and "\n" not in text
+
+
+def test_missing_file_and_not_positive_definite(tmp_path):
+    with pytest.raises(mc.ToleranceError, match="no such file"):
+        mc.load_tolerances(tmp_path / "nope.toml")
+    bad = TEST_TOML + "".join(
+        f'[[correlation]]\nbetween = ["{a}", "{b}"]\ncoefficient = {r}\n'
+        for a, b, r in (("actuator_1.lvdt.offset", "actuator_2.lvdt.offset", 0.9),
+                        ("actuator_1.lvdt.offset", "actuator_1.ehsv.null_bias", 0.9),
+                        ("actuator_2.lvdt.offset", "actuator_1.ehsv.null_bias", -0.9)))
+    with pytest.raises(mc.ToleranceError, match="not positive definite"):
+        spec_of(bad)
+
+
+@pytest.mark.parametrize("method", mc.METHODS)
+def test_sampling_reproducible_bounded_and_stratified(method):
+    spec = spec_of(TEST_TOML.replace('"lhs"', f'"{method}"'))
+    a, b = mc.sample(spec, 64), mc.sample(spec, 64)
+    assert np.array_equal(a, b)
+    other = mc.sample(spec_of(TEST_TOML.replace('"lhs"', f'"{method}"').replace("seed = 7", "seed = 8")), 64)
+    assert not np.allclose(a, other)
+    names = spec.names
+    off = a[:, names.index("actuator_1.lvdt.offset")]
+    assert np.all(np.abs(off) <= 3 * 0.033e-3 + 1e-12)  # truncated at 3 sigma
+    beta = a[:, names.index("actuator_1.fluid.bulk_modulus")]
+    assert np.all(np.abs(beta / 1.4e9 - 1) <= 0.1 + 1e-12)  # uniform +-10 %
+    if method == "lhs":  # one point in each of the 64 strata of every variable
+        u = (beta / 1.4e9 - 1) / 0.2 + 0.5
+        assert sorted(np.floor(u * 64).astype(int).tolist()) == list(range(64))
+
+
+def test_correlation_of_the_normal_scores():
+    text = TEST_TOML.replace('"lhs"', '"random"') + (
+        '[[correlation]]\nbetween = ["actuator_1.ehsv.null_bias", "actuator_2.ehsv.null_bias"]\ncoefficient = 0.7\n')
+    spec = spec_of(text)
+    x = mc.sample(spec, 4000)
+    i, j = spec.names.index("actuator_1.ehsv.null_bias"), spec.names.index("actuator_2.ehsv.null_bias")
+    assert abs(np.corrcoef(x[:, i], x[:, j])[0, 1] - 0.7) < 0.04
+    assert abs(np.std(x[:, i]) / 0.03e-3 - 1) < 0.05
+    assert abs(spec.variables[i].sd - 0.03e-3) < 1e-15
+
+
+def test_statistics_and_src_helpers():
+    s = mc.stats([1.0, 2.0, np.nan, 3.0, 4.0])
+    assert s["mean"] == 2.5 and s["max"] == 4.0 and s["p50"] == 2.5
+    assert mc.stats([np.nan])["mean"] is None
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(500, 3)) * [1.0, 2.0, 0.0]
+    y = 3 * x[:, 0] + x[:, 1]
+    beta, r2 = mc.src(x, y)
+    assert r2 > 0.999 and beta[2] == 0
+    np.testing.assert_allclose(beta[:2], [3 * np.std(x[:, 0]) / np.std(y), np.std(x[:, 1]) / np.std(y)], rtol=1e-9)
+
+
+# --------------------------------------------------------------------------------------------------
+# Runs (one compiled structure: the 0.3 s, 2 deg step in chunks of 4)
+# --------------------------------------------------------------------------------------------------
+
+
+def test_zero_tolerances_identical_actuators_and_an_absurd_sample():
+    """Zero tolerances give the nominal result (that of a single unbatched call), identical actuators
+    (one common draw for both) give zero force fight, and an absurd sample is flagged while the others
+    complete."""
+    from fcsjax.closed_loop import simulate_closed_loop
+    from fcsjax.paper import CONFIG
+
+    zero = spec_of(TEST_TOML.replace('"0.033 mm"', '"0 mm"').replace('"0.03 mA"', '"0 mA"')
+                   .replace('"10 %"', '"0 %"').replace('"0.05 mm"', '"0 mm"'))
+    values = mc.sample(zero, 3)
+    assert np.all(values == zero.nominal_values())
+    area = "actuator_2.cylinder.piston_area"
+    absurd = spec_of(TEST_TOML + f'[[tolerance]]\npath = "{area}"\ndistribution = "normal"\nsigma = "1 mm^2"\n')
+    v = np.tile(absurd.nominal_values(), (6, 1))
+    v[4, -1] = -2.5e-3  # a negative piston area: unphysical
+    v[:, absurd.names.index("actuator_1.lvdt.offset")] = [0, 0, 0, 0, 0, 1e-4]
+    res = run(absurd, 6, values=v)
+    s, t = res["summary"], res["table"]
+    assert s["failed"] == 1 and t["ok"].tolist() == [1, 1, 1, 1, 0, 1]
+    assert t["failure"][4] == "parameters out of bounds" and s["failures"] == {"parameters out of bounds": 1}
+    assert np.isnan(t["force_fight_peak_N"][4]) and np.isfinite(t["force_fight_peak_N"][5])
+    assert abs(t["force_fight_final_N"][5]) > 1e3  # the last sample (0.1 mm offset) still ran
+
+    sc = absurd.scenario("step")
+    tr = simulate_closed_loop(absurd.nominal, mc.scenario_inputs(sc, absurd.nominal), sc.duration, config=CONFIG)
+    o = {k: np.asarray(x) for k, x in tr.outputs.items()}
+    for i in range(4):  # the nominal samples of the batch are the single call's result
+        assert t["force_fight_peak_N"][i] == pytest.approx(np.max(np.abs(o["force_fight"])), abs=1e-6)
+        assert t["lug_load_peak_N"][i] == pytest.approx(np.max(np.abs(o["force_1"])), rel=1e-9)
+        assert t["surface_error_peak_deg"][i] == pytest.approx(np.max(np.abs(np.rad2deg(o["theta_ref"] - o["theta_s"]))),
+                                                               rel=1e-9)
+        assert t["pressure_max_Pa"][i] == pytest.approx(max(np.max(o[k]) for k in ("p_a_1", "p_b_1", "p_a_2", "p_b_2")),
+                                                        rel=1e-9)
+    assert np.max(np.abs(o["force_fight"])) < 1e-6  # the nominal pair is identical: no force fight
+
+    common = spec_of(TEST_TOML.replace('path = "actuator.lvdt.offset"', 'path = "actuator.lvdt.offset"\ncommon = true')
+                     .replace('path = "actuator.ehsv.null_bias"', 'path = "actuator.ehsv.null_bias"\ncommon = true')
+                     .replace('path = "actuator_1.fluid.bulk_modulus"', 'path = "actuator.fluid.bulk_modulus"\ncommon = true')
+                     .replace('path = "actuator.attachment.rigging_offset"',
+                              'path = "actuator.attachment.rigging_offset"\ncommon = true'))
+    assert len(common.variables) == 4
+    res = run(common, 4)
+    t = res["table"]
+    assert res["summary"]["failed"] == 0
+    assert np.std(t["lug_load_peak_N"]) > 0  # the samples differ ...
+    assert np.max(t["force_fight_peak_N"]) < 1e-6 * np.max(t["lug_load_peak_N"]) + 1e-6  # ... but not the actuators
+
+
+def test_lvdt_offset_static_force_fight_matches_the_loop_stiffnesses():
+    """An LVDT offset d on actuator 1 alone: its integrator holds ram 1 at -d from ram 2, and the pair's
+    loop stiffnesses at DC (integral action: infinite servo stiffness; in series with each lug's K_lug;
+    the surface's restraint K_s = K_str / R^2 between) set the force fight. With F_k = K_k (x_k - y) and
+    K_s y = F_1 + F_2: ff = (F_1 - F_2) / 2 = -[K_1 d + (K_1 - K_2) y] / 2 = -K_lug d / 2 for K_1 = K_2."""
+    spec = spec_of('[sampling]\nseed = 1\n[[tolerance]]\npath = "actuator_1.lvdt.offset"\ndistribution = "normal"\n'
+                   'sigma = "0.1 mm"\n[scenario.step]\nangle = "0 deg"\nduration = "0.3 s"\n')
+    # A zero step (the same compiled program as the other tests): the loop holds its trim for 0.3 s,
+    # through the ADC and DAC quantisers the trim does not see.
+    d = np.array([[1e-4], [-1e-4], [2e-4], [-3e-4]])
+    res = run(spec, 4, values=d)
+    t = res["table"]
+    assert res["summary"]["failed"] == 0
+    k_lug = float(spec.nominal.actuator_1.attachment.lug_stiffness)
+    predicted = -0.5 * k_lug * d[:, 0]
+    for key in ("force_fight_initial_N", "force_fight_final_N", "force_fight_static_trim_N"):
+        np.testing.assert_allclose(t[key], predicted, rtol=0.05, err_msg=key)
+    # The linearised static loop (the trim's gradient) gives the same slope.
+    g = res["merged"]["grad"][:, 0]
+    np.testing.assert_allclose(g, -0.5 * k_lug, rtol=0.05)
+
+
+def test_seed_resume_and_sensitivities(tmp_path):
+    spec = spec_of()
+    n = 26  # 7 chunks of 4, the last one padded
+    a = run(spec, n, out=tmp_path / "a")
+    b = run(spec, n, out=tmp_path / "b")
+    assert np.array_equal(a["values"], b["values"])
+    for k in mc.METRICS:
+        assert np.array_equal(a["table"][k], b["table"][k], equal_nan=True), k
+    assert a["summary"]["failed"] == 0 and len(list((tmp_path / "a" / "chunks").glob("chunk_*.npz"))) == 7
+
+    # Interrupted after two chunks, then resumed: the finished chunks are kept, the rest computed.
+    def stop(done, total, *_):
+        if done == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run(spec, n, out=tmp_path / "c", progress=stop)
+    assert len(list((tmp_path / "c" / "chunks").glob("chunk_*.npz"))) == 2
+    c = run(spec, n, out=tmp_path / "c")
+    assert c["summary"]["chunks_computed"] == 5
+    for k in list(mc.METRICS) + ["lug_damage", "force_fight_static_trim_N"]:
+        assert np.array_equal(a["table"][k], c["table"][k], equal_nan=True), k
+    # A different run in the same folder is refused (one line), or restarted on request.
+    other = spec_of(TEST_TOML.replace("seed = 7", "seed = 9"))
+    with pytest.raises(mc.MonteCarloError, match="chunks of another run"):
+        run(other, n, out=tmp_path / "c")
+
+    # Sensitivities: the gradient and the regression rank the tolerances alike.
+    s = a["summary"]
+    ranked = s["sensitivity"]
+    assert sum(r["share"] for r in ranked) == pytest.approx(1.0)
+    agree = s["sensitivity_detail"]["agreement"]
+    assert agree["spearman"] > 0.9 and agree["leading_same"] and agree["max_share_difference"] < 0.05, (agree, ranked)
+    assert s["sensitivity_detail"]["src_r2"] > 0.95
+    # The static force fight: the LVDT offsets and the rigging drive it; bulk modulus does not.
+    top = {r["path"] for r in ranked[:4]}
+    assert top == {"actuator_1.lvdt.offset", "actuator_2.lvdt.offset", "actuator_1.attachment.rigging_offset",
+                   "actuator_2.attachment.rigging_offset"}
+    # The trim's static force fight is the simulation's first sample.
+    np.testing.assert_allclose(a["table"]["force_fight_static_trim_N"], a["table"]["force_fight_initial_N"],
+                               rtol=1e-6, atol=1e-3)
+
+
+def test_cli_writes_summary_table_and_plots(tmp_path, capsys):
+    tol = tmp_path / "tol.toml"
+    tol.write_text(TEST_TOML)
+    parser = argparse.ArgumentParser()
+    sub = parser.add_subparsers(dest="command")
+    mc.add_parser(sub, argparse.ArgumentParser(add_help=False))
+    out = tmp_path / "out"
+    args = parser.parse_args(["montecarlo", str(tol), "--n", "5", "--scenario", "step", "--out", str(out),
+                              "--chunk-size", str(CHUNK)])
+    assert args.func(args) == 0
+    s = json.loads((out / "summary.json").read_text())
+    for key in ("n", "failed", "wall_s", "per_sample_s", "devices"):
+        assert key in s
+    assert s["n"] == 5 and s["failed"] == 0 and s["devices"] >= 1
+    for key in ("force_fight_peak_N", "force_fight_rms_N", "lug_load_peak_N", "surface_error_peak_deg",
+                "pressure_max_Pa", "pressure_min_Pa", "lug_damage"):
+        assert set(s[key]) == {"mean", "std", "p50", "p95", "p99", "max"}, key
+    assert s["sensitivity"] and {"path", "share"} <= set(s["sensitivity"][0])
+    table = mc.read_table(out / "samples.csv")
+    assert len(table["sample"]) == 5 and "actuator_1.lvdt.offset" in table and "force_fight_rms_N" in table
+    for png in ("histograms.png", "exceedance.png", "sensitivity.png"):
+        assert (out / png).stat().st_size > 1000
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary folder left
+    printed = capsys.readouterr().out
+    assert "force fight peak p50" in printed and "drivers:" in printed
+    # --print-default
+    args = parser.parse_args(["montecarlo", "--print-default"])
+    assert args.func(args) == 0 and "[[tolerance]]" in capsys.readouterr().out
+    args = parser.parse_args(["montecarlo", str(tmp_path / "missing.toml"), "--n", "2", "--out", str(out)])
+    with pytest.raises(ValueError, match="no such file"):
+        args.func(args)
+
+
+_SHARDED = r"""
+import json, sys
+import numpy as np
+import jax
+assert len(jax.devices()) == 2, jax.devices()
+from fcsjax import montecarlo as mc
+sys.path.insert(0, {tests!r})
+from test_montecarlo import TEST_TOML
+spec = mc.loads(TEST_TOML, "<test>")
+res = mc.run_montecarlo(spec, 6, "step", chunk_size=4, progress=None)
+np.savez({out!r}, **{{k: np.asarray(v, dtype=float) for k, v in res["table"].items() if k != "failure"}},
+         grad=res["merged"]["grad"])
+print(res["summary"]["devices"])
+"""
+
+
+@pytest.mark.slow  # ~2-3 min: the subprocess compiles the batched loop and gradient once per host device
+def test_sharded_over_two_host_devices_equals_unsharded(tmp_path):
+    out = tmp_path / "sharded.npz"
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    code = _SHARDED.format(tests=str(Path(__file__).parent), out=str(out))
+    p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=900)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert p.stdout.strip().splitlines()[-1] == "2"
+    sharded = np.load(out)
+    ref = run(spec_of(), 6)
+    for k in list(mc.METRICS) + ["lug_damage", "force_fight_static_trim_N"]:
+        np.testing.assert_allclose(sharded[k], ref["table"][k], rtol=1e-9, atol=1e-6, err_msg=k)
+    np.testing.assert_allclose(sharded["grad"], ref["merged"]["grad"], rtol=1e-8, atol=1e-3)
+
+
+@pytest.mark.slow
+def test_sine_and_sweep_scenarios(tmp_path):
+    """The sine and the sweep (vmapped over frequencies and samples): amplitudes and envelopes."""
+    text = TEST_TOML + ('[scenario.sine]\namplitude = "0.5 deg"\nfrequency = "5 Hz"\nduration = "0.6 s"\n'
+                        '[scenario.sweep]\namplitude = "0.05 deg"\nf_min = "1 Hz"\nf_max = "30 Hz"\ncount = 3\n'
+                        'duration = "0.6 s"\n')
+    spec = spec_of(text)
+    sine = mc.run_montecarlo(spec, 4, "sine", chunk_size=CHUNK, progress=None)
+    assert sine["summary"]["failed"] == 0
+    env = sine["summary"]["force_fight_amplitude"]
+    assert env["f_hz"] == [5.0] and env["p99_N"][0] >= env["p50_N"][0] > 0
+    sweep = mc.run_montecarlo(spec, 4, "sweep", chunk_size=CHUNK, progress=None)
+    s = sweep["summary"]
+    assert s["failed"] == 0
+    env = s["force_fight_amplitude"]
+    assert len(env["f_hz"]) == 3 and all(p99 >= p50 > 0 for p50, p99 in zip(env["p50_N"], env["p99_N"]))
+    names = mc.write_results(sweep, tmp_path / "sweep")
+    assert "frequency_envelope.png" in names
