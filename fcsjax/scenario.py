@@ -78,6 +78,7 @@ import equinox as eqx
 import jax
 import numpy as np
 
+from . import _toml
 from . import io as _io
 from . import params as _params
 from . import units
@@ -198,48 +199,17 @@ _KINDS = {
 }
 
 
-class _Reader:
+class _Reader(_toml.Reader):
     def __init__(self, source: str, base_dir: Path | None):
-        self.source = source
+        super().__init__(source, ScenarioError)
         self.base_dir = base_dir
-
-    def error(self, key: str, msg: str) -> ScenarioError:
-        return ScenarioError(f"{self.source}: {key}: {msg}")
-
-    def table(self, key: str, raw, allowed, required=()) -> dict:
-        if not isinstance(raw, dict):
-            raise self.error(key, f"expected a table, got {_describe(raw)}")
-        for k in raw:
-            if k not in allowed:
-                raise self.error(_join(key, k), f"unknown key (allowed here: {', '.join(allowed)})")
-        for k in required:
-            if k not in raw:
-                raise self.error(_join(key, k), "missing (required)")
-        return raw
-
-    def string(self, key: str, raw, choices=None) -> str:
-        if not isinstance(raw, str):
-            raise self.error(key, f"expected a string, got {_describe(raw)}")
-        if choices is not None and raw not in choices:
-            raise self.error(key, f"{raw!r} is not one of {', '.join(choices)}")
-        return raw
-
-    def quantity(self, key: str, raw, si_unit: str, example_unit: str) -> float:
-        """An SI value from ``"2 mA"``; refuses a missing or mis-dimensioned unit and non-finite values."""
-        try:
-            return units.toml_quantity(raw, si_unit, example_unit)
-        except units.UnitError as e:
-            raise self.error(key, str(e)) from None
 
     def kind(self, key: str, raw, kind: str) -> float:
         return self.quantity(key, raw, *_KINDS[kind])
 
 
-def _join(prefix: str, key: str) -> str:
-    return f"{prefix}.{key}" if prefix else key
-
-
-_describe = units.describe_toml
+_join = _toml.join
+_describe = _toml.describe
 
 
 # --------------------------------------------------------------------------------------------------

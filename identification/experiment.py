@@ -73,6 +73,7 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
+from fcsjax import _toml
 from fcsjax import io as _io
 from fcsjax import params as _params
 from fcsjax import units
@@ -183,49 +184,14 @@ class Setup:
 # --------------------------------------------------------------------------------------------------
 
 
-_describe = units.describe_toml
+_describe = _toml.describe
+_join = _toml.join
+_key = _toml.quote
 
 
-def _join(prefix: str, key: str) -> str:
-    return f"{prefix}.{key}" if prefix else key
-
-
-def _key(k: str) -> str:
-    """A TOML key as written in a path: quoted where it holds dots or other characters."""
-    return k if re.match(r"^[A-Za-z0-9_-]+$", k) else f'"{k}"'
-
-
-class _Reader:
+class _Reader(_toml.Reader):
     def __init__(self, source: str):
-        self.source = source
-
-    def error(self, key: str, msg: str) -> ExperimentError:
-        return ExperimentError(f"{self.source}: {key}: {msg}" if key else f"{self.source}: {msg}")
-
-    def table(self, key: str, raw, allowed, required=()) -> dict:
-        if not isinstance(raw, dict):
-            raise self.error(key, f"expected a table, got {_describe(raw)}")
-        for k in raw:
-            if k not in allowed:
-                raise self.error(_join(key, _key(k)), f"unknown key (allowed here: {', '.join(allowed)})")
-        for k in required:
-            if k not in raw:
-                raise self.error(_join(key, k), "missing (required)")
-        return raw
-
-    def string(self, key: str, raw, choices=None) -> str:
-        if not isinstance(raw, str):
-            raise self.error(key, f"expected a string, got {_describe(raw)}")
-        if choices is not None and raw not in choices:
-            raise self.error(key, f"{raw!r} is not one of {', '.join(choices)}")
-        return raw
-
-    def quantity(self, key: str, raw, si_unit: str) -> float:
-        """An SI value from ``"2 mA"``: refuses a missing, unknown or mis-dimensioned unit, non-finite values."""
-        try:
-            return units.toml_quantity(raw, si_unit)
-        except units.UnitError as e:
-            raise self.error(key, str(e)) from None
+        super().__init__(source, ExperimentError)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -1,0 +1,60 @@
+"""Reading TOML input files with one-line errors: the shared base of the scenario and experiment
+readers. Every error names the file and the dotted key (``"file.toml: inputs.current_1.amplitude:
+..."``) and is an instance of the reader's own error class."""
+
+from __future__ import annotations
+
+import re
+
+from . import units
+
+describe = units.describe_toml
+
+
+def join(prefix: str, key: str) -> str:
+    """``prefix.key`` (``key`` alone at the top level)."""
+    return f"{prefix}.{key}" if prefix else key
+
+
+def quote(k: str) -> str:
+    """A TOML key as written in a path: quoted where it holds dots or other characters."""
+    return k if re.match(r"^[A-Za-z0-9_-]+$", k) else f'"{k}"'
+
+
+class Reader:
+    """Checks of TOML values; ``error_class`` (a ValueError) is what every check raises."""
+
+    def __init__(self, source: str, error_class: type[ValueError]):
+        self.source = source
+        self.error_class = error_class
+
+    def error(self, key: str, msg: str) -> ValueError:
+        return self.error_class(f"{self.source}: {key}: {msg}" if key else f"{self.source}: {msg}")
+
+    def table(self, key: str, raw, allowed, required=()) -> dict:
+        """``raw`` if it is a table with only ``allowed`` keys and all ``required`` ones."""
+        if not isinstance(raw, dict):
+            raise self.error(key, f"expected a table, got {describe(raw)}")
+        for k in raw:
+            if k not in allowed:
+                raise self.error(join(key, quote(k)), f"unknown key (allowed here: {', '.join(allowed)})")
+        for k in required:
+            if k not in raw:
+                raise self.error(join(key, k), "missing (required)")
+        return raw
+
+    def string(self, key: str, raw, choices=None) -> str:
+        """``raw`` if it is a string (one of ``choices`` where given)."""
+        if not isinstance(raw, str):
+            raise self.error(key, f"expected a string, got {describe(raw)}")
+        if choices is not None and raw not in choices:
+            raise self.error(key, f"{raw!r} is not one of {', '.join(choices)}")
+        return raw
+
+    def quantity(self, key: str, raw, si_unit: str, example_unit: str | None = None) -> float:
+        """An SI value from ``"2 mA"``: refuses a missing, unknown or mis-dimensioned unit and non-finite
+        values (:func:`fcsjax.units.toml_quantity`)."""
+        try:
+            return units.toml_quantity(raw, si_unit, example_unit)
+        except units.UnitError as e:
+            raise self.error(key, str(e)) from None
