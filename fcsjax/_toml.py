@@ -5,6 +5,7 @@ readers. Every error names the file and the dotted key (``"file.toml: inputs.cur
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 from . import units
 
@@ -19,6 +20,20 @@ def join(prefix: str, key: str) -> str:
 def quote(k: str) -> str:
     """A TOML key as written in a path: quoted where it holds dots or other characters."""
     return k if re.match(r"^[A-Za-z0-9_-]+$", k) else f'"{k}"'
+
+
+def read_text(path: Path, error_class: type[ValueError], what: str = "file") -> str:
+    """The UTF-8 text of ``path``; ``error_class`` with one line naming the file if it cannot be read."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise error_class(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise error_class(f"{path}: is a folder, not {what}") from None
+    except UnicodeDecodeError as e:
+        raise error_class(f"{path}: not a UTF-8 text file ({e.reason} at byte {e.start})") from None
+    except OSError as e:
+        raise error_class(f"{path}: cannot read: {e.strerror or e}") from None
 
 
 class Reader:

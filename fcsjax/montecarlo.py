@@ -117,6 +117,7 @@ from typing import Any
 
 import numpy as np
 
+from . import _toml
 from . import fatigue as _fatigue
 from . import params as _params
 from . import units
@@ -531,12 +532,7 @@ def load_tolerances(path: str | Path | None = None) -> Spec:
     if path is None:
         return loads(DEFAULT_TOLERANCES_TOML)
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise ToleranceError(f"{path}: no such file") from None
-    except OSError as e:
-        raise ToleranceError(f"{path}: cannot read: {e.strerror}") from None
+    text = _toml.read_text(path, ToleranceError, "a tolerance file")
     return loads(text, str(path), path.parent)
 
 

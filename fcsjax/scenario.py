@@ -509,14 +509,7 @@ def loads(text: str, source: str = "<scenario>", base_dir: str | Path | None = N
 def load_scenario(path: str | Path) -> Scenario:
     """A scenario from a TOML file; ScenarioError (one line, naming the file and key) if it is wrong."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ScenarioError(f"{path}: no such file") from None
-    except UnicodeDecodeError as e:
-        raise ScenarioError(f"{path}: not a UTF-8 text file ({e.reason} at byte {e.start})") from None
-    except OSError as e:
-        raise ScenarioError(f"{path}: cannot read: {e.strerror or e}") from None
+    text = _toml.read_text(path, ScenarioError, "a scenario file")
     return loads(text, str(path), path.parent)
 
 

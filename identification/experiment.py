@@ -527,14 +527,5 @@ def loads(text: str, source: str = "<experiments>", base_dir: str | Path = ".") 
 def load_experiments(path) -> Setup:
     """A :class:`Setup` from an experiment file; ExperimentError (one line) if anything is wrong."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ExperimentError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise ExperimentError(f"{path}: is a folder, not an experiment file") from None
-    except UnicodeDecodeError as e:
-        raise ExperimentError(f"{path}: not a UTF-8 text file ({e.reason} at byte {e.start})") from None
-    except OSError as e:
-        raise ExperimentError(f"{path}: cannot read: {e.strerror or e}") from None
+    text = _toml.read_text(path, ExperimentError, "an experiment file")
     return loads(text, str(path), path.parent)
