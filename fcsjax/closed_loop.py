@@ -1,8 +1,9 @@
 """The closed active-active system: both position loops sampled, the plant integrated between samples.
 
 Each sample period T the two lanes of :mod:`fcsjax.fcc` read the command and their LVDT, and put out
-a valve current that is held (zero-order hold) while :func:`fcsjax.simulate.solve_segment` integrates
-the continuous plant over [t_k, t_k + T] with the stiff solver. The sampled-data behaviour (the
+a valve current that is held (zero-order hold) while the stiff solver integrates the continuous plant
+over [t_k, t_k + T]: one stepping loop over the whole run (:meth:`ClosedLoop.run`) drives the diffrax
+solver and step-size controller, with every step ending on the next sample instant. The sampled-data behaviour (the
 hold's half-period lag, the sample delay, quantisation) is therefore in the simulation itself, not
 an approximation of it. The LVDT demodulators are continuous states of the plant.
 
@@ -17,8 +18,11 @@ solver configuration, input structure and number of samples, and composes with v
 
 from __future__ import annotations
 
+import dataclasses
+
 import diffrax
 import equinox as eqx
+import equinox.internal  # noqa: F401  (eqx.internal.while_loop)
 import jax
 import jax.numpy as jnp
 import lineax as lx
@@ -27,8 +31,8 @@ from jax.flatten_util import ravel_pytree
 
 from . import fcc
 from .params import Params, as_arrays, stack
-from .signals import Constant, Failures, Signal
-from .simulate import SolverConfig, Trajectory, _scaled_field, solve_segment
+from .signals import Constant, Failures, Signal, max_step
+from .simulate import SolverConfig, Trajectory, _scaled_field
 from .system import ActiveActive, PlantInputs, Rig, RigInputs, State
 
 
@@ -186,39 +190,141 @@ class ClosedLoop(eqx.Module):
         return jax.random.normal(key, (n, self.n_lanes)) * _lane_actuators(self.held.plant, params).lvdt.noise
 
     def run(self, params: Params, inputs: ClosedLoopInputs, n: int, config: SolverConfig, start=None, t0=0.0):
-        """Run ``n`` samples from ``t0``. Returns ``(ts, states, outputs, result, num_steps, trim_ok)``."""
+        """Run ``n`` samples from ``t0``. Returns ``(ts, states, outputs, result, num_steps, trim_ok)``.
+
+        One stepping loop for the whole run (not one ``diffeqsolve`` per period): the diffrax solver's
+        ``step`` and the PID controller's ``adapt_step_size`` are driven directly, every step is
+        clipped to the next sample instant and the next input discontinuity, and at a sample instant
+        the lanes update and the new currents are held. The step size carries over from one period to
+        the next, so that a busy period does not start again from a full period and step down through
+        rejected steps; and under vmap each sample of a batch steps on its own, so that the batch
+        costs the most steps any of its samples needs over the run, not the sum over periods of the
+        most any needs in that period. ``max_steps_per_sample`` bounds the steps (rejected ones
+        included) within one period; past it the run stops with ``max_steps_reached``.
+
+        Differentiable in forward mode (``jax.jvp``, ``jax.jacfwd``, as the fits use it); reverse mode
+        (``jax.grad``) through the stepping loop is not supported, whatever ``config.adjoint`` says.
+        """
         T = self.period
+        held = self.held
         lanes = self.lanes(params)
+        n_lanes = self.n_lanes
         if start is None:
             y0, lane0, trim_ok = self.trim(params, inputs, t0)
         else:
             (y0, lane0), trim_ok = start, jnp.asarray(True)
         noise = self.noise(params, inputs, n)
-        seg_config = SolverConfig(solver=config.solver, rtol=config.rtol, atol=config.atol,
-                                  max_steps=self.max_steps_per_sample, dtmax=config.dtmax, adjoint=config.adjoint)
+        t0 = jnp.asarray(t0, dtype=float)
 
-        def sample(carry, k):
-            y, lane, result, steps = carry
-            t = t0 + k * T
-            theta_cmd = inputs.theta_cmd(t)
-            lane, sig = jax.vmap(fcc.lane_step, (0, 0, None, 0, 0, None))(lanes, lane, theta_cmd, y.lvdt, noise[k], T)
-            plant_in = self.held_inputs(inputs, sig.current)
-            out = self.held.outputs(t, y, params, plant_in)
-            out["theta_cmd"] = theta_cmd
-            out["theta_ref"] = sig.reference[0]
-            for name, v in (("ram_cmd", sig.ram_command), ("lvdt", sig.measured), ("error", sig.error)):
-                for j in range(self.n_lanes):
-                    out[f"{name}_{j + 1}"] = v[j]
-            sol = solve_segment(self.held, params, plant_in, y, t, t + T, diffrax.SaveAt(t1=True), seg_config, dt0=T)
-            y_next = jax.tree.map(lambda a: a[0], sol.ys)
-            failed = result != diffrax.RESULTS.successful
-            result = diffrax.RESULTS.where(failed, result, sol.result)
-            return (y_next, lane, result, steps + sol.stats["num_steps"]), (y, out)
+        scale = held.scales(params)
+        z0, unravel = ravel_pytree(jax.tree.map(jnp.divide, y0, scale))
+        field = _scaled_field(held)
+        term = diffrax.ODETerm(lambda t, z, args: ravel_pytree(field(t, unravel(z), args))[0])
+        solver = config.make_solver()
+        order = solver.error_order(term)
+        # What the plant sees besides the held currents (hinge moment, failures) sets the jumps and
+        # the largest step, as in fcsjax.simulate.solve_segment.
+        fixed = self.held_inputs(inputs, jnp.zeros(n_lanes))
+        jumps = held.jump_times(fixed)
+        dtmax = max_step(fixed) if config.dtmax is None else jnp.minimum(max_step(fixed), config.dtmax)
+        controller = diffrax.PIDController(rtol=config.rtol, atol=config.atol, pcoeff=0.3, icoeff=0.3, dtmax=dtmax)
 
-        init = (y0, lane0, diffrax.RESULTS.successful, jnp.asarray(0))
-        (_, _, result, steps), (states, outputs) = jax.lax.scan(sample, init, jnp.arange(n))
+        def args_with(current):
+            return params, self.held_inputs(inputs, current), scale
+
+        def next_jump(t):
+            return jnp.min(jnp.where(jumps > t, jumps, jnp.inf), initial=jnp.inf)
+
+        _, ctrl0 = controller.init(term, t0, t0 + T, z0, T, args_with(lane0.current), solver.func, order)
+        solver_state0 = solver.init(term, t0, t0 + T, z0, args_with(lane0.current))
+        signal_names = [f.name for f in dataclasses.fields(fcc.LaneSignals)]
+        signals0 = {name: jnp.zeros((n, n_lanes)) for name in signal_names}
+        init = dict(t=t0, z=z0, k=jnp.asarray(0), lane=lane0, dt=jnp.asarray(T, dtype=float), ctrl=ctrl0,
+                    solver_state=solver_state0, made_jump=jnp.asarray(False), steps=jnp.asarray(0),
+                    period_steps=jnp.asarray(0), result=diffrax.RESULTS.successful,
+                    buffers=dict(z=jnp.zeros((n, z0.size), z0.dtype), signals=signals0, theta_cmd=jnp.zeros(n)))
+
+        def cond(c):
+            return (c["k"] < n) & (c["result"] == diffrax.RESULTS.successful)
+
+        def body(c):
+            # The lanes' frame at sample instant k (the step before was clipped to land on it).
+            k = c["k"]
+            t_k = t0 + k * T
+            at_sample = c["t"] >= t_k
+            theta_cmd = inputs.theta_cmd(t_k)
+            y = unravel(c["z"])
+            lv = y.lvdt * scale.lvdt
+            lane_k, sig = jax.vmap(fcc.lane_step, (0, 0, None, 0, 0, None))(lanes, c["lane"], theta_cmd, lv,
+                                                                             noise[jnp.minimum(k, n - 1)], T)
+            lane = jax.tree.map(lambda a, b: jnp.where(at_sample, a, b), lane_k, c["lane"])
+            buffers = c["buffers"]
+            idx = jnp.where(at_sample, k, n)  # out of range: the write is dropped
+            buffers = dict(z=buffers["z"].at[idx].set(c["z"], mode="drop"),
+                           signals={name: b.at[idx].set(getattr(sig, name), mode="drop")
+                                    for name, b in buffers["signals"].items()},
+                           theta_cmd=buffers["theta_cmd"].at[idx].set(theta_cmd, mode="drop"))
+            k = k + at_sample
+            running = k < n  # the last sample is recorded, not integrated past
+            # Where the controller proposes at least half a period, a period tries one whole step first
+            # (as a fresh solve per period would): in the quiet stretches the proposal settles a little
+            # short of a period, and would then cost two steps per period where one is accepted.
+            dt0 = jnp.where(at_sample & (c["dt"] >= 0.5 * T), jnp.maximum(c["dt"], T), c["dt"])
+            period_steps = jnp.where(at_sample, 0, c["period_steps"])
+
+            # One step from t, clipped to the next sample instant and the next discontinuity (which it
+            # ends just before; the step after starts just after it, as diffrax's jump_ts do).
+            t = c["t"]
+            jump = next_jump(t)
+            before_jump = jnp.nextafter(jump, -jnp.inf)
+            t1 = jnp.minimum(jnp.minimum(t + dt0, t0 + k * T), before_jump)
+            args = args_with(lane.current)
+            made_jump = c["made_jump"] | at_sample
+            z1, z_err, _, solver_state, _ = solver.step(term, t, t1, c["z"], args, c["solver_state"], made_jump)
+            keep, nt0, nt1, _, ctrl, ctrl_result = controller.adapt_step_size(t, t1, c["z"], z1, args, z_err, order,
+                                                                             c["ctrl"])
+            keep = keep & running
+            h, h_new = t1 - t, nt1 - nt0
+            # A step cut short by a sample instant or a jump does not shrink the next one.
+            clipped = t1 < t + dt0
+            dt = jnp.where(keep & clipped & (h_new >= h), jnp.maximum(h_new, dt0), h_new)
+            landed_on_jump = keep & (t1 == before_jump)
+            t_next = jnp.where(keep, jnp.where(landed_on_jump, jnp.nextafter(jump, jnp.inf), t1), t)
+
+            def choose(a, b):
+                return jax.tree.map(lambda x, y: jnp.where(keep, x, y), a, b)
+
+            period_steps = period_steps + running
+            result = diffrax.RESULTS.where(running & (period_steps > self.max_steps_per_sample),
+                                           diffrax.RESULTS.max_steps_reached, c["result"])
+            result = diffrax.RESULTS.where(running & (result == diffrax.RESULTS.successful), ctrl_result, result)
+            return dict(t=t_next, z=jnp.where(keep, z1, c["z"]), k=k, lane=lane, dt=jnp.where(running, dt, c["dt"]),
+                        ctrl=choose(ctrl, c["ctrl"]), solver_state=choose(solver_state, c["solver_state"]),
+                        made_jump=jnp.where(keep, landed_on_jump, c["made_jump"]), steps=c["steps"] + running,
+                        period_steps=period_steps, result=result, buffers=buffers)
+
+        # A plain (forward-mode) loop with in-place writes to the records. Equinox's checkpointed kind
+        # would give reverse mode too, but run once per device on two host devices its programs hung at
+        # their second call (jax 0.10.2), and nothing here needs it: the fits take forward-mode
+        # Jacobians, and the Monte Carlo's gradients are of the trim.
+        final = eqx.internal.while_loop(cond, body, init, max_steps=n * (self.max_steps_per_sample + 2),
+                                        buffers=lambda c: c["buffers"], kind="lax")
+        buffers = final["buffers"]
         ts = t0 + T * jnp.arange(n)
-        return ts, states, outputs, result, steps, trim_ok
+        states = jax.tree.map(jnp.multiply, jax.vmap(unravel)(buffers["z"]), scale)
+        sig = fcc.LaneSignals(**buffers["signals"])
+
+        def outputs_at(t, y, s, theta_cmd):
+            out = held.outputs(t, y, params, self.held_inputs(inputs, s.current))
+            out["theta_cmd"] = theta_cmd
+            out["theta_ref"] = s.reference[0]
+            for name, v in (("ram_cmd", s.ram_command), ("lvdt", s.measured), ("error", s.error)):
+                for j in range(n_lanes):
+                    out[f"{name}_{j + 1}"] = v[j]
+            return out
+
+        outputs = jax.vmap(outputs_at)(ts, states, sig, buffers["theta_cmd"])
+        return ts, states, outputs, final["result"], final["steps"], trim_ok
 
 
 def rig_loop(sample_rate: float = 1000.0) -> ClosedLoop:

@@ -11,8 +11,9 @@ A solver failure (step budget exhausted, step size collapsed, non-finite state) 
 a batch: ``Trajectory.ok`` is False for that sample and ``Trajectory.message`` says why, and the
 outputs after the failure are not to be used (``check()`` raises a readable error for a single run).
 
-A sampled-data controller wraps this driver with :func:`solve_segment`: integrate one sample period
-with the controller's output held (zero-order hold), then update the controller and go on.
+:func:`solve_segment` integrates from a given state over one interval. The sampled-data closed loop
+(:mod:`fcsjax.closed_loop`) has its own stepping loop over the whole run, with the same solver, scaled
+state, step bound and step-size controller, ending a step on every sample instant.
 """
 
 from __future__ import annotations

@@ -87,6 +87,40 @@ def test_matches_scipy_radau(params):
     np.testing.assert_allclose(np.rad2deg(ours), np.rad2deg(theta), atol=2e-4)  # deg
 
 
+def test_a_jump_inside_a_period_matches_scipy(params):
+    """A hinge-moment step 0.5 ms into a period (not on a sample instant): the stepping loop ends a
+    step just before it and starts the next just after; against scipy's Radau (rtol 1e-8) over 0.06 s."""
+    inputs = ClosedLoopInputs(theta_cmd=Step(0.01, 2 * DEG), hinge_moment=Step(0.0125, 20_000.0))
+    tr = simulate_closed_loop(params, inputs, paper.DURATION, config=paper.CONFIG).check()
+    ts, theta, _, _ = scipy_closed_loop(params, inputs, 0.06, method="Radau", rtol=1e-8, atol=1e-8)
+    ours = np.asarray(tr.outputs["theta_s"])[: ts.size]
+    k = int(round(0.0125 / LOOP.period))
+    # The load deflects the surface through the lugs at once (about 4e-3 deg), before the loop answers.
+    assert np.rad2deg(theta[k + 1] - theta[k]) < -1e-3
+    np.testing.assert_allclose(np.rad2deg(ours), np.rad2deg(theta), atol=2e-4)  # deg
+
+
+def test_a_quiet_period_costs_one_step(params):
+    """Held at its trim, each 1 ms period is one solver step: the step size carries over from period to
+    period and a period tries a whole step first (a regression guard on the stepping loop's cost)."""
+    inputs = ClosedLoopInputs(theta_cmd=Step(10.0, 0.0), hinge_moment=Step(10.0, 0.0))
+    tr = simulate_closed_loop(params, inputs, paper.DURATION, config=paper.CONFIG).check()
+    n = tr.ts.size
+    assert n - 1 <= int(tr.num_steps) <= n + 5
+
+
+def test_a_period_past_its_step_budget_fails_loudly(params):
+    """With 2 steps allowed per period, the command step's transient (which needs about 10 per period)
+    stops the run with max_steps_reached: the Trajectory says so, check() raises."""
+    loop = ClosedLoop(max_steps_per_sample=2)
+    inputs = ClosedLoopInputs(theta_cmd=Step(0.01, 15 * DEG), hinge_moment=Step(0.01, 0.0))
+    tr = simulate_closed_loop(params, inputs, 0.05, loop=loop, config=paper.CONFIG)
+    assert not bool(tr.ok)
+    assert "max_steps" in tr.message
+    with pytest.raises(RuntimeError, match="max_steps"):
+        tr.check()
+
+
 def test_zoh_matches_scipy():
     rng = np.random.default_rng(0)
     a, b = rng.normal(size=(5, 5)), rng.normal(size=(5, 2))
