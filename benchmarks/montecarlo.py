@@ -38,13 +38,12 @@ def _rss_mb() -> float:
 def _chunk_memory_mb(spec, sc, chunk_size) -> float | None:
     from fcsjax import montecarlo as mc
     from fcsjax.closed_loop import ClosedLoop, samples
-    from fcsjax.paper import CONFIG
     from fcsjax.params import as_arrays
 
     loop = ClosedLoop()
     nd = len(jax.devices())
     batch = mc.batch_params(spec, np.tile(spec.nominal_values(), (chunk_size // nd, 1)))
-    prog = mc._program("chunk", loop, samples(loop, sc.duration), CONFIG, sc.name, sc.duration)
+    prog = mc._program("chunk", loop, samples(loop, sc.duration), mc.solver_config(), sc.name, sc.duration)
     try:
         m = prog.lower(batch, as_arrays(spec.nominal), as_arrays(mc.scenario_inputs(sc, spec.nominal))) \
             .compile().memory_analysis()
@@ -60,7 +59,6 @@ def montecarlo_section(n: int = 1000, chunk_size: int | None = None, progress=No
     from fcsjax import montecarlo as mc
     from fcsjax.cli import enable_compilation_cache
     from fcsjax.closed_loop import simulate_closed_loop
-    from fcsjax.paper import CONFIG
 
     enable_compilation_cache()
     spec = mc.load_tolerances()
@@ -69,11 +67,11 @@ def montecarlo_section(n: int = 1000, chunk_size: int | None = None, progress=No
     chunk_size = mc.default_chunk_size(sc, nd) if chunk_size is None else chunk_size
 
     inputs = mc.scenario_inputs(sc, spec.nominal)
-    jax.block_until_ready(simulate_closed_loop(spec.nominal, inputs, sc.duration, config=CONFIG).outputs)
+    jax.block_until_ready(simulate_closed_loop(spec.nominal, inputs, sc.duration, config=mc.solver_config()).outputs)
     singles = []
     for _ in range(3):
         t = time.perf_counter()
-        jax.block_until_ready(simulate_closed_loop(spec.nominal, inputs, sc.duration, config=CONFIG).outputs)
+        jax.block_until_ready(simulate_closed_loop(spec.nominal, inputs, sc.duration, config=mc.solver_config()).outputs)
         singles.append(time.perf_counter() - t)
     single = statistics.median(singles)
 

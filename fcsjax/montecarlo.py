@@ -61,10 +61,12 @@ The run: chunks of ``chunk_size`` samples (a multiple of the device count; the l
 nominal samples that are dropped). A chunk's parameter trees are stacked along a sample axis and put
 on the devices as global arrays sharded along it (``NamedSharding(Mesh(jax.devices(), ("samples",)),
 PartitionSpec("samples"))``); each device then runs a jitted ``vmap`` of the loop over its own rows,
-dispatched asynchronously so that the devices run at once, and the results are reassembled into
-arrays of the same sharding (:func:`_on_every_device`: a plain ``jit`` of the sharded batch lets XLA's
-partitioner put a cross-device reduction into every iteration of the solver's while loops, which ran
-orders of magnitude slower on host devices, and ``shard_map``/``pmap`` break lineax inside the trim). A sample whose parameters break their physical bounds
+dispatched asynchronously so that accelerators run at once, and the results are reassembled into
+arrays of the same sharding (:func:`_on_every_device`: ``shard_map``/``pmap`` break lineax inside the
+trim). The CPU's host devices (``XLA_FLAGS=--xla_force_host_platform_device_count=K``) run their
+shares one after another: with jax 0.10.2 two of these programs in flight at once on host devices
+hung from the second chunk on, and so did a plain ``jit`` of the sharded batch; on a CPU one device
+already uses its cores, so splitting it gains nothing here. A sample whose parameters break their physical bounds
 (:func:`fcsjax.params.valid`) is run with the nominal values instead (so it cannot stall the batch)
 and flagged; a sample whose trim or solve fails, or whose metrics are not finite, is flagged too; none
 stops the run. Every finished chunk is written to ``DIR/chunks/chunk_NNNNN.npz`` at once (atomically),
@@ -72,9 +74,10 @@ with ``DIR/chunks/manifest.json`` fingerprinting the run: a run interrupted and 
 same file, ``n``, scenario and chunk size computes only the missing chunks (a different run in the
 same folder is refused; ``--restart`` discards the old chunks).
 
-Memory per chunk: the vmapped scan keeps every sample's state and outputs at every sample instant,
-about 80 floats per instant, i.e. ~1 MB per sample for the 1.5 s step (1501 instants), plus the
-solver's working arrays; :data:`DEFAULT_CHUNK` samples per device bound a chunk at a few hundred MB,
+Memory per chunk: the vmapped loop keeps every sample's state and lane signals at every sample
+instant and its outputs after, about 80 floats per instant, i.e. ~1 MB per sample for the 1.5 s step
+(1501 instants), plus the solver's working arrays; :data:`DEFAULT_CHUNK` samples per device bound a
+chunk at some tens of MB (XLA's own accounting, ``benchmarks/montecarlo.py``),
 independent of ``n`` (100,000 samples are 100,000 / chunk sequential chunks; only the per-sample
 metrics are kept in memory).
 
@@ -123,11 +126,21 @@ from . import params as _params
 from . import units
 
 DEFAULT_SOURCE = "<default tolerances>"
-DEFAULT_CHUNK = 32  # samples per device and chunk (see "Memory per chunk" above)
+# Samples per device and chunk (see "Memory per chunk" above): on 2 CPU cores 64 ran at 0.041 s per
+# sample, 32 at 0.045 and 16 at 0.058 (python benchmarks/montecarlo.py --chunk-size K).
+DEFAULT_CHUNK = 64
 DISTRIBUTIONS = ("normal", "uniform", "truncnormal")
 METHODS = ("random", "lhs", "sobol")
 SCENARIOS = ("step", "sine", "sweep")
 T_STEP = 0.1  # s, as fcsjax.paper.T_STEP
+# The solver's tolerance for the Monte Carlo runs (rtol = atol, on the scaled state): 1e-4, ten times
+# the paper's 1e-5, for 1574 steps per 1.5 s step instead of 2365. With the ADC and DAC quantisation
+# taken out (40-bit words), 4 drawn samples of the built-in set agree with rtol 1e-8 to 8.5e-8 in the
+# force-fight peak, 4.1e-7 in its RMS, 8e-6 in the lug load peak, 2.7e-6 in the pressure extremes and
+# 1.6e-5 in the surface error peak (tests/test_montecarlo.py::test_the_solver_tolerance_is_converged);
+# with the 16-bit quantisation in, one LSB read differently moves the peak by about 2e-3 at any
+# tolerance.
+TOLERANCE = 1e-4
 
 DEFAULT_TOLERANCES_TOML = """\
 # fcsjax montecarlo: the built-in tolerance set, typical manufacturing and rigging spreads of two
@@ -585,6 +598,13 @@ def _jax():
     return jax
 
 
+def solver_config():
+    """The :class:`fcsjax.SolverConfig` of the Monte Carlo runs (see :data:`TOLERANCE`)."""
+    from .simulate import SolverConfig
+
+    return SolverConfig(rtol=TOLERANCE, atol=TOLERANCE)
+
+
 def scenario_inputs(sc: Scenario, nominal):
     """The :class:`fcsjax.closed_loop.ClosedLoopInputs` of a scenario (the sweep's batched over frequency)."""
     import equinox as eqx
@@ -712,12 +732,12 @@ def _on_every_device(fn, batch, *replicated):
     :func:`_sharding`), the replicated arguments copied to that device; the results reassembled into
     arrays with the same sharding.
 
-    Each device's call is dispatched asynchronously, so the devices run concurrently, and none talks
-    to another inside the solver's loops. (Under a plain ``jit`` of the sharded batch, XLA's SPMD
-    partitioner puts a cross-device reduction of the loop predicates into every iteration of the
-    solver's while loops; on the CPU's host devices that ran orders of magnitude slower, and
-    ``shard_map`` / ``pmap`` break lineax's linear solves inside the trim.) One compile per device
-    kind and placement: on n identical devices the program is compiled n times.
+    Each device's call is dispatched asynchronously, so that accelerators run concurrently, and none
+    talks to another inside the solver's loop. (A plain ``jit`` of the sharded batch puts a
+    cross-device reduction of the loop predicate into every iteration of the solver's loop, and on
+    the CPU's host devices it hung; ``shard_map`` / ``pmap`` break lineax's linear solves inside the
+    trim.) The CPU's host devices run one after another (see the module's docstring). One compile per
+    device kind and placement: on n identical devices the program is compiled n times.
     """
     jax = _jax()
     sharding = _sharding()
@@ -730,6 +750,10 @@ def _on_every_device(fn, batch, *replicated):
         sub = jax.tree.unflatten(treedef, [m[d] for m in by_device])
         rep = jax.device_put(replicated, d)
         outs[d] = fn(sub, *rep)
+        if d.platform == "cpu" and len(devices_here) > 1:
+            # The CPU's host devices run one at a time: two of these programs in flight at once on
+            # XLA's host devices hung (jax 0.10.2, from the second chunk of 32 per device on), as did one SPMD program.
+            jax.block_until_ready(outs[d])
     first = outs[devices_here[0]]
     out_leaves = [jax.tree.leaves(outs[d]) for d in devices_here]
     assembled = []
@@ -790,15 +814,13 @@ def simulate_chunk(spec: Spec, scenario: Scenario, values: np.ndarray, *, gradie
     import jax.numpy as jnp
 
     from .closed_loop import ClosedLoop, ClosedLoopInputs, samples
-    from .paper import CONFIG
-
     jax = _jax()
     loop = ClosedLoop()
     nominal = _params.as_arrays(spec.nominal)
     inputs = _params.as_arrays(scenario_inputs(scenario, spec.nominal))
     n = samples(loop, scenario.duration)
     batch = jax.tree.map(_shard, batch_params(spec, np.asarray(values, dtype=float)))
-    chunk = _program("chunk", loop, n, CONFIG, scenario.name, scenario.duration)
+    chunk = _program("chunk", loop, n, solver_config(), scenario.name, scenario.duration)
     m, flags, extra = _on_every_device(chunk, batch, nominal, inputs)
     res = {"metrics": {k: _gather(v) for k, v in m.items()}, "flags": {k: _gather(v) for k, v in flags.items()},
            "extra": {k: _gather(v) for k, v in extra.items()}}

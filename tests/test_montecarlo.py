@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 from fcsjax import montecarlo as mc
+from fcsjax.params import as_arrays, replace
 
 CHUNK = 4
 TEST_TOML = """\
@@ -172,7 +173,6 @@ def test_zero_tolerances_identical_actuators_and_an_absurd_sample():
     (one common draw for both) give zero force fight, and an absurd sample is flagged while the others
     complete."""
     from fcsjax.closed_loop import simulate_closed_loop
-    from fcsjax.paper import CONFIG
 
     zero = spec_of(TEST_TOML.replace('"0.033 mm"', '"0 mm"').replace('"0.03 mA"', '"0 mA"')
                    .replace('"10 %"', '"0 %"').replace('"0.05 mm"', '"0 mm"'))
@@ -191,7 +191,8 @@ def test_zero_tolerances_identical_actuators_and_an_absurd_sample():
     assert abs(t["force_fight_final_N"][5]) > 1e3  # the last sample (0.1 mm offset) still ran
 
     sc = absurd.scenario("step")
-    tr = simulate_closed_loop(absurd.nominal, mc.scenario_inputs(sc, absurd.nominal), sc.duration, config=CONFIG)
+    tr = simulate_closed_loop(absurd.nominal, mc.scenario_inputs(sc, absurd.nominal), sc.duration,
+                              config=mc.solver_config())
     o = {k: np.asarray(x) for k, x in tr.outputs.items()}
     for i in range(4):  # the nominal samples of the batch are the single call's result
         assert t["force_fight_peak_N"][i] == pytest.approx(np.max(np.abs(o["force_fight"])), abs=1e-6)
@@ -362,3 +363,44 @@ def test_sine_and_sweep_scenarios(tmp_path):
     assert len(env["f_hz"]) == 3 and all(p99 >= p50 > 0 for p50, p99 in zip(env["p50_N"], env["p99_N"]))
     names = mc.write_results(sweep, tmp_path / "sweep")
     assert "frequency_envelope.png" in names
+
+
+@pytest.mark.slow  # ~1 min: two compiles of the batched 1.5 s step
+def test_the_solver_tolerance_is_converged():
+    """The Monte Carlo's solver tolerance (fcsjax.montecarlo.TOLERANCE) against rtol = atol = 1e-8 on
+    the built-in set's 1.5 s step, with the ADC and DAC quantisation taken out (40-bit words: with it
+    in, a reading one LSB off moves the force fight by ~2e-3 at any tolerance): force-fight peak and
+    RMS, lug load peak and the pressure extremes of 4 drawn samples within 1e-5, the surface error peak
+    within 1e-4 deg (a tenth of the 16-bit LVDT's 1e-3 deg step)."""
+    import jax
+
+    from fcsjax.closed_loop import ClosedLoop, samples
+    from fcsjax.simulate import SolverConfig
+
+    spec = mc.load_tolerances()
+    sc = spec.scenario("step")
+    batch = mc.batch_params(spec, mc.sample(spec, 4))
+    for lane in ("actuator_1", "actuator_2"):
+        for word in ("adc_bits", "dac_bits"):
+            batch = replace(batch, f"{lane}.controller.{word}", np.full(4, 40.0))
+    inputs = as_arrays(mc.scenario_inputs(sc, spec.nominal))
+    loop = ClosedLoop(max_steps_per_sample=400)
+    n = samples(loop, sc.duration)
+
+    def metrics(config):
+        def one(p):
+            _, _, out, result, steps, ok = loop.run(p, inputs, n, config)
+            return mc._metrics(out, result, ok, steps)
+
+        m, solver_ok, trim_ok, steps = jax.jit(jax.vmap(one))(batch)
+        assert np.all(np.asarray(solver_ok)) and np.all(np.asarray(trim_ok))
+        return {k: np.asarray(v) for k, v in m.items()}, np.asarray(steps)
+
+    ours, steps = metrics(mc.solver_config())
+    ref, ref_steps = metrics(SolverConfig(rtol=1e-8, atol=1e-8))
+    assert np.mean(ref_steps) > 5 * np.mean(steps)
+    for k in ("force_fight_peak_N", "force_fight_rms_N", "lug_load_peak_N", "pressure_max_Pa", "pressure_min_Pa"):
+        np.testing.assert_allclose(ours[k], ref[k], rtol=1e-5, err_msg=k)
+    np.testing.assert_allclose(ours["surface_error_peak_deg"], ref["surface_error_peak_deg"], rtol=0, atol=1e-4)
+    for k in ours:  # the measured agreement, for the record
+        print(f"{k}: max relative difference {np.max(np.abs(ours[k] / ref[k] - 1)):.2e}")
