@@ -31,8 +31,8 @@ from jax.flatten_util import ravel_pytree
 
 from . import fcc
 from .params import Params, as_arrays, stack
-from .signals import Constant, Failures, Signal, max_step
-from .simulate import SolverConfig, Trajectory, _scaled_field
+from .signals import Constant, Failures, Signal
+from .simulate import SolverConfig, Trajectory, _scaled_field, step_controller
 from .system import ActiveActive, PlantInputs, Rig, RigInputs, State
 
 
@@ -223,11 +223,10 @@ class ClosedLoop(eqx.Module):
         solver = config.make_solver()
         order = solver.error_order(term)
         # What the plant sees besides the held currents (hinge moment, failures) sets the jumps and
-        # the largest step, as in fcsjax.simulate.solve_segment.
+        # the largest step, with the same controller as fcsjax.simulate.solve_segment.
         fixed = self.held_inputs(inputs, jnp.zeros(n_lanes))
         jumps = held.jump_times(fixed)
-        dtmax = max_step(fixed) if config.dtmax is None else jnp.minimum(max_step(fixed), config.dtmax)
-        controller = diffrax.PIDController(rtol=config.rtol, atol=config.atol, pcoeff=0.3, icoeff=0.3, dtmax=dtmax)
+        controller = step_controller(config, fixed)
 
         def args_with(current):
             return params, self.held_inputs(inputs, current), scale

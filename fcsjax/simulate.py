@@ -113,6 +113,16 @@ def equilibrium(system, params, inputs, t0=0.0, guess=None):
     return jax.tree.map(jnp.multiply, z, scale), ok
 
 
+def step_controller(config: SolverConfig, inputs) -> diffrax.PIDController:
+    """The adaptive step-size controller of every solve: ``config``'s tolerances, PI gains 0.3 / 0.3,
+    and a largest step of what the ``inputs`` need to be resolved (:func:`fcsjax.signals.max_step`),
+    so that the solver cannot step over an input the state has not yet responded to."""
+    dtmax = max_step(inputs)
+    if config.dtmax is not None:
+        dtmax = jnp.minimum(dtmax, config.dtmax)
+    return diffrax.PIDController(rtol=config.rtol, atol=config.atol, pcoeff=0.3, icoeff=0.3, dtmax=dtmax)
+
+
 def solve_segment(system, params, inputs, y0, t0, t1, saveat, config: SolverConfig = SolverConfig(), dt0=None):
     """Integrate ``system`` from state ``y0`` (SI) at ``t0`` to ``t1``; returns the diffrax Solution
     with states in SI. The building block both of :func:`simulate` and of a sampled-data loop."""
@@ -126,13 +136,7 @@ def solve_segment(system, params, inputs, y0, t0, t1, saveat, config: SolverConf
         return ravel_pytree(field(t, unravel(z), args))[0]
 
     jumps = jnp.sort(system.jump_times(inputs))
-    # The step never exceeds what the inputs need to be resolved (fcsjax.signals: max_step), so that
-    # the solver cannot step over an input the state has not yet responded to.
-    dtmax = max_step(inputs)
-    if config.dtmax is not None:
-        dtmax = jnp.minimum(dtmax, config.dtmax)
-    controller = diffrax.PIDController(rtol=config.rtol, atol=config.atol, pcoeff=0.3, icoeff=0.3,
-                                       dtmax=dtmax)
+    controller = step_controller(config, inputs)
     if jumps.shape[0]:
         controller = diffrax.ClipStepSizeController(controller, jump_ts=jumps)
     sol = diffrax.diffeqsolve(
