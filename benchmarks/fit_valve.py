@@ -19,8 +19,8 @@ jax.config.update("jax_enable_x64", True)
 
 
 def fit_valve_section(points_per_curve: int = 50_000) -> dict:
-    from fcsjax.params import Ehsv, Fluid
-    from identification import valve_fit as vf
+    from fcsjax.physics.params import Ehsv, Fluid
+    from identification import valve as vf
 
     cond = vf.Conditions(supply=3000 * vf.PSI, rated_current=0.025, flow_gain_dp=1000 * vf.PSI, tare=0.6 * vf.LPM)
     kt = cond.rated_opening / cond.rated_current * 0.02 * 4000.0

@@ -37,13 +37,13 @@ def _rss_mb() -> float:
 
 def _chunk_memory_mb(spec, sc, chunk_size) -> float | None:
     from fcsjax import montecarlo as mc
-    from fcsjax.closed_loop import ClosedLoop, samples
-    from fcsjax.params import as_arrays
+    from fcsjax.solve.closed_loop import ClosedLoop, samples
+    from fcsjax.physics.params import as_arrays
 
     loop = ClosedLoop()
     nd = len(jax.devices())
     batch = mc.batch_params(spec, np.tile(spec.nominal_values(), (chunk_size // nd, 1)))
-    prog = mc._program("chunk", loop, samples(loop, sc.duration), mc.solver_config(), sc.name, sc.duration)
+    prog = mc.program("chunk", loop, samples(loop, sc.duration), mc.solver_config(), sc.name, sc.duration)
     try:
         m = prog.lower(batch, as_arrays(spec.nominal), as_arrays(mc.scenario_inputs(sc, spec.nominal))) \
             .compile().memory_analysis()
@@ -57,8 +57,8 @@ def _chunk_memory_mb(spec, sc, chunk_size) -> float | None:
 
 def montecarlo_section(n: int = 1000, chunk_size: int | None = None, progress=None) -> dict:
     from fcsjax import montecarlo as mc
-    from fcsjax.cli import enable_compilation_cache
-    from fcsjax.closed_loop import simulate_closed_loop
+    from fcsjax.files.cache import enable_compilation_cache
+    from fcsjax.solve.closed_loop import simulate_closed_loop
 
     enable_compilation_cache()
     spec = mc.load_tolerances()

@@ -8,7 +8,7 @@ position loops sampled at 1 kHz with the plant integrated between samples
 (:func:`fcsjax.paper.step_case`, rtol = atol = 1e-5):
 - ``closed_loop_sim_s`` (median of repeats, compiled), ``closed_loop_compile_s``, ``closed_loop_steps``;
 - ``closed_loop_scipy_lsoda_s``, ``closed_loop_scipy_bdf_s``: scipy's solve_ivp driving the *same*
-  sampled-data loop (:mod:`fcsjax.reference`: the same jitted lanes, vector field and Jacobian, one
+  sampled-data loop (:mod:`fcsjax.solve.reference`: the same jitted lanes, vector field and Jacobian, one
   solve_ivp per sample at the same tolerances); ``closed_loop_max_abs_diff_deg`` against them.
 
 Identification (``fit_*``): the shipped example, identification/example/experiment.toml: three
@@ -61,8 +61,8 @@ from jax.flatten_util import ravel_pytree
 from scipy.integrate import solve_ivp
 
 import fcsjax
-from fcsjax.params import as_arrays
-from fcsjax.simulate import _scaled_field, equilibrium
+from fcsjax.physics.params import as_arrays
+from fcsjax.solve.simulate import scaled_field, equilibrium
 
 
 def _timed(fn, repeats=5):
@@ -86,7 +86,7 @@ def scipy_run(system, params, inputs, ts, method, rtol, atol):
     scale = system.scales(params)
     y0, _ = equilibrium(system, params, inputs, ts[0])
     z0, unravel = ravel_pytree(jax.tree.map(jnp.divide, y0, scale))
-    field = _scaled_field(system)
+    field = scaled_field(system)
     args = (params, inputs, scale)
 
     f = jax.jit(lambda t, v: ravel_pytree(field(t, unravel(v), args))[0])
@@ -123,8 +123,8 @@ def scipy_run(system, params, inputs, ts, method, rtol, atol):
 
 def closed_loop_section(res, repeats):
     """The paper's +15 deg closed-loop step: fcsjax against scipy driving the same sampled loop."""
-    from fcsjax import paper
-    from fcsjax.reference import scipy_closed_loop
+    from fcsjax.paper import job as paper
+    from fcsjax.solve.reference import scipy_closed_loop
 
     params = fcsjax.Params()
 
@@ -162,7 +162,7 @@ def closed_loop_section(res, repeats):
 def fit_section(res, repeats):
     from pathlib import Path
 
-    from fcsjax.params import get
+    from fcsjax.physics.params import get
     from fcsjax.scenario import load_scenario
     from identification.experiment import load_experiments
     from identification.fit import fit, residual_function
@@ -283,18 +283,18 @@ def main(argv=None):
     def sample(k):
         p = params
         for a in ("actuator_1", "actuator_2"):
-            p = fcsjax.params.replace(p, f"{a}.fluid.bulk_modulus",
+            p = fcsjax.physics.params.replace(p, f"{a}.fluid.bulk_modulus",
                                       jnp.asarray(1.4e9 * (1 + 0.2 * rng.uniform(-1, 1))))
-            p = fcsjax.params.replace(p, f"{a}.ehsv.null_bias", jnp.asarray(1e-4 * rng.uniform(-1, 1)))
+            p = fcsjax.physics.params.replace(p, f"{a}.ehsv.null_bias", jnp.asarray(1e-4 * rng.uniform(-1, 1)))
         return p
 
     batch = jax.tree.map(lambda *x: jnp.stack(x), *[sample(k) for k in range(nbatch)])
     one = jax.tree.map(lambda x: x[0], batch)
-    from fcsjax.simulate import _simulate
+    from fcsjax.solve.simulate import simulate_arrays
 
-    batched = jax.jit(jax.vmap(lambda p: _simulate(system, p, inputs, ts, None, config).outputs["xp_1"]))
+    batched = jax.jit(jax.vmap(lambda p: simulate_arrays(system, p, inputs, ts, None, config).outputs["xp_1"]))
     jax.block_until_ready(batched(batch))
-    single = jax.jit(lambda p: _simulate(system, p, inputs, ts, None, config).outputs["xp_1"])
+    single = jax.jit(lambda p: simulate_arrays(system, p, inputs, ts, None, config).outputs["xp_1"])
     jax.block_until_ready(single(one))
     res["single_s"] = _timed(lambda: single(one), repeats)
     tb = _timed(lambda: batched(batch), max(1, repeats // 2))
@@ -307,7 +307,7 @@ def main(argv=None):
     target = jnp.asarray(xp[:, 0]) * 1.01
 
     def loss(p):
-        out = _simulate(system, p, inputs, ts, None, config).outputs["xp_1"]
+        out = simulate_arrays(system, p, inputs, ts, None, config).outputs["xp_1"]
         return jnp.mean(((out - target) / 1e-3) ** 2)
 
     fwd = jax.jit(loss)

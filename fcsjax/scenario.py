@@ -1,69 +1,14 @@
 """Scenarios: what to simulate, as a TOML file (every dimensional value with its unit).
 
-A scenario names the system, the output time axis, the input signals, the failures and parameter
-overrides::
+A scenario names the rig (``active-active`` open loop, ``single-actuator`` on a mass/spring test rig,
+``closed-loop``: the surface with both position loops closed, ``single-actuator-closed-loop``: the rig
+under its own lane), the output time axis, the input signals (``constant``, ``step``, ``sine``,
+``chirp``, ``multisine``), the failures, parameter overrides, sensor noise on the written record and
+the solver settings. The file's form, key by key: ``docs/files.md`` (Scenario files);
+:data:`DEFAULT_SCENARIO_TOML` is a commented example (``fcsjax scenario`` prints it).
 
-    [simulation]
-    duration = "1.5 s"
-    sample_time = "1 ms"          # spacing of the saved outputs
-    rig = "active-active"         # or "single-actuator" (one actuator on a mass/spring test rig), or
-    #                             # "closed-loop" (the surface with both position loops closed), or
-    #                             # "single-actuator-closed-loop" (the rig under its actuator's loop)
-    # description = "..."         # optional, shown in the plot title
-    # parameters = "params.toml"  # optional base parameter file (the params TOML form), relative
-    #                             # to this file; [parameters] below overrides it
-
-    [inputs.current_1]            # valve current of actuator 1 (A dimension: "mA", "A")
-    type = "step"                 # constant | step | sine | chirp
-    time = "0.1 s"
-    after = "2 mA"
-    [inputs.current_2]            # active-active only
-    type = "sine"
-    amplitude = "2 mA"
-    frequency = "1 Hz"
-    [inputs.hinge_moment]         # active-active and closed-loop (a torque: "N m", "lbf in")
-    type = "constant"
-    value = "500 N m"
-    # [inputs.external_force]     # single-actuator only (a force: "N", "kN", "lbf")
-    # [inputs.theta_cmd]          # the closed loops, instead of the currents (an angle: "deg", "rad";
-    #                             # on the rig, the surface angle the lane turns into a ram position)
-
-    [failures]                    # onset times; a failure may be "never"
-    hydraulic_loss_1 = "0.8 s"    # also hydraulic_loss_2, electrical_loss_1/2, spool_jam_1/2, transition
-
-    [parameters.actuator.fluid]   # overrides in the params TOML form (fcsjax.params)
-    bulk_modulus = "1.2 GPa"      # the rig has [parameters.actuator.*] and [parameters.load]
-
-    [noise]                       # optional: sensor noise added to the written record
-    seed = 1                      # integer; the same seed gives the same noise
-    xp_1 = "0.005 mm"             # per output: a standard deviation in a unit of the channel's
-    p_a_1 = "1 %"                 # dimension, or a percentage of its peak-to-peak over the record
-
-    [solver]                      # optional: method, rtol, atol, max_steps, dtmax
-    max_steps = 50000
-
-The closed loop (``rig = "closed-loop"``) runs both actuators' flight control lanes at their sample
-rate (1 kHz) from the trim at t = 0 (:func:`fcsjax.simulate_closed_loop`); its outputs add the
-command and each lane's signals (``theta_cmd``, ``theta_ref``, ``ram_cmd_k``, ``lvdt_k``, ``error_k``)
-and its ``sample_time`` is a multiple of the loop's period. ``single-actuator-closed-loop`` is one
-actuator on the test rig under its own lane (:func:`fcsjax.closed_loop.rig_loop`; inputs
-``theta_cmd`` and ``external_force``, the rig's parameter groups).
-
-Signals and their keys (required first, then optional with default 0):
-
-* ``constant``: value
-* ``step``: time, after; before
-* ``sine``: amplitude, frequency; offset, start  (``offset`` applies before ``start`` too)
-* ``chirp``: amplitude, f0, f1, duration; start, offset
-* ``multisine``: amplitude (of each component), f0, f1; components (default 8), start, offset;
-  evenly spaced frequencies with Schroeder phases (:class:`fcsjax.signals.Multisine`)
-
-An input given as a plain string (``hinge_moment = "500 N m"``) is a constant; an input not given
-is zero. Every problem raises :class:`ScenarioError`, one line naming the file and the key.
-
-Noise is measurement noise: it is added to the outputs that ``fcsjax simulate`` writes (Gaussian,
-independent per sample, from ``numpy.random.default_rng(seed)``), never to the model's own states, so
-a noisy record is what a bench's sensors would log of the noise-free motion.
+Every problem raises :class:`ScenarioError`, one line naming the file and the key. Noise is
+measurement noise, added to the outputs ``fcsjax simulate`` writes, never to the model's states.
 """
 
 from __future__ import annotations
@@ -78,14 +23,15 @@ import equinox as eqx
 import jax
 import numpy as np
 
-from . import _toml
-from . import io as _io
-from . import params as _params
-from . import units
-from .signals import NEVER, Chirp, Constant, Failures, Multisine, Sine, Step
-from .closed_loop import ClosedLoop, ClosedLoopInputs, RigClosedLoopInputs, rig_loop, simulate_closed_loop
-from .simulate import SolverConfig, simulate
-from .system import ActiveActive, PlantInputs, Rig, RigInputs, RigParams
+from fcsjax.files import toml as _toml
+from fcsjax.files import records as _io
+from fcsjax.files import parameters as parameter_files
+from fcsjax.physics import params as _params
+from fcsjax.physics import units
+from fcsjax.physics.signals import NEVER, Chirp, Constant, Failures, Multisine, Sine, Step
+from fcsjax.solve.closed_loop import ClosedLoop, ClosedLoopInputs, RigClosedLoopInputs, rig_loop, simulate_closed_loop
+from fcsjax.solve.simulate import SolverConfig, simulate
+from fcsjax.physics.system import ActiveActive, PlantInputs, Rig, RigInputs, RigParams
 
 
 class ScenarioError(ValueError):
@@ -116,7 +62,7 @@ OUTPUTS = {
     CLOSED_LOOP: _PLANT_OUTPUTS + _LOOP_OUTPUTS,
     RIG_CLOSED_LOOP: _RIG_OUTPUTS + tuple(n for n in _LOOP_OUTPUTS if not n.endswith("_2")),
 }
-"""The outputs (:data:`fcsjax.io.CHANNELS` names) that each rig's simulation gives."""
+"""The outputs (:data:`fcsjax.files.records.CHANNELS` names) that each rig's simulation gives."""
 
 DEFAULT_SOURCE = "<default scenario>"
 DEFAULT_SCENARIO_TOML = """\
@@ -169,8 +115,8 @@ class Scenario:
         return float(self.ts[-1] - self.ts[0])
 
     def simulate(self):
-        """Run it: :func:`fcsjax.simulate.simulate` with this scenario's system, inputs and solver (for
-        the closed loop :func:`fcsjax.closed_loop.simulate_closed_loop`, kept at the output times)."""
+        """Run it: :func:`fcsjax.solve.simulate.simulate` with this scenario's system, inputs and solver (for
+        the closed loop :func:`fcsjax.solve.closed_loop.simulate_closed_loop`, kept at the output times)."""
         if self.rig not in LOOPS:
             return simulate(self.params, self.inputs, self.ts, system=self.system, config=self.config)
         tr = simulate_closed_loop(self.params, self.inputs, self.duration, loop=self.system, config=self.config)
@@ -353,16 +299,16 @@ def _base_params(r: _Reader, raw) -> _params.Params:
     if not path.is_absolute() and r.base_dir is not None:
         path = r.base_dir / path
     try:
-        return _params.load(path)
+        return parameter_files.load(path)
     except _params.ParameterError as e:
         raise ScenarioParameterError(f"{r.source}: simulation.parameters: {e}") from None
     except OSError as e:
         raise r.error("simulation.parameters", f"cannot read {str(path)!r}: {e.strerror or e}") from None
 
 
-def _from_dict(r: _Reader, table: dict, base: _params.Params) -> _params.Params:
+def _from_dict(r: _Reader, table: dict, base):
     try:
-        return _params.from_dict(table, base, source=f"{r.source}: parameters")
+        return parameter_files.from_dict(table, base, source=f"{r.source}: parameters")
     except _params.ParameterError as e:
         raise ScenarioParameterError(str(e)) from None
 
@@ -382,19 +328,8 @@ def _parameters(r: _Reader, raw, rig: str, base: _params.Params):
             raise r.error(f"parameters.{k}", f"expected a table, got {_describe(v)}")
     p = _from_dict(r, {k: v for k, v in raw.items() if k != "load"}, base)
     rig_params = RigParams(actuator=p.actuator_1)
-    for k, v in raw.get("load", {}).items():
-        path, key = f"load.{k}", f"parameters.load.{k}"
-        try:
-            meta = _params.field_meta(rig_params, path)
-        except _params.ParameterError as e:
-            raise ScenarioParameterError(f"{r.source}: parameters: {e}") from None
-        unit = meta.get("unit", "1")
-        value = r.quantity(key, v, unit, unit)
-        try:
-            _params.check_value(path, value, meta)
-        except _params.ParameterError as e:
-            raise ScenarioParameterError(f"{r.source}: parameters: {e}") from None
-        rig_params = _params.replace(rig_params, path, value)
+    if "load" in raw:  # the rig's own group, read by the same parameter reader
+        rig_params = _from_dict(r, {"load": raw["load"]}, rig_params)
     return rig_params
 
 

@@ -1,60 +1,10 @@
 """Experiment files: which bench records to fit, which parameters, and how (the ``fcsjax fit`` input).
 
-An experiment file is TOML; every dimensional value carries its unit::
-
-    [fit]                       # optional
-    method = "lm"               # lm | lbfgs | adam (default lm)
-    max_iterations = 50         # default 50
-    rtol = 1e-9                 # stop when the cost changes by less than this fraction (default 1e-9)
-
-    [parameters."actuator.fluid.bulk_modulus"]     # shared fitted parameters, by path in the rig's tree
-    initial = "1.0 GPa"
-    lower = "0.3 GPa"
-    upper = "5 GPa"
-
-    [[experiment]]
-    name = "step"                    # optional (default "experiment1", ...): letters, digits, _ . -
-    csv = "step.csv"                 # a bench-schema CSV (fcsjax.io), relative to this file's folder
-    rig = "single-actuator"          # or "active-active" (open loop, both currents from the CSV), or
-    #                                # "closed-loop" (both position loops closed, from theta_cmd), or
-    #                                # "single-actuator-closed-loop" (the rig under its own lane)
-    window = ["0 s", "0.3 s"]        # optional: the samples used (at least 10)
-    inputs = { current_1 = "current_1" }        # model input <- CSV column
-    interpolation = "cubic"          # optional: how the inputs are read between samples (cubic | linear)
-    fit = { xp_1 = "0.01 mm", p_a_1 = "1 %" }   # fitted channel -> noise sigma
-    [experiment.parameters]          # this experiment's fixed overrides (the parameter TOML form)
-    actuator.supply.pressure = "2000 psi"
-    [experiment.local."actuator.lvdt.offset"]   # this experiment's own fitted parameter (optional)
-    initial = "0 mm"
-    lower = "-1 mm"
-    upper = "1 mm"
-
-The parameter tree is the rig's: for ``single-actuator`` :class:`fcsjax.RigParams` (paths
-``actuator.<group>.<name>`` and ``load.<name>``), for ``active-active`` :class:`fcsjax.Params`
-(``actuator_1.*``, ``actuator_2.*``, ``surface.*``), where ``actuator.<group>.<name>`` ties both
-actuators to one fitted value. All experiments of a file use the same rig. A fitted parameter's
-``initial``, ``lower`` and ``upper`` are converted to SI by the parameter's own unit; the bounds must
-be within the parameter's physical bounds and ``lower < initial < upper``.
-
-Inputs: ``single-actuator`` has ``current_1`` (a current) and ``external_force`` (a force);
-``active-active`` has ``current_1``, ``current_2`` and ``hinge_moment`` (a torque); ``closed-loop``
-has ``theta_cmd`` (an angle) and ``hinge_moment``. A closed-loop record is one the flight control
-computer logs: its samples are the loop's (1 kHz), the model starts from the closed-loop trim at the
-window's first sample and is compared at every sample, and its channels include the lanes' own
-(``lvdt_k``, ``error_k``, ``ram_cmd_k``, ``theta_ref``); the parameter tree is the surface's.
-``single-actuator-closed-loop`` is the same for one actuator on the rig under its own lane
-(inputs ``theta_cmd``, ``external_force``; the rig's tree). Each named input
-is driven by its CSV column over the whole record (:class:`fcsjax.signals.Sampled`), between samples
-by the not-a-knot cubic spline through them (``interpolation = "cubic"``, the default: for a smooth
-signal such as a coil's current it is accurate to O(h^4); linear interpolation of a 100 Hz sine
-logged at 1 kHz is 5 % off between samples, enough to bias a fit by several standard errors) or
-piecewise linearly (``"linear"``: no overshoot at a sharp step); an input not named stays zero. The model starts from its
-equilibrium at the window's first sample.
-
-Fitted channels are outputs of the rig (:data:`fcsjax.io.CHANNELS`) that the CSV records. A sigma is
-the channel's noise standard deviation, either absolute in a unit of the channel's dimension
-(``"0.01 mm"``) or a percentage of the channel's peak-to-peak within the window (``"1 %"``); it
-must be positive.
+An experiment file (TOML, every dimensional value with its unit) names the optimiser, the shared
+fitted parameters with their bounds, and per experiment a bench-schema CSV, its rig, the columns that
+drive the model's inputs and how they are read between samples, the fitted channels with their noise
+levels, a time window, fixed overrides and the experiment's own fitted parameters. The form, key by
+key: ``docs/files.md`` (Experiment files); the shipped example: ``identification/example/``.
 
 Every problem raises :class:`ExperimentError` (a ``ValueError``): one line naming the file and the
 key, or, for a CSV that does not follow the bench schema, read_csv's message naming the CSV file and
@@ -73,17 +23,17 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
-from fcsjax import _toml
-from fcsjax import io as _io
-from fcsjax import params as _params
-from fcsjax import units
-from fcsjax.scenario import (ACTIVE_ACTIVE, CLOSED_LOOP, OUTPUTS, RIG_CLOSED_LOOP, RIG_TREES, RIGS,  # noqa: F401
-                             SINGLE_ACTUATOR)
-from fcsjax.signals import Constant, Sampled
-from fcsjax.closed_loop import ClosedLoop, ClosedLoopInputs, RigClosedLoopInputs, rig_loop
-from fcsjax.system import ActiveActive, PlantInputs, Rig, RigInputs, RigParams
+from fcsjax.files import toml as _toml
+from fcsjax.files import records as _io
+from fcsjax.files import parameters as _parameters
+from fcsjax.physics import params as _params
+from fcsjax.physics import units
+from fcsjax.scenario import ACTIVE_ACTIVE, CLOSED_LOOP, OUTPUTS, RIG_CLOSED_LOOP, RIG_TREES, RIGS, SINGLE_ACTUATOR
+from fcsjax.physics.signals import Constant, Sampled
+from fcsjax.solve.closed_loop import ClosedLoop, ClosedLoopInputs, RigClosedLoopInputs, rig_loop
+from fcsjax.physics.system import ActiveActive, PlantInputs, Rig, RigInputs, RigParams
 
-from .fit import Experiment, FitParameter
+from identification.fit import Experiment, FitParameter
 
 METHODS = ("lm", "lbfgs", "adam")
 INTERPOLATIONS = ("cubic", "linear")
@@ -228,7 +178,7 @@ def _fit_parameter(r: _Reader, key: str, path: str, raw, rig: str, tree) -> FitP
     if not v["lower"] < v["initial"] < v["upper"]:
         raise r.error(_join(key, "initial"), f"{raw['initial']!r} is not strictly between lower {raw['lower']!r} "
                                              f"and upper {raw['upper']!r}")
-    lo, hi, strict = meta.get("lo"), meta.get("hi"), meta.get("strict", True)
+    lo, hi = meta.get("lo"), meta.get("hi")
     if lo is not None and v["lower"] < lo:
         raise r.error(_join(key, "lower"), f"{raw['lower']!r} is below the physical bound {lo:g} {unit}")
     if hi is not None and v["upper"] > hi:
@@ -265,7 +215,7 @@ def _overrides(r: _Reader, key: str, raw, rig: str):
         raise r.error(key, f"expected a table, got {_describe(raw)}")
     if rig not in RIG_TREES:
         try:
-            return _params.from_dict(raw, _params.Params(), source=source)
+            return _parameters.from_dict(raw, _params.Params(), source=source)
         except _params.ParameterError as e:
             raise ExperimentParameterError(str(e)) from None
     return rig_params_from_dict(raw, source=source)
@@ -273,7 +223,7 @@ def _overrides(r: _Reader, key: str, raw, rig: str):
 
 def rig_params_from_dict(table: dict, base: RigParams | None = None, source: str = "parameters") -> RigParams:
     """Single-actuator rig parameters from the parameter TOML form (groups ``actuator`` and ``load``,
-    as :func:`fcsjax.params.dumps` writes a :class:`RigParams`); ExperimentParameterError naming the key."""
+    as :func:`fcsjax.files.parameters.dumps` writes a :class:`RigParams`); ExperimentParameterError naming the key."""
     base = RigParams() if base is None else base
     for k, v in table.items():
         if k not in ("actuator", "load"):
@@ -281,29 +231,10 @@ def rig_params_from_dict(table: dict, base: RigParams | None = None, source: str
                                            "(has: actuator, load)")
         if not isinstance(v, dict):
             raise ExperimentParameterError(f"{source}: {k}: expected a table, got {_describe(v)}")
-    # The actuator's values go through the plant's reader (units, bounds, cross-field rules).
-    plant = _params.Params(actuator_1=base.actuator, actuator_2=base.actuator)
-    try:
-        p = _params.from_dict({"actuator": table["actuator"]} if "actuator" in table else {}, plant, source=source)
+    try:  # the parameter reader (units, bounds, cross-field rules) on the rig's own tree
+        return _parameters.from_dict(table, base, source=source)
     except _params.ParameterError as e:
         raise ExperimentParameterError(str(e)) from None
-    out = RigParams(actuator=p.actuator_1, load=base.load)
-    r = _Reader(source)
-    for k, raw in table.get("load", {}).items():
-        path = f"load.{k}"
-        try:
-            meta = _params.field_meta(out, path)
-        except _params.ParameterError as e:
-            raise ExperimentParameterError(f"{source}: {e}") from None
-        if isinstance(raw, dict):
-            raise ExperimentParameterError(f"{source}: {path!r} is a parameter, not a group")
-        value = r.quantity(path, raw, meta.get("unit", "1"))
-        try:
-            _params.check_value(path, value, meta)
-        except _params.ParameterError as e:
-            raise ExperimentParameterError(f"{source}: {e}") from None
-        out = _params.replace(out, path, value)
-    return out
 
 
 def load_rig_params(path) -> RigParams:
@@ -329,9 +260,9 @@ def _csv_units(path: Path) -> dict[str, str]:
         header = f.readline()
     out = {}
     for cell in header.split(","):
-        m = _io._HEADER.match(cell)
-        if m:
-            out[m.group(1)] = m.group(2).strip()
+        parsed = _io.header_cell(cell)
+        if parsed is not None:
+            out[parsed[0]] = parsed[1]
     return out
 
 

@@ -2,7 +2,7 @@
 
 An :class:`Experiment` is one record: a system (the single-actuator :class:`fcsjax.Rig`, or the
 active-active plant), its parameters apart from the fitted ones, the inputs that drove it (for a
-measured record, :class:`fcsjax.signals.Sampled` signals of the logged columns), the sample times, and
+measured record, :class:`fcsjax.physics.signals.Sampled` signals of the logged columns), the sample times, and
 the measured channels with the noise level of each (SI). Several experiments share the fitted
 parameters of one :func:`fit`.
 
@@ -35,9 +35,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from fcsjax.closed_loop import ClosedLoop
-from fcsjax.params import as_arrays, field_meta, get, replace
-from fcsjax.simulate import SolverConfig, Trajectory, _simulate
+from fcsjax.solve.closed_loop import ClosedLoop
+from fcsjax.physics.params import as_arrays, field_meta, get, replace
+from fcsjax.solve.simulate import SolverConfig, Trajectory, simulate_arrays
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,7 +89,7 @@ class FitParameter:
 class Experiment(eqx.Module):
     """One record to fit: ``system`` driven by ``inputs`` from ``params``, measured ``data`` at ``ts``.
 
-    ``data`` and ``sigma`` map output names (see :mod:`fcsjax.io`) to the measured array (SI) and its
+    ``data`` and ``sigma`` map output names (see :mod:`fcsjax.files.records`) to the measured array (SI) and its
     noise standard deviation (SI). ``local`` are this experiment's own fitted parameters (a sensor
     offset, say), next to the shared ones of :func:`fit`.
     """
@@ -130,7 +130,7 @@ def _trajectory(system, params, inputs, ts, config: SolverConfig):
         tts, states, outputs, result, steps, trim_ok = system.run(params, inputs, ts.shape[0], config, None, ts[0])
         return Trajectory(ts=tts, states=states, outputs=outputs, result=diffrax.RESULTS.where(
             trim_ok, result, diffrax.RESULTS.nonlinear_divergence), num_steps=steps, equilibrium_ok=trim_ok)
-    return _simulate(system, params, inputs, ts, None, config)
+    return simulate_arrays(system, params, inputs, ts, None, config)
 
 
 def simulate_experiment(e: Experiment, params, config: SolverConfig):
@@ -245,6 +245,27 @@ def _residuals_and_jacobian(u, groups: tuple, shared: tuple, config: SolverConfi
     return r, ok, jac
 
 
+def _cost_function(groups, shared: tuple, config: SolverConfig, n_experiments: int) -> Callable:
+    """``u -> 0.5 |r(u)|^2`` (inf where the simulation fails) whose derivative is ``J^T r`` with ``J``
+    from forward mode (a custom JVP): optax's line searches take ``jax.value_and_grad`` of it, which
+    then transposes only that product, never the stiff solve (reverse mode through the solver is dearer
+    and not supported through the closed loop)."""
+
+    @jax.custom_jvp
+    def cost(u):
+        r, ok = _residuals_impl(u, groups, shared, config, n_experiments)
+        return jnp.where(ok, 0.5 * jnp.sum(r * r), jnp.inf)
+
+    @cost.defjvp
+    def cost_jvp(primals, tangents):
+        (u,), (du,) = primals, tangents
+        r, ok, jac = _residuals_and_jacobian(u, groups, shared, config, n_experiments)
+        value = jnp.where(ok, 0.5 * jnp.sum(r * r), jnp.inf)
+        return value, jnp.where(ok, jac.T @ r, jnp.nan) @ du
+
+    return cost
+
+
 def residual_function(experiments, shared, config: SolverConfig) -> Callable:
     """``u -> (r, ok)``: all normalised residuals, concatenated in the order of the experiments and,
     within one, of its channels, for unconstrained coordinates ``u`` (the shared parameters first,
@@ -332,7 +353,9 @@ def fit(experiments, shared, *, method: str = "lm", max_iterations: int = 100, r
         return _finish(experiments, shared, everything, value_jac, *levenberg_marquardt(
             value_jac, u0, max_iterations, rtol, gtol, progress))
     if method == "lbfgs":
-        opt = optax.lbfgs(linesearch=optax.scale_by_backtracking_linesearch(max_backtracking_steps=20))
+        # optax's default line search for L-BFGS: zoom, to the strong Wolfe conditions (a backtracking
+        # search, Armijo only, let the curvature pairs go bad and the iterations stall off the minimum).
+        opt = optax.lbfgs()
     elif method == "adam":
         opt = optax.adam(learning_rate)
     else:
@@ -344,15 +367,10 @@ def fit(experiments, shared, *, method: str = "lm", max_iterations: int = 100, r
     # every operation on them at compile time.
     @eqx.filter_jit
     def step(u, state, groups):
-        r, ok, jac = _residuals_and_jacobian(u, groups, canonical, config, n_exp)
-        value = jnp.where(ok, 0.5 * jnp.sum(r * r), jnp.inf)
-        g = jac.T @ r
+        cost = _cost_function(groups, canonical, config, n_exp)
+        value, g = jax.value_and_grad(cost)(u)
         if method == "lbfgs":
-            def cost_of(v):
-                rv, okv = _residuals_impl(v, groups, canonical, config, n_exp)
-                return jnp.where(okv, 0.5 * jnp.sum(rv * rv), jnp.inf)
-
-            updates, state = opt.update(g, state, u, value=value, grad=g, value_fn=cost_of)
+            updates, state = opt.update(g, state, u, value=value, grad=g, value_fn=cost)
         else:
             updates, state = opt.update(g, state, u)
         return optax.apply_updates(u, updates), state, value, g

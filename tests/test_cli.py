@@ -19,8 +19,10 @@ import numpy as np
 import pytest
 
 import fcsjax
-from fcsjax import io, scenario
-from fcsjax.cli import _cacheable_error_checks, main
+from fcsjax.files import records as io
+from fcsjax import scenario
+from fcsjax.cli import main
+from fcsjax.files.cache import cacheable_error_checks
 
 EXPECTED_HEADER = (
     ["time [s]", "theta_s [deg]", "omega_s [deg/s]", "hinge_moment [N m]", "force_fight [N]"]
@@ -120,7 +122,7 @@ def test_channel_table_covers_every_output():
     assert [c.column for c in io.columns(aa)] == EXPECTED_HEADER[1:]
     assert [c.column for c in io.columns(rig)][-2:] == ["x_load [mm]", "external_force [N]"]
     for c in io.CHANNELS.values():  # display and SI units of the same dimension
-        fcsjax.units.conversion_factor(c.unit, c.si_unit)
+        fcsjax.physics.units.conversion_factor(c.unit, c.si_unit)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -207,7 +209,7 @@ def test_compilation_cache_and_error_checks(default_run, cache_dir):
     def check(x):
         return eqx.error_if(x, x < 0, "negative")
 
-    with _cacheable_error_checks():
+    with cacheable_error_checks():
         assert "callback" not in str(jax.make_jaxpr(lambda x: check(x))(jnp.asarray(1.0)))
         assert np.isnan(jax.jit(lambda x: check(x))(jnp.asarray(-1.0)))
     if "EQX_ON_ERROR" not in os.environ:
@@ -228,7 +230,7 @@ ERROR_CASES = {
     "wrong unit for a pressure": ({"extra": '[parameters.actuator.supply]\npressure = "3000 m"'},
                                   ["actuator.supply.pressure", "length", "pressure"]),
     "missing unit": ({"hm": "before = 500"}, ["inputs.hinge_moment.before", "no unit"]),
-    "missing parameter unit": ({"extra": "[parameters.surface]\ninertia = 2.0"}, ["surface.inertia", "missing unit"]),
+    "missing parameter unit": ({"extra": "[parameters.surface]\ninertia = 2.0"}, ["surface.inertia", "has no unit"]),
     "malformed TOML": ({"extra": '[simulation\nduration = "1 s'}, ["malformed TOML", "line"]),
     "negative duration": ({"replace": {'duration = "0.15 s"': 'duration = "-0.15 s"'}},
                           ["simulation.duration", "positive"]),
@@ -358,7 +360,7 @@ mass = "100 kg"
 
 
 def test_parameter_file_and_solver_table(tmp_path):
-    fcsjax.params.save(fcsjax.params.replace(fcsjax.Params(), "surface.inertia", 3.0), tmp_path / "p.toml")
+    fcsjax.files.parameters.save(fcsjax.physics.params.replace(fcsjax.Params(), "surface.inertia", 3.0), tmp_path / "p.toml")
     path = tmp_path / "s.toml"
     path.write_text(scenario_text(extra='[solver]\nmax_steps = 5000\ndtmax = "1 ms"\n[parameters.surface]\n'
                                         'damping = "60 N m s/rad"',

@@ -15,12 +15,12 @@ import scipy.linalg
 import scipy.signal
 
 import fcsjax
-from fcsjax import paper
-from fcsjax.closed_loop import ClosedLoop, ClosedLoopInputs, simulate_closed_loop
-from fcsjax.linear import linearise, zoh
-from fcsjax.params import as_arrays, replace
-from fcsjax.reference import scipy_closed_loop
-from fcsjax.signals import Step
+from fcsjax.paper import job as paper
+from fcsjax.solve.closed_loop import ClosedLoop, ClosedLoopInputs, simulate_closed_loop
+from fcsjax.solve.linear import linearise, zoh
+from fcsjax.physics.params import as_arrays, replace
+from fcsjax.solve.reference import scipy_closed_loop
+from fcsjax.physics.signals import Step
 
 DEG = np.pi / 180
 LOOP = ClosedLoop()
@@ -51,7 +51,7 @@ def test_trim_holds_the_commanded_position(params):
     np.testing.assert_allclose(np.asarray(y.plant.actuators.x_p), x_cmd, atol=1e-10)
     np.testing.assert_allclose(np.asarray(y.lvdt), x_cmd, atol=1e-12)
     np.testing.assert_allclose(np.asarray(lane.pid.error), 0.0, atol=1e-12)
-    rates = LOOP.held.rates(0.0, y, as_arrays(params), fcsjax.closed_loop.held_inputs(inputs, lane.current))
+    rates = LOOP.held.rates(0.0, y, as_arrays(params), fcsjax.solve.closed_loop.held_inputs(inputs, lane.current))
     scale = LOOP.held.scales(as_arrays(params))
     worst = max(float(jnp.max(jnp.abs(r / s))) for r, s in zip(jax.tree.leaves(rates), jax.tree.leaves(scale)))
     assert worst < 1e-6  # per second, relative to each state's scale
@@ -175,13 +175,14 @@ def test_trim_beyond_the_integrator_clamp_is_reported(params):
     assert not bool(ok)
     _, lane_ok, ok_default = eqx.filter_jit(LOOP.trim)(as_arrays(replace(p, "actuator_1.controller.integrator_limit",
                                                                          1.78e-3)), as_arrays(inputs))
-    assert bool(ok_default) and float(lane_ok.pid.integrator[0]) == pytest.approx(-1e-4, rel=0.05)
+    # the integrator holds exactly the bias (measured to machine precision)
+    assert bool(ok_default) and float(lane_ok.pid.integrator[0]) == pytest.approx(-1e-4, rel=1e-9)
     with pytest.raises(RuntimeError, match="trim"):
         paper.step_case(p, 1.0)
 
 
 # --------------------------------------------------------------------------------------------------
-# One actuator's loop on the test rig (fcsjax.closed_loop.rig_loop)
+# One actuator's loop on the test rig (fcsjax.solve.closed_loop.rig_loop)
 # --------------------------------------------------------------------------------------------------
 
 
@@ -190,8 +191,8 @@ def test_rig_loop_tracks_its_command_and_matches_scipy():
     moves the ram to R sin 2 deg (within 0.1 % after 1 s), at the lane's rate limit, and the same
     sampled loop driven by scipy's Radau (rtol 1e-8) agrees over the first 0.1 s. (The loop is tuned
     for the surface: on the 50 kg rig it overshoots by about 9 % and the integrator settles slowly.)"""
-    from fcsjax.closed_loop import RigClosedLoopInputs, rig_loop
-    from fcsjax.signals import Constant
+    from fcsjax.solve.closed_loop import RigClosedLoopInputs, rig_loop
+    from fcsjax.physics.signals import Constant
 
     loop = rig_loop()
     p = replace(fcsjax.RigParams(), "load.stiffness", 2e5)

@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
-from fcsjax import _smooth
-from fcsjax.components import check_valves, cylinder, ehsv, fluid, mode_valve, reservoir, supply
-from fcsjax.params import Actuator, CheckValve, Fluid, ModeValve, Reservoir, Supply
+from fcsjax.physics import smooth as _smooth
+from fcsjax.physics.components import check_valves, cylinder, ehsv, fluid, mode_valve, reservoir, supply
+from fcsjax.physics.params import Actuator, CheckValve, Fluid, ModeValve, Reservoir, Supply
 
 PSI = 6894.757293168361
 EPS = 1e-6  # finite-difference step in the dimensionless variables

@@ -21,7 +21,7 @@ import pytest
 import scipy.optimize as so
 
 from fcsjax import NEVER, Failures, Params, PlantInputs, Sine, simulate
-from fcsjax.params import replace
+from fcsjax.physics.params import replace
 
 PSI = 6894.757293168361
 TS = np.linspace(0.0, 0.5, 251)
@@ -176,7 +176,9 @@ def test_bypass_is_free(runs, kind):
     sel = np.flatnonzero((o["mode_1"] < 1e-4) & (np.abs(o["vp_1"]) > 2e-3))
     assert sel.size > 10
     pred = np.array([damped_dp(params, 1, -ap * o["vp_1"][i]) for i in sel])
-    np.testing.assert_allclose(dp(o, 1)[sel], pred, rtol=0.1)
+    err = np.max(np.abs(dp(o, 1)[sel] / pred - 1))
+    print(f"bypass pressure drop against the orifice's: max relative error {err:.2e}")
+    np.testing.assert_allclose(dp(o, 1)[sel], pred, rtol=1e-3)
 
 
 def test_spool_jam_freezes_spool(runs):

@@ -1,11 +1,11 @@
-"""Rainflow counting and Miner damage (fcsjax.fatigue) against hand-worked and analytic cases."""
+"""Rainflow counting and Miner damage (fcsjax.analysis.fatigue) against hand-worked and analytic cases."""
 
 import math
 
 import numpy as np
 import pytest
 
-from fcsjax.fatigue import SNCurve, damage, miner_damage, rainflow, reversals
+from fcsjax.analysis.fatigue import SNCurve, damage, miner_damage, rainflow, reversals
 
 
 def _by_range(ranges, counts):

@@ -1,7 +1,7 @@
-"""The flight-control-computer lane (``fcsjax.fcc``) on known sequences.
+"""The flight-control-computer lane (``fcsjax.physics.fcc``) on known sequences.
 
 Every expected value is computed here by plain Python/numpy from the equations in the docstrings of
-``fcsjax.fcc`` (quantiser, rate limiter, discrete PID, lane signal order), never by the function under
+``fcsjax.physics.fcc`` (quantiser, rate limiter, discrete PID, lane signal order), never by the function under
 test; where a value can be written down by hand (a ramp of 0.07 rad per sample, 0.49 lsb -> 0) it is.
 """
 
@@ -14,8 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fcsjax import fcc
-from fcsjax.params import Controller, as_arrays, stack
+from fcsjax.physics import fcc
+from fcsjax.physics.params import Controller, as_arrays, stack
 
 DEG = math.pi / 180.0
 MM = 1e-3

@@ -15,10 +15,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fcsjax import io
+from fcsjax.files import records as io
 from fcsjax.cli import main
-from fcsjax.signals import Constant, Sampled
-from fcsjax.system import ActiveActive, Rig, RigParams
+from fcsjax.physics.signals import Constant, Sampled
+from fcsjax.physics.system import ActiveActive, Rig, RigParams
 from identification.experiment import ExperimentError, load_experiments, load_rig_params
 
 PSI = 6894.757293168361
@@ -151,7 +151,7 @@ def test_closed_loop_record_drives_the_loop_from_its_command(folder):
         'load.stiffness = "2e6 N/m"', 'surface.inertia = "3 kg m^2"')
     setup = load_experiments(_write(folder, text))
     (e,) = setup.experiments
-    from fcsjax.closed_loop import ClosedLoop, ClosedLoopInputs
+    from fcsjax.solve.closed_loop import ClosedLoop, ClosedLoopInputs
 
     assert setup.rig == "closed-loop" and isinstance(e.system, ClosedLoop) and isinstance(e.inputs, ClosedLoopInputs)
     assert setup.shared[0].paths == ("actuator_1.fluid.bulk_modulus", "actuator_2.fluid.bulk_modulus")
@@ -200,7 +200,7 @@ BAD = {
                              "is a group, not a parameter"),
     "unknown override": (lambda t: t.replace("actuator.supply.pressure", "actuator.supply.presure"),
                          "unknown parameter 'actuator.supply.presure'"),
-    "override without unit": (lambda t: t.replace('"2000 psi"', "2000"), "missing unit"),
+    "override without unit": (lambda t: t.replace('"2000 psi"', "2000"), "has no unit"),
     "override bad group": (lambda t: t.replace('load.stiffness = "2e6 N/m"', 'surface.inertia = "1 kg m^2"'),
                            "surface: not a parameter group of the single-actuator rig"),
     "bounds inverted": (lambda t: t.replace('lower = "0.3 GPa"', 'lower = "6 GPa"'),
@@ -361,7 +361,7 @@ def stand_ins(monkeypatch):
     import identification.fit
 
     monkeypatch.setattr(identification.fit, "fit", _fake_fit)
-    monkeypatch.setattr(sys.modules["fcsjax.simulate"], "simulate", _fake_simulate)  # the module, not the function
+    monkeypatch.setattr(sys.modules["fcsjax.solve.simulate"], "simulate", _fake_simulate)  # the module, not the function
     monkeypatch.setenv("FCSJAX_CACHE_DIR", "")
 
 
@@ -397,12 +397,12 @@ def test_writes_results_together(capsys, folder, stand_ins):
 
 
 def test_failure_while_writing_leaves_nothing(capsys, folder, stand_ins, monkeypatch):
-    import fcsjax.cli
+    import identification.report
 
     def broken(path, history):
         raise OSError("disk full")
 
-    monkeypatch.setattr(fcsjax.cli, "_plot_cost", broken)
+    monkeypatch.setattr(identification.report, "plot_cost", broken)
     toml = _write(folder, GOOD)
     assert main(["fit", str(toml), "--out", str(folder / "results")]) == 2
     assert capsys.readouterr().err.strip() == "fcsjax: error: disk full"
@@ -421,11 +421,11 @@ def test_help_lists_fit(capsys):
 
 @pytest.mark.slow
 def test_fit_recovers_a_synthetic_rig_record(tmp_path, capsys):
-    from fcsjax import params as fparams
-    from fcsjax.params import get, replace
-    from fcsjax.signals import Chirp, Step, Sum
-    from fcsjax.simulate import SolverConfig
-    from fcsjax.system import RigInputs
+    from fcsjax.files import parameters as fparams
+    from fcsjax.physics.params import get, replace
+    from fcsjax.physics.signals import Chirp, Step, Sum
+    from fcsjax.solve.simulate import SolverConfig
+    from fcsjax.physics.system import RigInputs
     from identification.fit import Experiment, simulate_experiment
 
     truth = replace(RigParams(), "load.stiffness", 2e6)
@@ -539,7 +539,7 @@ def test_rig_closed_loop_record_loads(folder):
     ).replace('fit = { xp_1 = "0.01 mm", p_a_1 = "1 %" }', 'fit = { lvdt_1 = "0.01 mm", current_1 = "1 %" }')
     setup = load_experiments(_write(folder, text))
     (e,) = setup.experiments
-    from fcsjax.closed_loop import ClosedLoop, RigClosedLoopInputs
+    from fcsjax.solve.closed_loop import ClosedLoop, RigClosedLoopInputs
 
     assert isinstance(e.system, ClosedLoop) and e.system.n_lanes == 1 and isinstance(e.inputs, RigClosedLoopInputs)
     assert setup.shared[0].paths == ("actuator.fluid.bulk_modulus",)

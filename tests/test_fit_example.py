@@ -1,5 +1,5 @@
 """The shipped identification example (identification/example): its files agree with each other,
-its records are what its scenarios make, and (slow) `fcsjax fit` recovers the truth from them."""
+its records are what its scenarios make (slow), and `fcsjax fit` recovers the truth from them."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fcsjax import io
+from fcsjax.files import records as io
 from fcsjax.cli import main
-from fcsjax.params import get
+from fcsjax.physics.params import get
 from fcsjax.scenario import load_scenario
 from identification.experiment import load_experiments
 
@@ -54,7 +54,6 @@ def test_records_are_what_the_scenarios_make(name, tmp_path, capsys):
         np.testing.assert_allclose(made[c], shipped[c], rtol=1e-7, atol=1e-9 * np.ptp(shipped[c]) + 1e-300, err_msg=c)
 
 
-@pytest.mark.slow
 def test_fit_of_the_example_recovers_the_truth(tmp_path, capsys):
     """The issue's acceptance: from 30 % off, within 3 % of the truth, and the truth within three
     standard errors."""

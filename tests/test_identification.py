@@ -1,5 +1,6 @@
-"""identification.fit: the parameter transform, the Gauss-Newton uncertainty, and (slow) a fit of a
-synthetic rig record through the stiff solver."""
+"""identification.fit: the parameter transform, the Gauss-Newton uncertainty, the fit's forward-mode
+Jacobian against central differences, and (slow) fits of a synthetic rig record through the stiff
+solver by Levenberg-Marquardt and optax's L-BFGS."""
 
 from __future__ import annotations
 
@@ -10,9 +11,9 @@ import numpy as np
 import pytest
 
 from fcsjax import Rig, RigInputs, RigParams
-from fcsjax.params import ParameterError, get, replace
-from fcsjax.signals import Chirp, Step, Sum
-from fcsjax.simulate import SolverConfig
+from fcsjax.physics.params import ParameterError, get, replace
+from fcsjax.physics.signals import Chirp, Step, Sum
+from fcsjax.solve.simulate import SolverConfig
 from identification.fit import Experiment, FitParameter, covariance, identifiability_report, check_paths, fit, simulate_experiment
 
 
@@ -67,8 +68,8 @@ def test_identifiability_names_correlated_pairs():
 
 
 # --------------------------------------------------------------------------------------------------
-# A synthetic bench record of the single-actuator rig, fitted through the solver (slow: it compiles
-# the forward-mode Jacobian of the simulation, about two minutes on 2 cores).
+# A synthetic bench record of the single-actuator rig, fitted through the solver (each compiles the
+# forward-mode Jacobian of the simulation, one to two minutes on 2 cores).
 # --------------------------------------------------------------------------------------------------
 
 PATHS = ["actuator.fluid.bulk_modulus", "actuator.cylinder.internal_leak_area", "actuator.ehsv.area_gradient"]
@@ -126,9 +127,6 @@ def test_standard_errors_match_the_spread_over_noise_seeds():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="known: on this short chirp record optax's L-BFGS stops 15-30 % off "
-                                       "(1.60e9 Pa, 5.24e-8 m^2, 15.4 mm against LM's 1.40e9, 4.01e-8, 15.0); "
-                                       "on the shipped example it reaches LM's minimum")
 def test_optax_lbfgs_reaches_the_same_minimum_as_lm():
     """optax's L-BFGS on the record of test_fit_recovers_rig_parameters_from_30_percent_off: the same
     estimates as Levenberg-Marquardt to 0.1 %, within 3 % of the truth."""
@@ -141,6 +139,8 @@ def test_optax_lbfgs_reaches_the_same_minimum_as_lm():
     exps = [Experiment(Rig(), truth, inputs, ts, data, sigma, name="chirp")]
     lm = fit(exps, fps, max_iterations=80)
     bfgs = fit(exps, fps, method="lbfgs", max_iterations=80)
+    print(f"L-BFGS: {bfgs.iterations} iterations, {bfgs.stopped}, cost {bfgs.cost_final:.6g} (LM {lm.cost_final:.6g}); "
+          f"estimates / LM - 1: {bfgs.estimates / lm.estimates - 1}")
     assert bfgs.cost_final < 0.2 * bfgs.cost_initial
     np.testing.assert_allclose(bfgs.estimates, lm.estimates, rtol=1e-3)
     for p, x in zip(PATHS, bfgs.estimates):
@@ -148,7 +148,7 @@ def test_optax_lbfgs_reaches_the_same_minimum_as_lm():
 
 
 def test_sampled_signal_interpolates_a_logged_column():
-    from fcsjax.signals import Sampled
+    from fcsjax.physics.signals import Sampled
 
     s = Sampled(times=jnp.array([0.0, 0.1, 0.2]), values=jnp.array([0.0, 2e-3, -1e-3]))
     assert float(s(0.05)) == pytest.approx(1e-3) and float(s(0.15)) == pytest.approx(0.5e-3)
@@ -156,7 +156,6 @@ def test_sampled_signal_interpolates_a_logged_column():
     assert s.jump_times().shape == (0,)
 
 
-@pytest.mark.slow
 def test_jacobian_matches_central_differences():
     """The forward-mode Jacobian of the residuals against central differences in the fitted coordinates
     (at rtol 1e-9, where the differences are accurate to ~1e-5 of the column)."""

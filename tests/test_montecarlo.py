@@ -3,13 +3,13 @@ vmapped run with failure flags, chunk files and resume, the evidence items of th
 
 Compile cost: every run here is the step of 0.3 s in chunks of 4 samples, so the batched loop and the
 batched trim gradient compile once for the whole file; the zero-tolerance test also compiles the
-single call. Marked slow: the sharding test (it compiles both again, once per host device, in its own
+single call; the convergence of the Monte Carlo's solver tolerance compiles its own loop (about a
+minute). Marked slow: the sharding test (it compiles both again, once per host device, in its own
 process with two host devices) and the sine and sweep scenarios (two more programs).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from fcsjax import montecarlo as mc
-from fcsjax.params import as_arrays, replace
+from fcsjax.physics.params import as_arrays, replace
 
 CHUNK = 4
 TEST_TOML = """\
@@ -172,7 +172,7 @@ def test_zero_tolerances_identical_actuators_and_an_absurd_sample():
     """Zero tolerances give the nominal result (that of a single unbatched call), identical actuators
     (one common draw for both) give zero force fight, and an absurd sample is flagged while the others
     complete."""
-    from fcsjax.closed_loop import simulate_closed_loop
+    from fcsjax.solve.closed_loop import simulate_closed_loop
 
     zero = spec_of(TEST_TOML.replace('"0.033 mm"', '"0 mm"').replace('"0.03 mA"', '"0 mA"')
                    .replace('"10 %"', '"0 %"').replace('"0.05 mm"', '"0 mm"'))
@@ -231,11 +231,16 @@ def test_lvdt_offset_static_force_fight_matches_the_loop_stiffnesses():
     assert res["summary"]["failed"] == 0
     k_lug = float(spec.nominal.actuator_1.attachment.lug_stiffness)
     predicted = -0.5 * k_lug * d[:, 0]
-    for key in ("force_fight_initial_N", "force_fight_final_N", "force_fight_static_trim_N"):
-        np.testing.assert_allclose(t[key], predicted, rtol=0.05, err_msg=key)
-    # The linearised static loop (the trim's gradient) gives the same slope.
+    # At the trim (a Newton solve, no quantisers) the formula is exact: measured to machine precision.
+    for key in ("force_fight_initial_N", "force_fight_static_trim_N"):
+        np.testing.assert_allclose(t[key], predicted, rtol=1e-9, err_msg=key)
+    # After 0.3 s of the sampled loop the lanes hold the ram where the 16-bit LVDT reading matches, to
+    # within one ADC step (2 x 60 mm / 2^16 = 1.8 um): at most K_lug / 2 of it (measured 0.7 % of 8.9 kN).
+    lsb = 2 * float(spec.nominal.actuator_1.controller.lvdt_range) / 2 ** float(spec.nominal.actuator_1.controller.adc_bits)
+    np.testing.assert_allclose(t["force_fight_final_N"], predicted, rtol=0, atol=0.5 * k_lug * lsb)
+    # The linearised static loop (the trim's gradient) gives the same slope (measured to 4e-16).
     g = res["merged"]["grad"][:, 0]
-    np.testing.assert_allclose(g, -0.5 * k_lug, rtol=0.05)
+    np.testing.assert_allclose(g, -0.5 * k_lug, rtol=1e-9)
 
 
 def test_seed_resume_and_sensitivities(tmp_path):
@@ -284,9 +289,9 @@ def test_seed_resume_and_sensitivities(tmp_path):
 def test_cli_writes_summary_table_and_plots(tmp_path, capsys):
     tol = tmp_path / "tol.toml"
     tol.write_text(TEST_TOML)
-    parser = argparse.ArgumentParser()
-    sub = parser.add_subparsers(dest="command")
-    mc.add_parser(sub, argparse.ArgumentParser(add_help=False))
+    from fcsjax.cli import parser as cli_parser
+
+    parser = cli_parser()
     out = tmp_path / "out"
     args = parser.parse_args(["montecarlo", str(tol), "--n", "5", "--scenario", "step", "--out", str(out),
                               "--chunk-size", str(CHUNK)])
@@ -365,7 +370,6 @@ def test_sine_and_sweep_scenarios(tmp_path):
     assert "frequency_envelope.png" in names
 
 
-@pytest.mark.slow  # ~1 min: two compiles of the batched 1.5 s step
 def test_the_solver_tolerance_is_converged():
     """The Monte Carlo's solver tolerance (fcsjax.montecarlo.TOLERANCE) against rtol = atol = 1e-8 on
     the built-in set's 1.5 s step, with the ADC and DAC quantisation taken out (40-bit words: with it
@@ -374,8 +378,8 @@ def test_the_solver_tolerance_is_converged():
     within 1e-4 deg (a tenth of the 16-bit LVDT's 1e-3 deg step)."""
     import jax
 
-    from fcsjax.closed_loop import ClosedLoop, samples
-    from fcsjax.simulate import SolverConfig
+    from fcsjax.solve.closed_loop import ClosedLoop, samples
+    from fcsjax.solve.simulate import SolverConfig
 
     spec = mc.load_tolerances()
     sc = spec.scenario("step")
@@ -390,7 +394,7 @@ def test_the_solver_tolerance_is_converged():
     def metrics(config):
         def one(p):
             _, _, out, result, steps, ok = loop.run(p, inputs, n, config)
-            return mc._metrics(out, result, ok, steps)
+            return mc.metrics(out, result, ok, steps)
 
         m, solver_ok, trim_ok, steps = jax.jit(jax.vmap(one))(batch)
         assert np.all(np.asarray(solver_ok)) and np.all(np.asarray(trim_ok))

@@ -12,9 +12,10 @@ import json
 import numpy as np
 import pytest
 
-from fcsjax import paper
+from fcsjax.paper import job as paper
+from fcsjax.physics.params import Params
 from fcsjax.cli import main
-from fcsjax.report import FIGURE_NAMES
+from fcsjax.paper.format import FIGURE_NAMES
 
 STEP_KEYS = ("td_s", "tr1_s", "tr2_s", "tp_s", "ts_s", "mp_percent", "ess_deg", "rate_deg_s")
 
@@ -70,8 +71,12 @@ def test_failure_case_goes_damped_and_actuator_2_holds(job):
 
 def test_force_fight_of_the_mismatched_pair(job):
     _, m = job
-    # 0.1 mm of LVDT offset held by two integrators: the lugs carry it, kN of static force fight.
-    assert abs(m["force_fight_static_n"]) > 1e3
+    # 0.1 mm of LVDT offset held by two integrators (their integral action is an infinitely stiff servo
+    # at DC; the null bias and the flow gain mismatch do not matter there): the lugs carry K_lug d / 2,
+    # 8.9 kN (the trim is a Newton solve: measured to machine precision).
+    k_lug = float(Params().actuator_1.attachment.lug_stiffness)
+    d = paper.MISMATCH["actuator_1.lvdt.offset"][0]
+    assert abs(m["force_fight_static_n"]) == pytest.approx(0.5 * k_lug * d, rel=1e-9)
     assert all(v > 0 for v in m["force_fight_n_per_deg"].values())
 
 

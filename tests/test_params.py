@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 import fcsjax
-from fcsjax import params as P
-from fcsjax.params import ParameterError, Params
+from fcsjax.files import parameters as PF
+from fcsjax.physics import params as P
+from fcsjax.physics.params import ParameterError, Params
 
 BETA = "actuator_1.fluid.bulk_modulus"
 
@@ -48,7 +49,7 @@ def test_every_leaf_is_documented_with_a_known_unit():
     for path, value, meta in P.leaves_with_meta(Params()):
         n += 1
         assert meta.get("doc"), path
-        fcsjax.units.dimension(meta["unit"])  # parses
+        fcsjax.physics.units.dimension(meta["unit"])  # parses
         assert math.isfinite(float(value)), path
     assert n > 150  # two actuators of ~80 parameters each, and the surface
 
@@ -166,7 +167,7 @@ def test_valid_under_jit_and_vmap():
 
 def test_dumps_round_trips_exactly():
     p = Params()
-    assert leaves(P.from_dict(tomllib.loads(P.dumps(p)))) == leaves(p)
+    assert leaves(PF.from_dict(tomllib.loads(PF.dumps(p)))) == leaves(p)
 
 
 def test_dumps_round_trips_non_default_values_exactly():
@@ -180,15 +181,15 @@ def test_dumps_round_trips_non_default_values_exactly():
         ("actuator_1.fluid.air_fraction", 0.01),
     ]:
         p = P.replace(p, path, value)
-    text = P.dumps(p)
-    q = P.from_dict(tomllib.loads(text))
+    text = PF.dumps(p)
+    q = PF.from_dict(tomllib.loads(text))
     assert leaves(q) == leaves(p)
     # through as_arrays as well (float64 keeps every bit)
-    assert leaves(P.from_dict(tomllib.loads(P.dumps(P.as_arrays(p))))) == leaves(p)
+    assert leaves(PF.from_dict(tomllib.loads(PF.dumps(P.as_arrays(p))))) == leaves(p)
 
 
 def test_dumps_writes_units_and_docs():
-    text = P.dumps(Params())
+    text = PF.dumps(Params())
     assert "[actuator_1.fluid]" in text and "[surface]" in text
     assert 'bulk_modulus = "1400000000.0 Pa"' in text
     assert "# effective" in text
@@ -197,7 +198,7 @@ def test_dumps_writes_units_and_docs():
 def test_save_and_load(tmp_path):
     p = P.replace(Params(), "actuator_2.ehsv.null_bias", 1e-4)
     f = tmp_path / "p.toml"
-    P.save(p, f)
+    PF.save(p, f)
     assert leaves(fcsjax.load_params(f)) == leaves(p)
     assert sorted(x.name for x in tmp_path.iterdir()) == ["p.toml"]  # no temporary file left behind
 
@@ -207,7 +208,7 @@ def test_actuator_table_sets_both_and_numbered_table_overrides_one():
         '[actuator.fluid]\nbulk_modulus = "1.2 GPa"\n[actuator_2.fluid]\nbulk_modulus = "1.0 GPa"\n',
         '[actuator_2.fluid]\nbulk_modulus = "1.0 GPa"\n[actuator.fluid]\nbulk_modulus = "1.2 GPa"\n',
     ]:
-        p = P.from_dict(tomllib.loads(text))
+        p = PF.from_dict(tomllib.loads(text))
         assert P.get(p, "actuator_1.fluid.bulk_modulus") == 1.2e9
         assert P.get(p, "actuator_2.fluid.bulk_modulus") == 1.0e9
         changed = {k for k, v in leaves(p).items() if v != leaves(Params())[k]}
@@ -227,7 +228,7 @@ def test_units_are_converted():
     inertia = "2.5 kg m^2"
     damping = "60 N m s/rad"
     """
-    p = P.from_dict(tomllib.loads(text))
+    p = PF.from_dict(tomllib.loads(text))
     for k in (1, 2):
         assert P.get(p, f"actuator_{k}.supply.pressure") == pytest.approx(3000 * 6894.757293168361, rel=1e-15)
         assert P.get(p, f"actuator_{k}.ehsv.null_bias") == pytest.approx(1e-4, rel=1e-15)
@@ -239,7 +240,7 @@ def test_units_are_converted():
 
 def test_from_dict_keeps_base():
     base = P.replace(Params(), "surface.inertia", 3.0)
-    p = P.from_dict({"surface": {"damping": "40 N m s/rad"}}, base=base)
+    p = PF.from_dict({"surface": {"damping": "40 N m s/rad"}}, base=base)
     assert P.get(p, "surface.inertia") == 3.0 and P.get(p, "surface.damping") == 40.0
 
 
@@ -288,12 +289,12 @@ def test_load_errors_are_one_line_naming_key_and_file(tmp_path, text, names):
 def test_malformed_toml(tmp_path, text):
     f = tmp_path / "broken.toml"
     f.write_text(text)
-    one_line_error(lambda: P.load(f), str(f), "malformed TOML")
+    one_line_error(lambda: PF.load(f), str(f), "malformed TOML")
 
 
 def test_missing_file(tmp_path):
     f = tmp_path / "nowhere.toml"
-    one_line_error(lambda: P.load(f), str(f), "no such file")
+    one_line_error(lambda: PF.load(f), str(f), "no such file")
 
 
 def test_parameter_error_is_a_value_error():

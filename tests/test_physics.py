@@ -15,7 +15,7 @@ numpy here and not imported from fcsjax, so that an error in an fcsjax formula o
 (a sign, a missing flow, a wrong pairing of ports) shows up as a disagreement.
 
 All simulations here share one compiled function (the Rig with a stepped current); the equilibrium
-of a run is its state at ``ts[0]``, which ``simulate`` takes from ``fcsjax.simulate.equilibrium``.
+of a run is its state at ``ts[0]``, which ``simulate`` takes from ``fcsjax.solve.simulate.equilibrium``.
 """
 
 from __future__ import annotations
@@ -32,10 +32,10 @@ from jax.flatten_util import ravel_pytree
 
 import fcsjax
 from fcsjax import Rig, RigInputs, RigParams, Step, simulate
-from fcsjax.components import cylinder as cyl
-from fcsjax.components import ehsv as ehsv_mod
-from fcsjax.params import Actuator, as_arrays, replace
-from fcsjax.system import ActuatorState, Drive, Load, actuator_rates
+from fcsjax.physics.components import cylinder as cyl
+from fcsjax.physics.components import ehsv as ehsv_mod
+from fcsjax.physics.params import Actuator, as_arrays, replace
+from fcsjax.physics.system import ActuatorState, Drive, Load, actuator_rates
 
 PSI = 6894.757293168361
 N_SAVE = 201  # one ts shape for every Rig run here, so that they share one compiled function
@@ -195,7 +195,7 @@ def test_pilot_stage_linearised_eigenvalues(null_run):
     a = as_arrays(p.actuator)
     y0 = state_at(states, 0)
     s0 = y0.actuator
-    d = fcsjax.system.drive(a, as_arrays(inputs.failures), 0, 0.0, 0.0)
+    d = fcsjax.physics.system.drive(a, as_arrays(inputs.failures), 0, 0.0, 0.0)
 
     def pilot(z):
         s = eqx.tree_at(lambda s: (s.x_v, s.v_v, s.p_pilot), s0, (z[0], z[1], z[2]))
@@ -208,7 +208,7 @@ def test_pilot_stage_linearised_eigenvalues(null_run):
     assert pair.size == 2
     w = np.abs(pair[0])
     zeta = -pair[0].real / w
-    beta = float(fcsjax.components.fluid.bulk_modulus(a.fluid, 0.5 * (s0.p_inlet + s0.p_return)))
+    beta = float(fcsjax.physics.components.fluid.bulk_modulus(a.fluid, 0.5 * (s0.p_inlet + s0.p_return)))
     assert w == pytest.approx(501.3, rel=1e-3)
     assert zeta == pytest.approx(float(ehsv_mod.damping_ratio_pilot(a.ehsv, beta)), rel=1e-6)
     assert np.min(np.abs(ev)) < 1e-6 * w  # the integrator x_v
@@ -462,7 +462,7 @@ def test_mass_conservation_pointwise(air_fraction):
     x_att, v_att = jnp.asarray(rng.uniform(-0.05, 0.05, n)), jnp.asarray(rng.uniform(-0.2, 0.2, n))
     rates, aux = jax.jit(jax.vmap(actuator_rates, (None, 0, 0, 0, 0)))(a, states, drives, x_att, v_att)
 
-    beta = lambda p: np.asarray(fcsjax.components.fluid.bulk_modulus(a.fluid, p))  # noqa: E731
+    beta = lambda p: np.asarray(fcsjax.physics.components.fluid.bulk_modulus(a.fluid, p))  # noqa: E731
     c = a.cylinder
     ap = float(c.piston_area)
     # Chamber volumes written out (x_p from mid stroke, + extends into B), not taken from fcsjax, so that

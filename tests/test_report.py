@@ -1,11 +1,13 @@
-"""fcsjax.report: figures and Markdown report from a synthetic results dict (no simulation)."""
+"""fcsjax.paper.report: figures and Markdown report from a synthetic results dict (no simulation)."""
 
 import math
 
 import numpy as np
 import pytest
 
-from fcsjax import analysis, report
+from fcsjax import analysis
+from fcsjax.paper import figures, report
+from fcsjax.paper.format import FIGURE_NAMES, fmt
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -123,8 +125,8 @@ def results():
 
 
 def test_figures_and_report(results, tmp_path):
-    names = report.write_figures(results, tmp_path)
-    assert names == list(report.FIGURE_NAMES)
+    names = figures.write_figures(results, tmp_path)
+    assert names == list(FIGURE_NAMES)
     assert names == [
         "fig4-2_step_+15.png",
         "fig4-3_step_-25.png",
@@ -160,12 +162,12 @@ def test_figures_and_report(results, tmp_path):
 
 
 def test_format():
-    assert report._fmt(0.20812, "s") == "0.208"
-    assert report._fmt(14.3712, "dB") == "14.37"
-    assert report._fmt(2.1, "%") == "2.10"
-    assert report._fmt(None, "s") == "-"
-    assert report._fmt(float("nan"), "s") == "nan"
-    assert report._fmt(-0.0001, "%") == "0.00"
+    assert fmt(0.20812, "s") == "0.208"
+    assert fmt(14.3712, "dB") == "14.37"
+    assert fmt(2.1, "%") == "2.10"
+    assert fmt(None, "s") == "-"
+    assert fmt(float("nan"), "s") == "nan"
+    assert fmt(-0.0001, "%") == "0.00"
 
 
 def test_missing_values_do_not_break_the_plots(results, tmp_path):
@@ -173,11 +175,11 @@ def test_missing_values_do_not_break_the_plots(results, tmp_path):
     step["metrics"] = {k: (None if k in ("ts_s", "tp_s") else v) for k, v in step["metrics"].items()}
     step["metrics"]["mp_percent"] = math.nan
     step.pop("reference_deg")
-    report.plot_step(step, tmp_path / "step.png")
+    figures.plot_step(step, tmp_path / "step.png")
     freq = dict(results["frequency"], gain_margin_db=math.nan, phase_crossover_hz=math.nan, bandwidth_hz=None)
     freq["sine_f_hz"], freq["sine_closed_loop"] = np.zeros(0), np.zeros(0, complex)
     partial = {"frequency": freq, "checks": [], "notes": []}
-    assert report.write_figures(partial, tmp_path) == ["fig4-6_loop_bode.png", "fig4-7_closed_loop_bode.png"]
+    assert figures.write_figures(partial, tmp_path) == ["fig4-6_loop_bode.png", "fig4-7_closed_loop_bode.png"]
     text = report.render_report(partial, ["fig4-6_loop_bode.png", "extra.png"])
     assert "](fig4-6_loop_bode.png)" in text and "](extra.png)" in text
     for name in ("step.png", "fig4-6_loop_bode.png", "fig4-7_closed_loop_bode.png"):

@@ -1,4 +1,4 @@
-"""The RODAS3 Rosenbrock solver (fcsjax.rosenbrock.Rodas3) on problems with known answers.
+"""The RODAS3 Rosenbrock solver (fcsjax.solve.rosenbrock.Rodas3) on problems with known answers.
 
 * order: on a linear stiff system y' = A y (exact solution expm(A t) y0) with constant steps the
   global error falls as h^3;
@@ -19,8 +19,8 @@ import scipy.integrate
 import scipy.linalg
 
 import fcsjax  # noqa: F401  (enables float64)
-from fcsjax.rosenbrock import Rodas3
-from fcsjax.simulate import SolverConfig
+from fcsjax.solve.rosenbrock import Rodas3
+from fcsjax.solve.simulate import SolverConfig
 
 
 def slope(hs, errs):

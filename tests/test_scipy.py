@@ -1,6 +1,6 @@
 """The diffrax trajectory against scipy's LSODA and Radau on the *same* vector field.
 
-Both integrate ``fcsjax.simulate._scaled_field(ActiveActive())`` (the O(1)-scaled state, flattened with
+Both integrate ``fcsjax.solve.simulate.scaled_field(ActiveActive())`` (the O(1)-scaled state, flattened with
 ``ravel_pytree``), from the same powered equilibrium (the trajectory's state at ``ts[0]``), scipy with the
 exact Jacobian from ``jax.jacfwd`` and rtol 1e-9 / atol 1e-12, piecewise between the inputs'
 discontinuities (on each piece the inputs are evaluated at most one ulp before the piece's end, as
@@ -32,8 +32,8 @@ from jax.flatten_util import ravel_pytree
 
 import fcsjax
 from fcsjax import ActiveActive, Params, PlantInputs, SolverConfig, Sine, Step, Sum
-from fcsjax.params import as_arrays
-from fcsjax.simulate import _scaled_field
+from fcsjax.physics.params import as_arrays
+from fcsjax.solve.simulate import scaled_field
 
 PSI = 6894.757293168361
 N_TS = 61  # the same number of save times everywhere, so that simulate compiles once per configuration
@@ -65,7 +65,7 @@ class Field:
         self.system = ActiveActive()
         self.params = as_arrays(Params())
         self.scale = self.system.scales(self.params)
-        field = _scaled_field(self.system)
+        field = scaled_field(self.system)
         template = as_arrays(plant_inputs())
         y_template = self.system.guess(0.0, self.params, template)
         _, self.unravel_z = ravel_pytree(jax.tree.map(jnp.divide, y_template, self.scale))

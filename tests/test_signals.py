@@ -9,7 +9,7 @@ import pytest
 from scipy.interpolate import CubicSpline
 
 from fcsjax import scenario
-from fcsjax.signals import Multisine, Sampled
+from fcsjax.physics.signals import Multisine, Sampled
 
 
 def test_multisine_is_the_schroeder_sum_of_evenly_spaced_sines():
@@ -89,8 +89,8 @@ def test_noise_apply_is_seeded_and_scaled():
 
 
 def test_max_step_resolves_each_signal():
-    from fcsjax.signals import Chirp, Constant, Sine, Step, Sum, max_step
-    from fcsjax.system import PlantInputs
+    from fcsjax.physics.signals import Chirp, Constant, Sine, Step, Sum, max_step
+    from fcsjax.physics.system import PlantInputs
 
     assert float(Sine(frequency=50.0).max_step()) == pytest.approx(1 / 500)
     assert float(Chirp(f0=0.0, f1=100.0).max_step()) == pytest.approx(1 / 1000)
@@ -114,7 +114,7 @@ def test_a_sweep_from_zero_hz_is_not_stepped_over():
 
 
 def test_scenario_reads_both_closed_loops():
-    from fcsjax.closed_loop import ClosedLoopInputs, RigClosedLoopInputs
+    from fcsjax.solve.closed_loop import ClosedLoopInputs, RigClosedLoopInputs
 
     base = """
 [simulation]

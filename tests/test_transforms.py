@@ -13,8 +13,8 @@ import pytest
 
 import fcsjax
 from fcsjax import ActiveActive, Params, PlantInputs, SolverConfig, Sine, Step, Sum
-from fcsjax.params import as_arrays, replace
-from fcsjax.simulate import _simulate
+from fcsjax.physics.params import as_arrays, replace
+from fcsjax.solve.simulate import simulate_arrays
 
 N_TS = 61
 TS = np.linspace(0.0, 0.2, N_TS)
@@ -131,7 +131,7 @@ class CompileCounter:
 
 
 def test_no_recompilation_for_new_values(singles):
-    cache_size = getattr(getattr(_simulate, "_cached", None), "_cache_size", None)
+    cache_size = getattr(getattr(simulate_arrays, "_cached", None), "_cache_size", None)
     before = cache_size() if cache_size else None
     variants = [
         (with_values(1.1e9, 4e-5, base=replace(Params(), "actuator_2.supply.pressure", 2.0e7)),
@@ -163,7 +163,7 @@ def test_no_recompilation_for_new_values(singles):
 def test_equilibrium_gradient_matches_finite_difference():
     """Implicit differentiation through the equilibrium's Newton solve (optimistix): d x_p, d p_a w.r.t.
     actuator 1's null bias and supply pressure, against central differences. Cheap to compile, so it
-    runs in the fast suite; the full trajectory gradient is below (slow)."""
+    runs in a few seconds; the full trajectory gradient is below."""
     system = ActiveActive()
     inputs = as_arrays(PlantInputs())
     base = as_arrays(Params())
@@ -226,7 +226,6 @@ def gradients():
     return out
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("case", list(GRAD_CASES))
 def test_trajectory_gradient_null_bias(gradients, case):
     ad, fd = gradients[case]
@@ -234,13 +233,11 @@ def test_trajectory_gradient_null_bias(gradients, case):
     np.testing.assert_allclose(ad[1], fd[1], rtol=2e-3)
 
 
-@pytest.mark.slow
 def test_trajectory_gradient_bulk_modulus_sine_hinge(gradients):
     ad, fd = gradients["sine+hinge"]
     np.testing.assert_allclose(ad[0], fd[0], rtol=2e-3)
 
 
-@pytest.mark.slow
 def test_trajectory_gradient_bulk_modulus_step(gradients):
     ad, fd = gradients["step"]
     np.testing.assert_allclose(ad[0], fd[0], rtol=2e-3)

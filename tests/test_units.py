@@ -8,8 +8,8 @@ import math
 
 import pytest
 
-from fcsjax import units
-from fcsjax.units import UnitError, conversion_factor, dimension, from_si, parse_quantity, to_si
+from fcsjax.physics import units
+from fcsjax.physics.units import UnitError, conversion_factor, dimension, from_si, parse_quantity, to_si
 
 LB = 0.45359237  # kg
 G_N = 9.80665  # m/s^2

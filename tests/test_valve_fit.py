@@ -7,9 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from fcsjax import cli, params
-from fcsjax.params import Ehsv, Fluid
-from identification import valve_fit as vf
+from fcsjax import cli
+from fcsjax.files import parameters as params
+from fcsjax.physics.params import Ehsv, Fluid
+from identification import valve as vf
 
 PSI, LPM, MA = vf.PSI, vf.LPM, vf.MA
 COND = vf.Conditions(supply=3000 * PSI, rated_current=0.02, flow_gain_dp=1000 * PSI, tare=0.5 * LPM)

@@ -1,4 +1,4 @@
-"""Steady states of the EHSV under the static acceptance tests (fcsjax.valve_static), checked against
+"""Steady states of the EHSV under the static acceptance tests (fcsjax.analysis.valve_static), checked against
 independent scipy solves of the same equations, finite differences and numpy figures."""
 
 import dataclasses
@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from scipy import optimize
 
-from fcsjax import valve_static as vs
-from fcsjax._smooth import orifice_flow
-from fcsjax.components import ehsv
-from fcsjax.params import Ehsv, Fluid
+from fcsjax.analysis import valve_static as vs
+from fcsjax.physics.smooth import orifice_flow
+from fcsjax.physics.components import ehsv
+from fcsjax.physics.params import Ehsv, Fluid
 
 PSI = 6894.757293168361
 FL = Fluid()

@@ -1,0 +1,66 @@
+"""The ``fcsjax`` command line (also ``python -m fcsjax``), one module per command::
+
+    fcsjax simulate [SCENARIO.toml] --csv OUT.csv [--plot OUT.png]   # fcsjax.cli.simulate
+    fcsjax scenario                                                   # fcsjax.cli.scenario
+    fcsjax paper --out DIR [--quick] [--parameters P.toml]            # fcsjax.cli.paper
+    fcsjax fit EXPERIMENT.toml --out DIR                              # fcsjax.cli.fit
+    fcsjax fit-valve [--flow-gain F.csv ...] --supply-psi P --rated-current-ma I --out DIR   # fcsjax.cli.fit_valve
+    fcsjax montecarlo [TOLERANCES.toml] --n N --scenario NAME --out DIR                      # fcsjax.cli.montecarlo
+
+Every command takes ``--traceback``. Every expected failure (a wrong scenario, parameter or unit, an
+unreadable or unwritable file, a solver failure) prints one line ``fcsjax: error: ...`` to stderr and
+exits with status 2; output files are written only after the computation succeeded, and atomically
+(:mod:`fcsjax.files.output`), so none is left half-written. Ctrl-C exits with status 130.
+
+This package is the only place in fcsjax where argparse is used, and the only one that reaches into
+``identification``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from fcsjax.cli import fit, fit_valve, montecarlo, paper, scenario, simulate
+from fcsjax.cli.common import PROG, one_line
+
+COMMANDS = (simulate, scenario, paper, fit, fit_valve, montecarlo)
+"""The command modules, in the order ``fcsjax --help`` lists them; each has ``add_parser`` and ``run``."""
+
+__all__ = ["COMMANDS", "PROG", "main", "parser"]
+
+
+def parser() -> argparse.ArgumentParser:
+    """The ``fcsjax`` argument parser with every command registered."""
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--traceback", action="store_true", help="show the full traceback of an error")
+    p = argparse.ArgumentParser(
+        prog=PROG, description="Simulator of an active-active hydraulic flight control actuation system.",
+    )
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    for command in COMMANDS:
+        command.add_parser(sub, common)
+    return p
+
+
+def main(argv=None) -> int:
+    """Run the command line with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
+    p = parser()
+    try:
+        args = p.parse_args(argv)
+    except SystemExit as e:  # argparse: --help (0) or a usage error (2, message already printed)
+        return e.code if isinstance(e.code, int) else 2
+    if args.command is None:
+        p.print_help(sys.stderr)
+        return 2
+    try:
+        return args.func(args)
+    except (ValueError, OSError, RuntimeError) as e:
+        # ScenarioError, ParameterError, UnitError, CsvError are ValueErrors; solver failures RuntimeErrors.
+        if args.traceback:
+            raise
+        print(f"{PROG}: error: {one_line(e)}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130

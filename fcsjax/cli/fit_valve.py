@@ -1,0 +1,105 @@
+"""``fcsjax fit-valve``: fit the servovalve to its static bench curves (:mod:`identification.valve`)::
+
+    fcsjax fit-valve [--flow-gain F.csv] [--pressure-gain P.csv] [--leakage L.csv] [--flow-vs-dp D.csv]
+                     --supply-psi 2980 --rated-current-ma 25 [--flow-gain-dp-psi 1000]
+                     [--tare-leakage-lpm 0.64] [--return-psi 0] --out DIR
+
+Every input is checked before any compiling; the outputs are moved into DIR together.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fcsjax.cli.common import PROG
+from fcsjax.files.cache import enable_compilation_cache
+from fcsjax.files.output import check_output_folder
+from fcsjax.files.parameters import load
+from fcsjax.physics.params import Params
+from fcsjax.physics.units import LPM, MA, PSI
+from identification.valve import (FLOW_GAIN, FLOW_VS_DP, LEAKAGE, PRESSURE_GAIN, Conditions, ValveDataError,
+                                  fit_valve, polarity, read_curve, write_outputs)
+
+
+_OPTIONS = ((FLOW_GAIN, "flow_gain"), (PRESSURE_GAIN, "pressure_gain"), (LEAKAGE, "leakage"), (FLOW_VS_DP, "flow_vs_dp"))
+
+
+def add_parser(sub, common) -> None:
+    """Register ``fit-valve`` on the argparse subparsers ``sub`` (``common``: the parent with --traceback)."""
+    p = sub.add_parser(
+        "fit-valve", parents=[common], help="fit the EHSV to its static bench curves (ARP490 acceptance tests)",
+        description="Fit the servovalve's second-stage and pilot parameters to its static test curves (any subset) "
+                    "and write DIR/valve_fit.json, the model curves (CSV), overlays (PNG) and valve_parameters.toml.",
+    )
+    p.add_argument("--flow-gain", metavar="F.csv", help="no-load flow versus current (columns current, flow)")
+    p.add_argument("--pressure-gain", metavar="P.csv", help="blocked-port load pressure versus current")
+    p.add_argument("--leakage", metavar="L.csv", help="blocked-port internal leakage versus current (tare included)")
+    p.add_argument("--flow-vs-dp", metavar="D.csv", help="no-load flow at rated current versus valve pressure drop")
+    p.add_argument("--supply-psi", type=float, required=True, help="supply pressure of the tests (psi)")
+    p.add_argument("--return-psi", type=float, default=0.0, help="return pressure (psi, default 0)")
+    p.add_argument("--flow-gain-dp-psi", type=float, default=1000.0,
+                   help="valve pressure drop of the flow-gain test (psi, default 1000)")
+    p.add_argument("--rated-current-ma", type=float, required=True, help="rated current (mA)")
+    p.add_argument("--tare-leakage-lpm", type=float, default=0.0,
+                   help="the bench's constant tare flow in the leakage curve (L/min, default 0)")
+    p.add_argument("--linear-range-pct", type=float, default=50.0,
+                   help="flow gain: the range about null, in %% of rated current (default 50)")
+    p.add_argument("--rated-opening-mm", type=float, default=0.25,
+                   help="spool opening at rated current, which fixes the static gain (mm, default 0.25)")
+    p.add_argument("--fit-static-gain", action="store_true",
+                   help="also fit the torque constant (only where the flow curve saturates at the spool stroke)")
+    p.add_argument("--no-hysteresis", action="store_true", help="fit without the per-sweep hysteresis offset")
+    p.add_argument("--parameters", metavar="P.toml", help="base parameter file (fixed EHSV values, fluid)")
+    p.add_argument("--max-iterations", type=int, default=100, help="Levenberg-Marquardt iterations per pass")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (created; files in it replaced)")
+    p.set_defaults(func=run)
+
+
+def conditions_from_args(args) -> Conditions:
+    """The test conditions the options give (SI)."""
+    return Conditions(
+        supply=args.supply_psi * PSI, rated_current=args.rated_current_ma * MA, flow_gain_dp=args.flow_gain_dp_psi * PSI,
+        return_pressure=args.return_psi * PSI, tare=args.tare_leakage_lpm * LPM, linear_range=args.linear_range_pct / 100,
+        rated_opening=args.rated_opening_mm * 1e-3, fit_static_gain=bool(args.fit_static_gain),
+        hysteresis=not args.no_hysteresis)
+
+
+def run(args) -> int:
+    """``fcsjax fit-valve``: every input checked before any compiling; outputs written atomically."""
+    out = check_output_folder(args.out)
+    if args.max_iterations < 1:
+        raise ValveDataError(f"--max-iterations must be at least 1, got {args.max_iterations}")
+    base = load(args.parameters) if args.parameters else Params()
+    cond = conditions_from_args(args)
+    cond.check(float(base.actuator_1.ehsv.spool_stroke))
+    files = {k: getattr(args, a) for k, a in _OPTIONS if getattr(args, a) is not None}
+    if not files:
+        raise ValveDataError("no curve given: name at least one of --flow-gain, --pressure-gain, --leakage, --flow-vs-dp")
+    curves = {k: read_curve(f, k) for k, f in files.items()}
+    for k in (FLOW_GAIN, PRESSURE_GAIN):
+        if k in curves:
+            polarity(curves[k])
+    n = sum(c.n for c in curves.values())
+    print(f"{PROG}: fit-valve: {len(curves)} curve(s) ({', '.join(curves)}), {n} points", flush=True)
+
+    enable_compilation_cache()
+    progress = lambda it, cost: print(f"{PROG}: fit-valve: iteration {it} cost {cost:.4e}", flush=True)  # noqa: E731
+    res = fit_valve(curves, cond, ehsv=base.actuator_1.ehsv, fluid=base.actuator_1.fluid,
+                    max_iterations=args.max_iterations, progress=progress)
+    if not (np.all(np.isfinite(res.estimates)) and np.isfinite(res.cost_final)):
+        raise RuntimeError(f"the valve fit failed: {res.stopped} (final cost {res.cost_final:g})")
+    names = write_outputs(out, res, base)
+    f = res.figures
+    print(f"{PROG}: fit-valve: flow gain {f['flow_gain_lpm_per_ma']:.4g} L/min/mA, rated flow {f['rated_flow_lpm']:.4g} "
+          f"L/min, null leakage {f['null_leakage_lpm']:.4g} L/min, pressure gain {f['pressure_gain_bar_per_ma']:.4g} "
+          "bar/mA")
+    for name, entry in res.parameters().items():
+        print(f"{PROG}: fit-valve: {name} = {entry['estimate']:.6g} +- {entry['std_error']:.3g} {entry['unit']}")
+    for k, v in res.rms.items():
+        print(f"{PROG}: fit-valve: rms {k} {v:.4g} {res.curves[k].y_unit}")
+    state = "converged" if res.converged else "NOT converged"
+    print(f"{PROG}: fit-valve: {state} after {res.iterations} iterations ({res.stopped}), {res.wall_s:.1f} s")
+    for line in res.identifiability:
+        print(f"{PROG}: fit-valve: identifiability: {line}")
+    print(f"{PROG}: wrote {out}/{', '.join(names)}")
+    return 0

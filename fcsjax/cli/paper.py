@@ -1,0 +1,45 @@
+"""``fcsjax paper --out DIR [--quick] [--parameters P.toml]``: the paper's Section 4 reproduced
+(:mod:`fcsjax.paper`): steps, margins, frequency responses, the EHSV, the force fight and a failure
+case, written as ``DIR/metrics.json``, ``DIR/report.md`` and the figures."""
+
+from __future__ import annotations
+
+import time
+
+from fcsjax.cli.common import PROG
+from fcsjax.files.cache import cacheable_error_checks, enable_compilation_cache
+from fcsjax.files.output import check_output_folder
+from fcsjax.files.parameters import load
+
+
+def add_parser(sub, common) -> None:
+    p = sub.add_parser(
+        "paper", parents=[common], help="reproduce the paper's Section 4 (steps, margins, frequency responses)",
+        description="Run the closed-loop analyses of the paper on the default parameters (or a parameter file) "
+                    "and write DIR/metrics.json, DIR/report.md and the figures.",
+    )
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (created; files in it replaced)")
+    p.add_argument("--quick", action="store_true", help="fewer frequencies and shorter sine records")
+    p.add_argument("--parameters", metavar="P.toml", help="parameter file (default: the built-in defaults)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from fcsjax.paper import job
+
+    out = check_output_folder(args.out)
+    params = load(args.parameters) if args.parameters else None
+
+    enable_compilation_cache()
+    t0 = time.perf_counter()
+    with cacheable_error_checks():
+        results = job.run(out, params=params, quick=args.quick, progress=lambda m: print(f"{PROG}: {m}", flush=True))
+    m = results["metrics"]
+    print(f"{PROG}: {m['acceptance_passed']} of {m['acceptance_total']} paper figures within tolerance; "
+          f"GM {m['gain_margin_db']:.2f} dB, PM {m['phase_margin_deg']:.1f} deg, bandwidth {m['bandwidth_hz']:.2f} Hz")
+    for r in results["checks"]:
+        if not r["ok"]:
+            print(f"{PROG}:   outside: {r['figure']} model {r['model']:.4g} paper {r['paper']:.4g} "
+                  f"(tolerance {r['tolerance']:g} {r['unit']})")
+    print(f"{PROG}: wrote {out}/metrics.json, report.md and figures in {time.perf_counter() - t0:.0f} s")
+    return 0

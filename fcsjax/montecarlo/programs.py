@@ -1,0 +1,281 @@
+"""The device programs of the Monte Carlo: a chunk of samples through the closed loop, vmapped over
+the samples (and the frequencies of a sweep) and sharded over every JAX device, and the gradients of
+the static force fight at the trim.
+
+A chunk's parameter trees are stacked along a sample axis and put on the devices as global arrays
+sharded along it (``NamedSharding(Mesh(jax.devices(), ("samples",)), PartitionSpec("samples"))``);
+each device then runs a jitted ``vmap`` of the loop over its own rows, dispatched asynchronously so
+that accelerators run at once, and the results are reassembled into arrays of the same sharding
+(:func:`_on_every_device`: ``shard_map``/``pmap`` break lineax inside the trim). The CPU's host
+devices run their shares one after another: with jax 0.10.2 two of these programs in flight at once
+on host devices hung from the second chunk on, and so did a plain ``jit`` of the sharded batch.
+
+A sample whose parameters break their physical bounds (:func:`fcsjax.physics.params.valid`) is run
+with the nominal values instead (so it cannot stall the batch) and flagged.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fcsjax.montecarlo.spec import T_STEP, Scenario, Spec
+from fcsjax.physics import params as params_tree
+
+# Samples per device and chunk (see "Memory per chunk" above): on 2 CPU cores 64 ran at 0.041 s per
+# sample, 32 at 0.045 and 16 at 0.058 (python benchmarks/montecarlo.py --chunk-size K).
+DEFAULT_CHUNK = 64
+
+# The solver's tolerance for the Monte Carlo runs (rtol = atol, on the scaled state): 1e-4, ten times
+# the paper's 1e-5, for 1574 steps per 1.5 s step instead of 2365. With the ADC and DAC quantisation
+# taken out (40-bit words), 4 drawn samples of the built-in set agree with rtol 1e-8 to 8.5e-8 in the
+# force-fight peak, 4.1e-7 in its RMS, 8e-6 in the lug load peak, 2.7e-6 in the pressure extremes and
+# 1.6e-5 in the surface error peak (tests/test_montecarlo.py::test_the_solver_tolerance_is_converged);
+# with the 16-bit quantisation in, one LSB read differently moves the peak by about 2e-3 at any
+# tolerance.
+TOLERANCE = 1e-4
+
+
+def _jax():
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    return jax
+
+
+def solver_config():
+    """The :class:`fcsjax.SolverConfig` of the Monte Carlo runs (see :data:`TOLERANCE`)."""
+    from fcsjax.solve.simulate import SolverConfig
+
+    return SolverConfig(rtol=TOLERANCE, atol=TOLERANCE)
+
+
+def scenario_inputs(sc: Scenario, nominal):
+    """The :class:`fcsjax.closed_loop.ClosedLoopInputs` of a scenario (the sweep's batched over frequency)."""
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    from fcsjax.solve.closed_loop import ClosedLoopInputs
+    from fcsjax.physics.signals import Sine, Step
+
+    if sc.name == "step":
+        hm = sc.load * float(nominal.surface.design_hinge_moment)
+        return ClosedLoopInputs(theta_cmd=Step(T_STEP, sc.angle), hinge_moment=Step(T_STEP, hm))
+    if sc.name == "sine":
+        return ClosedLoopInputs(theta_cmd=Sine(amplitude=sc.amplitude, frequency=sc.frequencies[0]))
+    jax = _jax()
+    freqs = jnp.asarray(sc.frequencies, dtype=float)
+    inputs = params_tree.as_arrays(ClosedLoopInputs(theta_cmd=Sine(amplitude=sc.amplitude, frequency=1.0)))
+    inputs = jax.tree.map(lambda x: jnp.broadcast_to(x, freqs.shape), inputs)
+    return eqx.tree_at(lambda i: i.theta_cmd.frequency, inputs, freqs)
+
+
+def _amplitude(ts, y, f, duration):
+    """Least-squares sine amplitude of ``y`` at ``f`` over the record's last whole periods (traceable)."""
+    import jax.numpy as jnp
+
+    period = 1.0 / f
+    cycles = jnp.maximum(1.0, jnp.floor(0.4 * duration / period))
+    start = jnp.maximum(duration - cycles * period, 0.25 * duration)
+    w = (ts >= start - 1e-9).astype(float)
+    x = jnp.stack([jnp.ones_like(ts), jnp.sin(2 * jnp.pi * f * ts), jnp.cos(2 * jnp.pi * f * ts)], axis=1) * w[:, None]
+    beta = jnp.linalg.solve(x.T @ x, x.T @ (y * w))
+    return jnp.hypot(beta[1], beta[2])
+
+
+def metrics(out, result, trim_ok, steps):
+    """The per-sample figures of one closed-loop run's outputs (traceable), and its flags."""
+    import diffrax
+    import jax.numpy as jnp
+
+    ff = out["force_fight"]
+    f1, f2 = out["force_1"], out["force_2"]
+    err = jnp.rad2deg(out["theta_ref"] - out["theta_s"])
+    pressures = jnp.stack([out[k] for k in ("p_a_1", "p_b_1", "p_a_2", "p_b_2")])
+    m = dict(
+        force_fight_peak_N=jnp.max(jnp.abs(ff)), force_fight_rms_N=jnp.sqrt(jnp.mean(ff**2)),
+        force_fight_initial_N=ff[0], force_fight_final_N=ff[-1],
+        lug_1_peak_N=jnp.max(jnp.abs(f1)), lug_2_peak_N=jnp.max(jnp.abs(f2)),
+        lug_load_peak_N=jnp.maximum(jnp.max(jnp.abs(f1)), jnp.max(jnp.abs(f2))),
+        surface_error_peak_deg=jnp.max(jnp.abs(err)), surface_error_final_deg=err[-1],
+        pressure_max_Pa=jnp.max(pressures), pressure_min_Pa=jnp.min(pressures),
+    )
+    solver_ok = result == diffrax.RESULTS.successful
+    return m, solver_ok, trim_ok, steps
+
+
+def _chunk_local(loop, batch, nominal, inputs, n, config, kind, duration):
+    """One device's share of a chunk: the loop vmapped over the rows of ``batch`` (a parameter tree)."""
+    import jax
+    import jax.numpy as jnp
+
+    ts = jnp.arange(n) * loop.period
+
+    def one(p):
+        good = params_tree.valid(p)
+        # An out-of-bounds sample runs the nominal values (it must not stall the batch) and is flagged.
+        p = jax.tree.map(lambda a, b: jnp.where(good, a, b), p, nominal)
+
+        def run(inp):
+            _, _, out, result, steps, trim_ok = loop.run(p, inp, n, config)
+            return out, result, trim_ok, steps
+
+        if kind == "sweep":
+            outs, result, trim_ok, steps = jax.vmap(run)(inputs)
+            amp = jax.vmap(lambda y, f: _amplitude(ts, y, f, duration))(outs["force_fight"],
+                                                                       inputs.theta_cmd.frequency)
+            ms, solver_ok, trim_ok, steps = jax.vmap(metrics)(outs, result, trim_ok, steps)
+            m = {k: (jnp.max(x) if k.endswith(("peak_N", "rms_N", "peak_deg", "max_Pa")) else
+                     jnp.min(x) if k == "pressure_min_Pa" else x[0]) for k, x in ms.items()}
+            flags = dict(valid=good, trim_ok=jnp.all(trim_ok), solver_ok=jnp.all(solver_ok),
+                         num_steps=jnp.sum(steps))
+            return m, flags, dict(amplitude=amp)
+        out, result, trim_ok, steps = run(inputs)
+        m, solver_ok, trim_ok, steps = metrics(out, result, trim_ok, steps)
+        extra = dict(force_1=out["force_1"], force_2=out["force_2"])
+        if kind == "sine":
+            extra["amplitude"] = _amplitude(ts, out["force_fight"], inputs.theta_cmd.frequency, duration)[None]
+        return m, dict(valid=good, trim_ok=trim_ok, solver_ok=solver_ok, num_steps=steps), extra
+
+    return jax.vmap(one)(batch)
+
+
+def _grad_local(loop, batch, inputs, t0):
+    """One device's share: the static force fight at the trim and its gradient w.r.t. every parameter."""
+    import jax
+
+    from fcsjax.solve.closed_loop import held_inputs
+
+    def static_ff(p):
+        y, lane, ok = loop.trim(p, inputs, t0)
+        out = loop.held.outputs(t0, y, p, held_inputs(inputs, lane.current))
+        return out["force_fight"], ok & params_tree.valid(p)
+
+    (ff, ok), g = jax.vmap(jax.value_and_grad(static_ff, has_aux=True))(batch)
+    return ff, ok, g
+
+
+_PROGRAMS: dict = {}
+
+
+def program(name: str, loop, n=None, config=None, kind=None, duration=None):
+    """The jitted per-device program ``name`` ("chunk" or "gradients"), kept per key."""
+    jax = _jax()
+    key = (name, loop, n, config, kind, duration)
+    if key not in _PROGRAMS:
+        if name == "chunk":
+            def local(batch, nominal, inputs):
+                return _chunk_local(loop, batch, nominal, inputs, n, config, kind, duration)
+        else:
+            def local(batch, inputs, t0):
+                return _grad_local(loop, batch, inputs, t0)
+        _PROGRAMS[key] = jax.jit(local)
+    return _PROGRAMS[key]
+
+
+def _on_every_device(fn, batch, *replicated):
+    """``fn`` on each device's rows of ``batch`` (a tree of arrays sharded along the samples by
+    :func:`_sharding`), the replicated arguments copied to that device; the results reassembled into
+    arrays with the same sharding.
+
+    Each device's call is dispatched asynchronously, so that accelerators run concurrently, and none
+    talks to another inside the solver's loop. (A plain ``jit`` of the sharded batch puts a
+    cross-device reduction of the loop predicate into every iteration of the solver's loop, and on
+    the CPU's host devices it hung; ``shard_map`` / ``pmap`` break lineax's linear solves inside the
+    trim.) The CPU's host devices run one after another (see the module's docstring). One compile per
+    device kind and placement: on n identical devices the program is compiled n times.
+    """
+    jax = _jax()
+    sharding = _sharding()
+    leaves, treedef = jax.tree.flatten(batch)
+    rows = leaves[0].shape[0]
+    by_device = [{s.device: s.data for s in leaf.addressable_shards} for leaf in leaves]
+    devices_here = sorted(by_device[0], key=lambda d: d.id)
+    outs = {}
+    for d in devices_here:
+        sub = jax.tree.unflatten(treedef, [m[d] for m in by_device])
+        rep = jax.device_put(replicated, d)
+        outs[d] = fn(sub, *rep)
+        if d.platform == "cpu" and len(devices_here) > 1:
+            # The CPU's host devices run one at a time: two of these programs in flight at once on
+            # XLA's host devices hung (jax 0.10.2, from the second chunk of 32 per device on), as did one SPMD program.
+            jax.block_until_ready(outs[d])
+    first = outs[devices_here[0]]
+    out_leaves = [jax.tree.leaves(outs[d]) for d in devices_here]
+    assembled = []
+    for j, leaf in enumerate(jax.tree.leaves(first)):
+        shape = (rows,) + tuple(leaf.shape[1:])
+        assembled.append(jax.make_array_from_single_device_arrays(shape, sharding, [o[j] for o in out_leaves]))
+    return jax.tree.unflatten(jax.tree.structure(first), assembled)
+
+
+def batch_params(spec: Spec, values: np.ndarray):
+    """The parameter tree with a leading sample axis: the nominal values, each variable's column at its paths."""
+    jax = _jax()
+    m = values.shape[0]
+    batch = jax.tree.map(lambda x: np.full(m, float(x)), spec.nominal)
+    for j, v in enumerate(spec.variables):
+        for t in v.targets:
+            batch = params_tree.replace(batch, t, np.asarray(values[:, j], dtype=float))
+    return batch
+
+
+def devices() -> list:
+    return list(_jax().devices())
+
+
+def _sharding():
+    jax = _jax()
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    mesh = Mesh(np.array(jax.devices()), ("samples",))
+    return NamedSharding(mesh, PartitionSpec("samples"))
+
+
+def _shard(values: np.ndarray):
+    """``values`` (rows = samples) as a global array whose rows are spread over every device."""
+    jax = _jax()
+    sharding = _sharding()
+    return jax.make_array_from_callback(values.shape, sharding, lambda idx: values[idx])
+
+
+def _gather(x) -> np.ndarray:
+    if getattr(x, "is_fully_addressable", True):
+        return np.asarray(x)
+    from jax.experimental import multihost_utils
+
+    return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+
+
+def default_chunk_size(scenario: Scenario, n_devices: int | None = None) -> int:
+    """:data:`DEFAULT_CHUNK` samples per device (per frequency of a sweep: fewer samples, at least one)."""
+    nd = len(devices()) if n_devices is None else n_devices
+    per = max(1, DEFAULT_CHUNK // max(1, len(scenario.frequencies) if scenario.name == "sweep" else 1))
+    return per * nd
+
+
+def simulate_chunk(spec: Spec, scenario: Scenario, values: np.ndarray, *, gradients: bool = True) -> dict:
+    """Run the rows of ``values`` (one chunk, a multiple of the device count) through the scenario;
+    returns numpy per-sample metrics, flags, extras (histories, amplitudes) and gradients."""
+    import jax.numpy as jnp
+
+    from fcsjax.solve.closed_loop import ClosedLoop, ClosedLoopInputs, samples
+    jax = _jax()
+    loop = ClosedLoop()
+    nominal = params_tree.as_arrays(spec.nominal)
+    inputs = params_tree.as_arrays(scenario_inputs(scenario, spec.nominal))
+    n = samples(loop, scenario.duration)
+    batch = jax.tree.map(_shard, batch_params(spec, np.asarray(values, dtype=float)))
+    chunk = program("chunk", loop, n, solver_config(), scenario.name, scenario.duration)
+    m, flags, extra = _on_every_device(chunk, batch, nominal, inputs)
+    res = {"metrics": {k: _gather(v) for k, v in m.items()}, "flags": {k: _gather(v) for k, v in flags.items()},
+           "extra": {k: _gather(v) for k, v in extra.items()}}
+    if gradients:
+        # The static force fight at the trim of a zero command, where every scenario starts (the trim
+        # at a scenario's final command is not used: from its zero-angle guess the trim's Newton does
+        # not converge at a 15 deg command).
+        ff, ok, g = _on_every_device(program("gradients", loop), batch, params_tree.as_arrays(ClosedLoopInputs()),
+                                     jnp.asarray(0.0, dtype=float))
+        g = jax.tree.map(_gather, g)
+        grad = np.stack([sum(np.asarray(params_tree.get(g, t)) for t in v.targets) for v in spec.variables], axis=1)
+        res["gradient"] = dict(static_force_fight_N=_gather(ff), ok=_gather(ok), grad=grad)
+    return res

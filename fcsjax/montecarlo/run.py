@@ -1,0 +1,152 @@
+"""The Monte Carlo run: chunks of samples, their files and the resume.
+
+Chunks of ``chunk_size`` samples (a multiple of the device count; the last chunk padded with nominal
+samples that are dropped). Every finished chunk is written to ``DIR/chunks/chunk_NNNNN.npz`` at once
+(atomically), with ``DIR/chunks/manifest.json`` fingerprinting the run: a run interrupted and started
+again with the same file, ``n``, scenario and chunk size computes only the missing chunks (a different
+run in the same folder is refused; ``restart`` discards the old chunks). A sample whose trim or solve
+fails, or whose metrics are not finite, is flagged; none stops the run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from fcsjax.analysis import fatigue
+from fcsjax.files import output
+from fcsjax.montecarlo.programs import default_chunk_size, simulate_chunk
+from fcsjax.montecarlo.results import METRICS, summarise
+from fcsjax.montecarlo.sampling import sample
+from fcsjax.montecarlo.spec import MonteCarloError, Scenario, Spec
+from fcsjax.physics import params as params_tree
+
+
+def _fingerprint(spec: Spec, scenario: Scenario, n: int, chunk_size: int, gradients: bool) -> str:
+    nominal = [float(v) for _, v, _ in params_tree.leaves_with_meta(spec.nominal)]
+    doc = dict(variables=[dataclasses.asdict(v) for v in spec.variables], correlation=spec.correlation.tolist(),
+               method=spec.method, seed=spec.seed, scenario=dataclasses.asdict(scenario), n=n, chunk_size=chunk_size,
+               gradients=gradients, nominal=nominal,
+               curve=None if spec.curve is None else dataclasses.asdict(spec.curve), occurrences=spec.occurrences)
+    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _damage(histories: np.ndarray, curve) -> np.ndarray:
+    if curve is None:
+        return np.full(histories.shape[0], np.nan)
+    return np.array([fatigue.damage(h, curve) if np.all(np.isfinite(h)) else np.nan for h in histories])
+
+
+def _process_chunk(spec, scenario, vals, n_real, gradients) -> dict:
+    res = simulate_chunk(spec, scenario, vals, gradients=gradients)
+    m = {k: v[:n_real] for k, v in res["metrics"].items()}
+    fl = {k: v[:n_real] for k, v in res["flags"].items()}
+    finite = np.all(np.stack([np.isfinite(m[k]) for k in METRICS]), axis=0)
+    code = np.where(~fl["valid"], 1, np.where(~fl["trim_ok"], 2, np.where(~fl["solver_ok"], 3,
+                                                                           np.where(~finite, 4, 0))))
+    arrays = {f"m_{k}": m[k] for k in METRICS}
+    arrays.update(failure=code.astype(np.int64), num_steps=fl["num_steps"][:n_real].astype(np.int64))
+    ex = res["extra"]
+    if "force_1" in ex and spec.curve is not None:
+        d1 = _damage(ex["force_1"][:n_real], spec.curve)
+        d2 = _damage(ex["force_2"][:n_real], spec.curve)
+        arrays["m_lug_damage"] = np.fmax(d1, d2)
+    if "amplitude" in ex:
+        arrays["amplitude"] = ex["amplitude"][:n_real]
+    if gradients:
+        g = res["gradient"]
+        arrays.update(static_ff=g["static_force_fight_N"][:n_real], grad_ok=g["ok"][:n_real], grad=g["grad"][:n_real])
+    return arrays
+
+
+def _bar(done: int, total: int, width: int = 30) -> str:
+    k = int(round(width * done / max(total, 1)))
+    return "[" + "#" * k + "." * (width - k) + "]"
+
+
+def progress_bar(done_chunks, total_chunks, done_samples, failed, elapsed, stream=None):
+    """The default progress report: one line per finished chunk on stderr."""
+    stream = sys.stderr if stream is None else stream
+    print(f"fcsjax: montecarlo: {_bar(done_chunks, total_chunks)} chunk {done_chunks}/{total_chunks}, "
+          f"{done_samples} samples, {failed} failed, {elapsed:.1f} s", file=stream, flush=True)
+
+
+def run_montecarlo(spec: Spec, n: int, scenario: str, out: str | Path | None = None, *, chunk_size: int | None = None,
+                   values: np.ndarray | None = None, gradients: bool = True, restart: bool = False,
+                   progress=progress_bar) -> dict:
+    """Draw ``n`` samples (or take ``values``, ``(n, k)`` SI), run ``scenario`` on them in chunks and
+    return the results (``table`` per sample, statistics, envelopes, sensitivities).
+
+    With ``out``, finished chunks go to ``out/chunks`` as they complete and a run with the same inputs
+    resumes from them; :func:`write_results` writes the summary, table and plots.
+    """
+    sc = spec.scenario(scenario)
+    t_start = time.perf_counter()
+    if values is None:
+        values = sample(spec, n)
+    values = np.asarray(values, dtype=float)
+    if values.shape != (n, len(spec.variables)):
+        raise MonteCarloError(f"values: expected shape {(n, len(spec.variables))}, got {values.shape}")
+    nd = len(jax.devices())
+    chunk_size = default_chunk_size(sc, nd) if chunk_size is None else int(chunk_size)
+    if chunk_size < 1 or chunk_size % nd:
+        raise MonteCarloError(f"chunk size {chunk_size}: must be a positive multiple of the {nd} device(s)")
+    n_chunks = -(-n // chunk_size)
+    chunk_dir = None
+    writer = jax.process_index() == 0
+    if out is not None:
+        chunk_dir = Path(out) / "chunks"
+        fp = _fingerprint(spec, sc, n, chunk_size, gradients)
+        manifest = chunk_dir / "manifest.json"
+        if chunk_dir.exists() and manifest.exists():
+            old = json.loads(manifest.read_text()).get("fingerprint")
+            if old != fp:
+                if not restart:
+                    raise MonteCarloError(f"{chunk_dir}: chunks of another run (other tolerances, n, scenario or "
+                                          "chunk size): pass --restart to discard them, or use another --out")
+                shutil.rmtree(chunk_dir)
+        elif restart and chunk_dir.exists():
+            shutil.rmtree(chunk_dir)
+        if writer:
+            chunk_dir.mkdir(parents=True, exist_ok=True)
+            if not manifest.exists():
+                manifest.write_text(json.dumps(dict(fingerprint=fp, n=n, scenario=scenario, chunk_size=chunk_size,
+                                                    variables=spec.names, source=spec.source), indent=2) + "\n")
+    nominal_row = spec.nominal_values()
+    parts, times, computed = [], [], 0
+    failed = 0
+    for c in range(n_chunks):
+        lo, hi = c * chunk_size, min(n, (c + 1) * chunk_size)
+        path = None if chunk_dir is None else chunk_dir / f"chunk_{c:05d}.npz"
+        if path is not None and path.exists():
+            with np.load(path) as z:
+                arrays = {k: z[k] for k in z.files}
+        else:
+            t0 = time.perf_counter()
+            vals = values[lo:hi]
+            if hi - lo < chunk_size:  # pad the last chunk with nominal samples (dropped below)
+                vals = np.concatenate([vals, np.tile(nominal_row, (chunk_size - (hi - lo), 1))])
+            arrays = _process_chunk(spec, sc, vals, hi - lo, gradients)
+            arrays["chunk_s"] = np.asarray(time.perf_counter() - t0)
+            computed += 1
+            if path is not None and writer:
+                output.save_npz(path, **arrays)
+        times.append(float(arrays["chunk_s"]))
+        parts.append(arrays)
+        failed += int(np.sum(arrays["failure"] != 0))
+        if progress is not None:
+            progress(c + 1, n_chunks, hi, failed, time.perf_counter() - t_start)
+    wall = time.perf_counter() - t_start
+    merged = {k: np.concatenate([np.atleast_1d(p[k]) for p in parts]) for k in parts[0] if k != "chunk_s"}
+    later = times[1:] if len(times) > 1 else times
+    per_sample = float(np.median(later)) / chunk_size
+    return summarise(spec, sc, values, merged, n=n, wall=wall, per_sample=per_sample, chunk_size=chunk_size,
+                    chunk_times=times, computed=computed, n_devices=nd, gradients=gradients)

@@ -1,0 +1,9 @@
+"""Solving the physics: the stiff solver, the driver and the closed loop.
+
+- :mod:`~fcsjax.solve.rosenbrock`: Rodas3, the L-stable Rosenbrock method in diffrax's solver interface.
+- :mod:`~fcsjax.solve.simulate`: the one driver of ``diffrax.diffeqsolve`` (solver settings,
+  trajectories, equilibria, the scaled vector field).
+- :mod:`~fcsjax.solve.closed_loop`: the sampled-data loop of the plant and the lanes, with its trim.
+- :mod:`~fcsjax.solve.linear`: linearisation of the loop at its trim, frequency responses.
+- :mod:`~fcsjax.solve.reference`: the same closed loop stepped by scipy's ``solve_ivp``, for tests.
+"""

@@ -1,0 +1,185 @@
+"""The driver: integrates a system with a diffrax stiff solver; the one place that calls diffeqsolve.
+
+``simulate(params, inputs, ts)`` starts from the powered equilibrium (or a given state), integrates
+with adaptive steps on the O(1)-scaled state, steps onto every declared discontinuity of the inputs
+and failures, and returns the states and named outputs at ``ts``. It is jit-compiled once per system,
+solver configuration, input *structure* and number of output times: new parameter or input values
+reuse the compiled code, and
+it composes with vmap (batches of parameter sets) and grad (fitting).
+
+A solver failure (step budget exhausted, step size collapsed, non-finite state) does not raise inside
+a batch: ``Trajectory.ok`` is False for that sample and ``Trajectory.message`` says why, and the
+outputs after the failure are not to be used (``check()`` raises a readable error for a single run).
+
+:func:`solve_segment` integrates from a given state over one interval. The sampled-data closed loop
+(:mod:`fcsjax.solve.closed_loop`) has its own stepping loop over the whole run, with the same solver, scaled
+state, step bound and step-size controller, ending a step on every sample instant.
+"""
+
+from __future__ import annotations
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import optimistix as optx
+from jax.flatten_util import ravel_pytree
+
+from fcsjax.physics.params import as_arrays
+from fcsjax.solve.rosenbrock import Rodas3
+from fcsjax.physics.signals import max_step
+from fcsjax.physics.system import ActiveActive
+
+
+class SolverConfig(eqx.Module):
+    """How a system is integrated (all static: changing one compiles anew)."""
+
+    solver: str = eqx.field(static=True, default="rodas3")
+    rtol: float = eqx.field(static=True, default=1e-6)
+    atol: float = eqx.field(static=True, default=1e-6)  # on the O(1)-scaled state
+    max_steps: int = eqx.field(static=True, default=20_000)
+    dtmax: float | None = eqx.field(static=True, default=None)
+    # "checkpoint": reverse mode (grad) through a checkpoint at every step; "forward": forward mode
+    # (jvp, jacfwd), cheaper for a few parameters, and no reverse mode.
+    adjoint: str = eqx.field(static=True, default="checkpoint")
+
+    def make_solver(self):
+        solvers = {"rodas3": Rodas3, "kvaerno5": diffrax.Kvaerno5, "kvaerno4": diffrax.Kvaerno4, "kvaerno3": diffrax.Kvaerno3,
+                   "tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5}
+        if self.solver not in solvers:
+            raise ValueError(f"unknown solver {self.solver!r} (choose from {', '.join(solvers)})")
+        return solvers[self.solver]()
+
+
+class Trajectory(eqx.Module):
+    """Result of a simulation: states and outputs (SI) at ``ts``, and whether the solve succeeded."""
+
+    ts: jax.Array
+    states: object  # the system's state tree, leaves with a leading time axis
+    outputs: dict  # name -> array over ts (SI; see fcsjax.files.records for names and units)
+    result: diffrax.RESULTS
+    num_steps: jax.Array
+    equilibrium_ok: jax.Array
+
+    @property
+    def ok(self):
+        return self.result == diffrax.RESULTS.successful
+
+    @property
+    def message(self) -> str:
+        if bool(jnp.all(self.ok)):
+            return "ok"
+        if jnp.ndim(self.num_steps) == 0:
+            return str(diffrax.RESULTS[self.result])
+        n_bad = int(jnp.sum(~self.ok))
+        return f"{n_bad} of {self.ok.size} solves failed"
+
+    def check(self) -> "Trajectory":
+        """Raise RuntimeError with the solver's reason if the solve failed (single runs only)."""
+        if not bool(jnp.all(self.ok)):
+            raise RuntimeError(f"the solver failed: {self.message} after {int(jnp.max(self.num_steps))} steps")
+        return self
+
+
+def scaled_field(system):
+    """The vector field of ``system`` on the O(1)-scaled state, as diffrax calls it:
+    ``f(t, z, (params, inputs, scale))`` with ``z = y / scale`` (``scale``: the system's reference values)."""
+
+    def f(t, z, args):
+        params, inputs, scale = args
+        y = jax.tree.map(jnp.multiply, z, scale)
+        return jax.tree.map(jnp.divide, system.rates(t, y, params, inputs), scale)
+
+    return f
+
+
+def equilibrium(system, params, inputs, t0=0.0, guess=None):
+    """The steady state of ``system`` with its inputs frozen at ``t0``, by Newton on the scaled field.
+
+    Returns ``(state, ok)``; where Newton does not converge (e.g. a depressurised actuator has no
+    steady state) the initial guess is returned with ``ok`` False.
+    """
+    scale = system.scales(params)
+    y_guess = system.guess(t0, params, inputs) if guess is None else guess
+    z_guess = jax.tree.map(jnp.divide, y_guess, scale)
+    field = scaled_field(system)
+    # A least-squares linear solve: a free load (no spring) leaves one direction neutral, and a plain
+    # LU would stall on the singular Jacobian there.
+    newton = optx.Newton(rtol=1e-10, atol=1e-10, linear_solver=lx.AutoLinearSolver(well_posed=False))
+    sol = optx.root_find(lambda z, a: field(t0, z, a), newton,
+                         z_guess, (params, inputs, scale), max_steps=60, throw=False)
+    ok = sol.result == optx.RESULTS.successful
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(sol.value)]))
+    ok = ok & finite
+    z = jax.tree.map(lambda a, b: jnp.where(ok, a, b), sol.value, z_guess)
+    return jax.tree.map(jnp.multiply, z, scale), ok
+
+
+def step_controller(config: SolverConfig, inputs) -> diffrax.PIDController:
+    """The adaptive step-size controller of every solve: ``config``'s tolerances, PI gains 0.3 / 0.3,
+    and a largest step of what the ``inputs`` need to be resolved (:func:`fcsjax.physics.signals.max_step`),
+    so that the solver cannot step over an input the state has not yet responded to."""
+    dtmax = max_step(inputs)
+    if config.dtmax is not None:
+        dtmax = jnp.minimum(dtmax, config.dtmax)
+    return diffrax.PIDController(rtol=config.rtol, atol=config.atol, pcoeff=0.3, icoeff=0.3, dtmax=dtmax)
+
+
+def solve_segment(system, params, inputs, y0, t0, t1, saveat, config: SolverConfig = SolverConfig(), dt0=None):
+    """Integrate ``system`` from state ``y0`` (SI) at ``t0`` to ``t1``; returns the diffrax Solution
+    with states in SI. The building block both of :func:`simulate` and of a sampled-data loop."""
+    scale = system.scales(params)
+    # The solver works on one flat, O(1)-scaled vector: every step-size, interpolation and save
+    # operation is then one array op instead of one per state leaf.
+    z0, unravel = ravel_pytree(jax.tree.map(jnp.divide, y0, scale))
+    field = scaled_field(system)
+
+    def flat_field(t, z, args):
+        return ravel_pytree(field(t, unravel(z), args))[0]
+
+    jumps = jnp.sort(system.jump_times(inputs))
+    controller = step_controller(config, inputs)
+    if jumps.shape[0]:
+        controller = diffrax.ClipStepSizeController(controller, jump_ts=jumps)
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(flat_field), config.make_solver(), t0, t1,
+        dt0=dt0 if dt0 is not None else 1e-5, y0=z0, args=(params, inputs, scale), saveat=saveat,
+        stepsize_controller=controller, max_steps=config.max_steps, throw=False,
+        # A checkpoint at every step: the backward pass then never recomputes a step. (With fewer,
+        # diffrax's recursive recomputation gave a reverse-mode gradient wrong by up to 2x after a
+        # current step on this plant, while forward mode and full checkpointing agree with finite
+        # differences: tests/test_transforms.py.) The price is memory: one saved loop state per step.
+        adjoint=(diffrax.ForwardMode() if config.adjoint == "forward"
+                 else diffrax.RecursiveCheckpointAdjoint(checkpoints=config.max_steps)),
+    )
+    ys = None
+    if sol.ys is not None:
+        ys = jax.tree.map(jnp.multiply, jax.vmap(unravel)(sol.ys), scale)
+    return eqx.tree_at(lambda s: s.ys, sol, ys, is_leaf=lambda x: x is None)
+
+
+@eqx.filter_jit
+def simulate_arrays(system, params, inputs, ts, y0, config):
+    """:func:`simulate` compiled, for callers that already hold arrays (``params`` and ``inputs`` as
+    :func:`fcsjax.physics.params.as_arrays` makes them, ``ts`` an array; ``y0`` None for the equilibrium):
+    one compile per structure, reused across values and under ``vmap`` and ``jacfwd``."""
+    if y0 is None:
+        y0, eq_ok = equilibrium(system, params, inputs, ts[0])
+    else:
+        eq_ok = jnp.asarray(True)
+    sol = solve_segment(system, params, inputs, y0, ts[0], ts[-1], diffrax.SaveAt(ts=ts), config)
+    outputs = jax.vmap(lambda t, y: system.outputs(t, y, params, inputs))(ts, sol.ys)
+    return Trajectory(ts=ts, states=sol.ys, outputs=outputs, result=sol.result,
+                      num_steps=sol.stats["num_steps"], equilibrium_ok=eq_ok)
+
+
+def simulate(params, inputs, ts, *, system=None, y0=None, config: SolverConfig = SolverConfig()) -> Trajectory:
+    """Simulate ``system`` (default the active-active surface) driven by ``inputs`` and save at ``ts`` (s).
+
+    ``params`` and ``inputs`` are pytrees of values (floats or arrays); they are passed to the compiled
+    function as data, so new values never recompile. Start from the equilibrium at ``ts[0]`` unless
+    ``y0`` (a state tree, SI) is given.
+    """
+    system = ActiveActive() if system is None else system
+    return simulate_arrays(system, as_arrays(params), as_arrays(inputs), jnp.asarray(ts, dtype=float), y0, config)

@@ -1,0 +1,418 @@
+"""The valve's model fit: each point a steady state of the EHSV equations under its test's boundary
+conditions (:mod:`fcsjax.analysis.valve_static`), Levenberg-Marquardt on the exact Jacobian, twice
+(see :mod:`identification.valve`); and synthetic curves made by the model from known parameters."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Callable
+
+import numpy as np
+
+from fcsjax.physics import units
+from identification.valve.curves import (COLUMNS, CURVES, FLOW_GAIN, FLOW_VS_DP, LEAKAGE, LPM, MA, PRESSURE_GAIN, SWEPT,
+                                         Conditions, Curve, ValveDataError)
+from identification.valve.features import leakage_peak, null_and_hysteresis, polarity, sweep_direction
+
+
+_UNITS = dict(area_gradient="m", lap="m", radial_clearance="m", pilot_leak_area="m^2", null_bias="A",
+              torque_constant="N m/A")
+
+
+@dataclasses.dataclass(frozen=True)
+class _Spec:
+    """Everything static of one fit (hashable: the jitted residuals are compiled once per structure)."""
+
+    kinds: tuple
+    fitted: tuple  # FitParameter, the Ehsv fields first, then the hysteresis widths
+    ehsv: object
+    fluid: object
+    cond: Conditions
+    polarity: tuple  # per kind
+    fvd_current: float
+
+    @property
+    def names(self) -> tuple:
+        return tuple(fp.name for fp in self.fitted)
+
+
+def _ehsv_with(spec: _Spec, values: dict):
+    import equinox as eqx
+
+    names = [n for n in values if n in _UNITS]
+    if not names:
+        return spec.ehsv
+    return eqx.tree_at(lambda t: [getattr(t, n) for n in names], spec.ehsv, [values[n] for n in names])
+
+
+def _predict(spec: _Spec, kind: str, values: dict, x, direction, hysteresis: bool = True):
+    """Model of curve ``kind`` at the points ``x`` (SI), in the measured sign convention."""
+    from fcsjax.analysis import valve_static as vs
+
+    e, fl, c = _ehsv_with(spec, values), spec.fluid, spec.cond
+    pol = spec.polarity[spec.kinds.index(kind)]
+    if kind == FLOW_VS_DP:
+        return pol * vs.flow_vs_pressure_drop_curve(e, fl, spec.fvd_current, x, c.return_pressure)
+    h = values.get(f"hysteresis_{kind}", 0.0) if hysteresis else 0.0
+    i = x - 0.5 * h * direction
+    if kind == FLOW_GAIN:
+        return pol * vs.flow_gain_curve(e, fl, i, c.flow_gain_dp, c.return_pressure)
+    if kind == PRESSURE_GAIN:
+        return pol * vs.pressure_gain_curve(e, fl, i, c.supply, c.return_pressure)
+    return vs.internal_leakage_curve(e, fl, i, c.supply, c.return_pressure) + c.tare
+
+
+def _values(spec: _Spec, u):
+    return {fp.name: fp.to_x(u[k]) for k, fp in enumerate(spec.fitted)}
+
+
+def _residuals(u, sigma, data, spec: _Spec):
+    import jax.numpy as jnp
+
+    values = _values(spec, u)
+    return jnp.concatenate([(_predict(spec, k, values, data[k][0], data[k][2]) - data[k][1]) / sigma[j]
+                            for j, k in enumerate(spec.kinds)])
+
+
+def _jitted():
+    """The jitted residual functions (built once per process)."""
+    global _JIT
+    if _JIT is None:
+        import jax
+        import jax.numpy as jnp
+
+        def value_jac(u, sigma, data, spec):
+            def f(v):
+                r = _residuals(v, sigma, data, spec)
+                return r, r
+
+            jac, r = jax.jacfwd(f, has_aux=True)(u)
+            return r, jnp.all(jnp.isfinite(r)) & jnp.all(jnp.isfinite(jac)), jac
+
+        def predict(u, data, spec, hysteresis):
+            values = _values(spec, u)
+            return {k: _predict(spec, k, values, data[k][0], data[k][2], hysteresis) for k in spec.kinds}
+
+        def figures(u, spec):
+            from fcsjax.analysis import valve_static as vs
+
+            e, fl, c = _ehsv_with(spec, _values(spec, u)), spec.fluid, spec.cond
+            return jnp.stack([
+                jnp.abs(vs.flow_gain(e, fl, c.flow_gain_dp, c.return_pressure, c.linear_range)) * MA / LPM,
+                vs.rated_flow(e, fl, c.flow_gain_dp, c.return_pressure) / LPM,
+                vs.null_leakage(e, fl, c.supply, c.return_pressure) / LPM,
+                vs.pressure_gain(e, fl, c.supply, c.return_pressure) * MA / 1e5,
+            ])
+
+        _JIT = dict(
+            value_jac=jax.jit(value_jac, static_argnames="spec"),
+            predict=jax.jit(predict, static_argnames=("spec", "hysteresis")),
+            figures=jax.jit(figures, static_argnames="spec"),
+            figures_jac=jax.jit(jax.jacfwd(figures), static_argnames="spec"),
+        )
+    return _JIT
+
+
+_JIT = None
+FIGURES = ("flow_gain_lpm_per_ma", "rated_flow_lpm", "null_leakage_lpm", "pressure_gain_bar_per_ma")
+_FIGURE_NEEDS = dict(flow_gain_lpm_per_ma=("area_gradient", "lap"), rated_flow_lpm=("area_gradient",),
+                     null_leakage_lpm=("area_gradient", "radial_clearance", "pilot_leak_area"),
+                     pressure_gain_bar_per_ma=("radial_clearance", "lap"))
+
+
+@dataclasses.dataclass
+class ValveFit:
+    """Result of :func:`fit_valve` (SI unless a name says otherwise)."""
+
+    names: list
+    estimates: np.ndarray
+    initial: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    std_errors: np.ndarray
+    correlation: np.ndarray
+    figures: dict  # FIGURES -> value
+    figure_std_errors: dict
+    rms: dict  # kind -> rms residual in the curve's own unit
+    sigma: dict  # kind -> the weight used, SI
+    polarity: dict
+    hysteresis_measured: dict  # kind -> A
+    null_current_measured: float  # A, from the data
+    model: dict  # kind -> model at the data points (SI, measured convention, with hysteresis)
+    mid_curve: dict  # kind -> (x, model without hysteresis) on a grid
+    ehsv: object  # the fitted Ehsv
+    fixed: dict  # name -> (value, unit) of the fixed EHSV parameters worth reporting
+    spec: object
+    curves: dict
+    cost_initial: float
+    cost_final: float
+    iterations: int
+    converged: bool
+    stopped: str
+    identifiability: list
+    wall_s: float
+    fvd_current: float
+    unfitted: dict  # figure -> parameters it needs that no curve determined
+
+    def parameters(self) -> dict:
+        return {n: dict(estimate=float(x), unit=_unit(n), std_error=float(s), initial=float(i), lower=float(lo),
+                        upper=float(hi))
+                for n, x, s, i, lo, hi in zip(self.names, self.estimates, self.std_errors, self.initial, self.lower,
+                                              self.upper)}
+
+
+def _unit(name: str) -> str:
+    return "A" if name.startswith("hysteresis_") else _UNITS[name]
+
+
+def _starts(curves: dict, cond: Conditions, e0, fluid) -> tuple[dict, dict, dict, float]:
+    """Starting values from the data, the measured hysteresis per curve, directions, null current."""
+    ks = cond.rated_opening / cond.rated_current
+    rho, cd = float(fluid.density), float(e0.cd)
+    ir = cond.rated_current
+    dirs = {k: (sweep_direction(c.x) if k in SWEPT else np.zeros(c.n)) for k, c in curves.items()}
+    hyst, nulls = {}, []
+    start: dict = {}
+    if PRESSURE_GAIN in curves:
+        c = curves[PRESSURE_GAIN]
+        i0, h = null_and_hysteresis(c, dirs[PRESSURE_GAIN], 0.4 * cond.supply)
+        hyst[PRESSURE_GAIN] = h
+        nulls.append(i0)
+    if FLOW_GAIN in curves:
+        c = curves[FLOW_GAIN]
+        i0, h = null_and_hysteresis(c, dirs[FLOW_GAIN], 0.4 * np.max(np.abs(c.y)))
+        hyst[FLOW_GAIN] = h
+        nulls.append(i0)
+    leak = None
+    if LEAKAGE in curves:
+        leak = leakage_peak(curves[LEAKAGE], dirs[LEAKAGE])
+        hyst[LEAKAGE] = leak[3]
+        if not nulls:
+            nulls.append(leak[0])
+    i_null = float(np.mean(nulls)) if nulls else 0.0
+    start["null_bias"] = float(np.clip(-i_null, -0.15 * ir, 0.15 * ir))
+    w = None
+    if FLOW_GAIN in curves:
+        c = curves[FLOW_GAIN]
+        m = np.abs(c.x - i_null) <= cond.linear_range * ir
+        if m.sum() >= 3:
+            slope = abs(np.polyfit(c.x[m], c.y[m], 1)[0])
+            w = slope / (cd * ks * math.sqrt(cond.flow_gain_dp / rho))
+    if w is None and FLOW_VS_DP in curves:
+        c = curves[FLOW_VS_DP]
+        w = float(np.median(np.abs(c.y) / np.sqrt(c.x / rho))) / (cd * ks * ir)
+    cr = None
+    if PRESSURE_GAIN in curves:
+        c, d = curves[PRESSURE_GAIN], dirs[PRESSURE_GAIN]
+        sign = 1.0 if np.corrcoef(c.x, c.y)[0, 1] > 0 else -1.0
+        widths = []
+        for m in (d > 0, d < 0) if (d > 0).sum() >= 3 and (d < 0).sum() >= 3 else (np.ones(c.n, bool),):
+            yy, ii = sign * c.y[m], c.x[m]
+            band = np.abs(yy) <= 0.4 * cond.supply
+            if band.sum() >= 3 and np.ptp(yy[band]) > 0:
+                widths.append(abs(np.polyfit(yy[band], ii[band], 1)[0]) * 0.8 * cond.supply)
+        widths = [float(np.mean(widths))] if widths else []
+        if widths and widths[0] > 0:
+            cr = ks * widths[0] / 0.58 * math.log(2.0)  # +-40 % of supply spans 0.58 land widths
+    if leak is not None:
+        _, peak, floor, _ = leak
+        null_leak = max(peak - floor, 1e-3 * max(peak, 1e-12))
+        if w is None:
+            w = float(e0.area_gradient)
+        if cr is None:
+            cr = null_leak / (2.0 * cd * w * math.sqrt(cond.supply / rho))
+        pilot = floor - cond.tare
+        start["pilot_leak_area"] = max(pilot, 0.02 * null_leak) / (cd * math.sqrt(2.0 * cond.supply / rho))
+    start["area_gradient"] = float(w) if w is not None else float(e0.area_gradient)
+    start["radial_clearance"] = float(cr) if cr is not None else float(e0.radial_clearance)
+    start["lap"] = 0.0
+    return start, hyst, dirs, i_null
+
+
+def _fit_parameters(curves: dict, cond: Conditions, start: dict, hyst: dict, e0) -> list:
+    """The FitParameters this set of curves determines (module docstring)."""
+    from identification.fit import FitParameter
+
+    have = set(curves)
+    ir, x_r = cond.rated_current, cond.rated_opening
+    out = []
+    if have & {FLOW_GAIN, FLOW_VS_DP, LEAKAGE}:
+        w = start["area_gradient"]
+        out.append(FitParameter("area_gradient", w, w / 20.0, w * 20.0))
+    if have & set(SWEPT):
+        out.append(FitParameter("lap", start["lap"], -0.2 * x_r, 0.2 * x_r))
+    if have & {PRESSURE_GAIN, LEAKAGE}:
+        c = start["radial_clearance"]
+        out.append(FitParameter("radial_clearance", c, c / 30.0, c * 30.0))
+    if LEAKAGE in have:
+        a = start["pilot_leak_area"]
+        out.append(FitParameter("pilot_leak_area", a, 0.0, 50.0 * a))
+    if have & set(SWEPT):
+        lim = min(0.2 * ir, 0.01)
+        out.append(FitParameter("null_bias", float(np.clip(start["null_bias"], -0.9 * lim, 0.9 * lim)), -lim, lim))
+    if cond.fit_static_gain:
+        kt = float(e0.torque_constant)
+        out.append(FitParameter("torque_constant", kt, kt / 5.0, kt * 5.0))
+    if cond.hysteresis:
+        for k in SWEPT:
+            if k in have:
+                h = float(np.clip(hyst.get(k, 0.0), 0.01 * ir, 0.3 * ir))
+                out.append(FitParameter(f"hysteresis_{k}", h, 0.0, 0.4 * ir))
+    return out
+
+
+def _lm(value_jac, u0, max_iterations, rtol, progress):
+    """identification.fit's Levenberg-Marquardt. Returns ``(u, history, stopped)``."""
+    from identification.fit import levenberg_marquardt
+
+    u, history, stopped, _ = levenberg_marquardt(value_jac, u0, max_iterations, rtol, 1e-10, progress)
+    return u, history, stopped
+
+
+def fit_valve(curves: dict, cond: Conditions, *, ehsv=None, fluid=None, max_iterations: int = 100,
+              rtol: float = 1e-10, passes: int = 2, progress: Callable | None = None) -> ValveFit:
+    """Fit the EHSV to the static curves ``{kind: Curve}`` measured under ``cond`` (module docstring).
+
+    ``ehsv`` and ``fluid`` (default: the parameter tree's defaults) give the fixed parameters; the
+    rated current comes from ``cond`` and the torque constant from ``cond.rated_opening``.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from fcsjax.physics.params import Ehsv, Fluid
+    from identification.fit import covariance, identifiability_report
+
+    t0 = time.perf_counter()
+    kinds = tuple(k for k in CURVES if k in curves)
+    if not kinds:
+        raise ValveDataError("no curve given: name at least one of --flow-gain, --pressure-gain, --leakage, --flow-vs-dp")
+    e = Ehsv() if ehsv is None else ehsv
+    fluid = Fluid() if fluid is None else fluid
+    cond.check(float(e.spool_stroke))
+    rb = float(e.flapper_length) + float(e.feedback_length)
+    kt = cond.rated_opening / cond.rated_current * rb * float(e.feedback_spring)
+    e0 = dataclasses.replace(e, rated_current=float(cond.rated_current), torque_constant=kt)
+    e0 = jax.tree.map(float, e0)
+    fluid = jax.tree.map(float, fluid)
+
+    pol = {}
+    for k in kinds:
+        pol[k] = polarity(curves[k]) if k in (FLOW_GAIN, PRESSURE_GAIN) else 1.0
+    fvd_current = cond.rated_current
+    if FLOW_VS_DP in curves:
+        flow_sign = 1.0 if np.mean(curves[FLOW_VS_DP].y) >= 0 else -1.0
+        meter = pol.get(FLOW_GAIN, 1.0)
+        pol[FLOW_VS_DP] = meter
+        fvd_current = flow_sign * meter * cond.rated_current
+    start, hyst, dirs, i_null = _starts(curves, cond, e0, fluid)
+    fitted = _fit_parameters(curves, cond, start, hyst, e0)
+    spec = _Spec(kinds, tuple(fitted), e0, fluid, cond, tuple(pol[k] for k in kinds), float(fvd_current))
+    data = {k: (jnp.asarray(curves[k].x), jnp.asarray(curves[k].y), jnp.asarray(dirs[k])) for k in kinds}
+    fns = _jitted()
+
+    u = jnp.asarray([fp.to_u(fp.initial) for fp in fitted])
+    sigma = np.asarray([0.02 * max(np.ptp(curves[k].y), 1e-300) for k in kinds])
+    history, iterations, stopped = [], 0, ""
+    cost_initial = None
+    for _ in range(max(1, passes)):
+        sig = jnp.asarray(sigma)
+        u, hist, stopped = _lm(lambda v: fns["value_jac"](v, sig, data, spec), u, max_iterations, rtol, progress)
+        if cost_initial is None:
+            cost_initial = hist[0] if hist else float("nan")
+        history += hist
+        iterations += len(hist)
+        pred = fns["predict"](u, data, spec, True)
+        rms_si = np.asarray([float(np.sqrt(np.mean((np.asarray(pred[k]) - curves[k].y) ** 2))) for k in kinds])
+        sigma = np.maximum(rms_si, 1e-9 * np.asarray([max(np.ptp(curves[k].y), 1e-300) for k in kinds]))
+    sig = jnp.asarray(sigma)
+    r, ok, jac = (np.asarray(a) for a in fns["value_jac"](u, sig, data, spec))
+    x = np.asarray([float(fp.to_x(u[j])) for j, fp in enumerate(fitted)])
+    dxdu = np.asarray([float(jax.grad(fp.to_x)(u[j])) for j, fp in enumerate(fitted)])
+    jac_x = jac / np.where(np.abs(dxdu) > 0, dxdu, 1e-300)
+    n, p = r.size, x.size
+    s2 = float(r @ r) / max(n - p, 1)
+    cov, se, corr = covariance(jac_x, x, s2)
+    names = [fp.name for fp in fitted]
+
+    fig = np.asarray(fns["figures"](u, spec))
+    fig_se = np.full(len(FIGURES), np.nan)
+    if np.all(np.isfinite(cov)):
+        jf = np.asarray(fns["figures_jac"](u, spec)) / np.where(np.abs(dxdu) > 0, dxdu, 1e-300)
+        fig_se = np.sqrt(np.clip(np.einsum("ij,jk,ik->i", jf, cov, jf), 0.0, None))
+    model = {k: np.asarray(v) for k, v in pred.items()}
+    mid = {}
+    for k in kinds:
+        c = curves[k]
+        grid = np.linspace(np.min(c.x), np.max(c.x), 401)
+        gdata = {kk: (jnp.asarray(grid), jnp.zeros(1), jnp.zeros(grid.size)) for kk in kinds}
+        mid[k] = (grid, np.asarray(fns["predict"](u, gdata, spec, False)[k]))
+    rms = {}
+    for k in kinds:
+        c = curves[k]
+        rms[k] = float(units.from_si(float(np.sqrt(np.mean((model[k] - c.y) ** 2))), COLUMNS[k][1].si_unit, c.y_unit))
+    values = dict(zip(names, x))
+    e_fit = jax.tree.map(float, _ehsv_with(spec, values))
+    fixed = {"torque_constant": (float(e_fit.torque_constant), "N m/A"),
+             "static_gain": (float(e_fit.torque_constant) / (rb * float(e_fit.feedback_spring)), "m/A"),
+             "rated_current": (float(e_fit.rated_current), "A"), "cd": (float(e_fit.cd), "1"),
+             "spool_stroke": (float(e_fit.spool_stroke), "m"), "tare_leakage": (cond.tare, "m^3/s")}
+    for name in ("area_gradient", "lap", "radial_clearance", "pilot_leak_area", "null_bias"):
+        if name not in values:
+            fixed[name] = (float(getattr(e_fit, name)), _UNITS[name])
+    if "torque_constant" in values:
+        fixed.pop("torque_constant")
+    unfitted = {f: [n for n in need if n not in values] for f, need in _FIGURE_NEEDS.items()}
+    unfitted = {f: v for f, v in unfitted.items() if v}
+    converged = stopped.startswith(("gradient", "cost changed", "no step"))
+    return ValveFit(
+        names=names, estimates=x, initial=np.asarray([fp.initial for fp in fitted]),
+        lower=np.asarray([fp.lower for fp in fitted]), upper=np.asarray([fp.upper for fp in fitted]),
+        std_errors=se, correlation=corr, figures=dict(zip(FIGURES, map(float, fig))),
+        figure_std_errors=dict(zip(FIGURES, map(float, fig_se))), rms=rms, sigma=dict(zip(kinds, map(float, sigma))),
+        polarity=pol, hysteresis_measured=hyst, null_current_measured=i_null, model=model, mid_curve=mid, ehsv=e_fit,
+        fixed=fixed, spec=spec, curves=curves, cost_initial=float(cost_initial), cost_final=0.5 * float(r @ r),
+        iterations=iterations, converged=converged, stopped=stopped,
+        identifiability=identifiability_report(names, x, se, corr), wall_s=time.perf_counter() - t0,
+        fvd_current=float(fvd_current), unfitted=unfitted,
+    )
+
+
+# --------------------------------------------------------------------------------------------------
+
+
+def synthetic_curves(ehsv, fluid, cond: Conditions, n: int = 400, *, noise: float = 0.005,
+                     hysteresis: float = 0.0, seed: int = 0, kinds=CURVES) -> dict:
+    """Curves made by the model from known parameters: the current swept from -rated to +rated and
+    back (``n`` points), each sweep offset by ``hysteresis / 2`` (A) against its direction, Gaussian
+    noise of ``noise`` times each curve's range; flow versus drop at rated current from 10 % to 100 % of
+    supply. ``ehsv.rated_current`` should be ``cond.rated_current``."""
+    import jax.numpy as jnp
+
+    from fcsjax.analysis import valve_static as vs
+
+    rng = np.random.default_rng(seed)
+    ir = cond.rated_current
+    half = n // 2
+    i = np.concatenate([np.linspace(-ir, ir, half), np.linspace(ir, -ir, n - half)])
+    d = np.concatenate([np.ones(half), -np.ones(n - half)])
+    i_eff = jnp.asarray(i - 0.5 * hysteresis * d)
+    pr = cond.return_pressure
+    out = {}
+    for k in kinds:
+        if k == FLOW_GAIN:
+            x, y, xu, yu = i, np.asarray(vs.flow_gain_curve(ehsv, fluid, i_eff, cond.flow_gain_dp, pr)), "mA", "L/min"
+        elif k == PRESSURE_GAIN:
+            x, y, xu, yu = i, np.asarray(vs.pressure_gain_curve(ehsv, fluid, i_eff, cond.supply, pr)), "mA", "psi"
+        elif k == LEAKAGE:
+            x, y = i, np.asarray(vs.internal_leakage_curve(ehsv, fluid, i_eff, cond.supply, pr)) + cond.tare
+            xu, yu = "mA", "L/min"
+        else:
+            x = np.linspace(0.1, 1.0, n) * cond.supply
+            y = np.asarray(vs.flow_vs_pressure_drop_curve(ehsv, fluid, ir, jnp.asarray(x), pr))
+            xu, yu = "psi", "L/min"
+        y = y + noise * np.ptp(y) * rng.standard_normal(y.size)
+        xs, ys = COLUMNS[k]
+        out[k] = Curve(k, f"<synthetic {k}>", x, y, f"{xs.names[0]} [{xu}]", f"{ys.names[0]} [{yu}]", xu, yu)
+    return out

@@ -1,0 +1,170 @@
+"""The README and docs/ stay true: the README's size and its two commands, every docs page linked, every
+link resolving, every command they show accepted by the command line and run by a test, and the
+README's Python example run as written.
+"""
+
+from __future__ import annotations
+
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from fcsjax import cli
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+PAGES = sorted((ROOT / "docs").glob("*.md"))
+DOCS = [README, *PAGES]
+TESTS = ROOT / "tests"
+
+# The test that runs each documented command (a concrete one, with no placeholder), or, for the
+# scripts, what the test checks instead and why.
+RUN_BY = {
+    "paper": "test_paper.py",  # the module fixture runs `fcsjax paper --quick --out ...`
+    "fit": "test_fit_example.py",  # the shipped example's fit, from the same experiment file
+    "montecarlo": "test_montecarlo.py",  # the command line on the built-in tolerances (fewer samples)
+    "fit-valve": "test_valve_fit.py",
+    "simulate": "test_cli.py",
+    "scenario": "test_docs.py",  # run below
+}
+
+
+def code_lines(path: Path):
+    """Every shell line of a page: 4-space indented blocks and ``` blocks that are not Python or TOML."""
+    fence = None
+    for n, line in enumerate(path.read_text().splitlines(), start=1):
+        if line.startswith("```"):
+            fence = None if fence is not None else (line[3:].strip() or "text")
+            continue
+        if fence in ("bash", "sh", "shell", "text") or (fence is None and line.startswith("    ")):
+            text = line.strip()
+            if text.startswith(("fcsjax ", ".venv/bin/fcsjax ", "python", ".venv/bin/python ")):
+                yield n, text
+
+
+def inline_commands(path: Path):
+    for n, line in enumerate(path.read_text().splitlines(), start=1):
+        for m in re.finditer(r"`((?:\.venv/bin/)?(?:fcsjax|python) [^`]+)`", line):
+            yield n, m.group(1)
+
+
+def commands():
+    out = []
+    for path in DOCS:
+        for n, text in [*code_lines(path), *inline_commands(path)]:
+            for part in text.split("&&"):
+                part = part.strip()
+                if re.match(r"^(\.venv/bin/)?fcsjax ", part) or part.startswith(("python -m fcsjax ", "python benchmarks/",
+                                                                                  ".venv/bin/python benchmarks/")):
+                    out.append((f"{path.name}:{n}", part))
+    return out
+
+
+COMMANDS = commands()
+
+
+def fcsjax_argv(text: str) -> list[str] | None:
+    argv = shlex.split(text)
+    if argv[0].endswith("fcsjax"):
+        return argv[1:]
+    if argv[:3] == ["python", "-m", "fcsjax"]:
+        return argv[3:]
+    return None
+
+
+def test_readme_is_short_and_links_every_page():
+    text = README.read_text()
+    assert len(text.splitlines()) <= 200
+    for page in PAGES:
+        assert f"](docs/{page.name})" in text, f"README does not link docs/{page.name}"
+
+
+def _slug(heading: str) -> str:
+    s = heading.strip().lower()
+    s = re.sub(r"[^\w\- ]", "", s)
+    return s.replace(" ", "-")
+
+
+@pytest.mark.parametrize("path", DOCS, ids=lambda p: p.name)
+def test_every_link_resolves(path):
+    bad = []
+    for m in re.finditer(r"\]\(([^)\s]+)\)", path.read_text()):
+        target = m.group(1)
+        if re.match(r"^[a-z]+://", target):
+            continue
+        file, _, anchor = target.partition("#")
+        dest = (path.parent / file).resolve() if file else path
+        if not dest.exists():
+            bad.append(target)
+            continue
+        if anchor and dest.suffix == ".md":
+            slugs = {_slug(h) for h in re.findall(r"^#+ (.+)$", dest.read_text(), re.M)}
+            if anchor not in slugs:
+                bad.append(target)
+    assert not bad, f"{path.name}: broken links {bad}"
+
+
+def test_the_two_setup_commands_and_ci():
+    text = README.read_text()
+    main_job = "python3 -m venv .venv && .venv/bin/pip install -e . && .venv/bin/fcsjax paper --out paper"
+    tests = "python3 -m venv .venv && .venv/bin/pip install -q -e '.[test]' && .venv/bin/python -m pytest -q"
+    assert main_job in text and tests in text
+    ci = (ROOT / ".ci" / "run").read_text()
+    assert ".venv/bin/pip install -q -e '.[test]' && .venv/bin/python -m pytest -q" in ci
+
+
+@pytest.mark.parametrize("where, text", COMMANDS, ids=[w for w, _ in COMMANDS])
+def test_every_documented_command_is_accepted_and_run_by_a_test(where, text):
+    argv = fcsjax_argv(text)
+    if argv is None:  # a benchmark or validation script: it must exist and take its options
+        script = ROOT / shlex.split(text)[1]
+        assert script.is_file(), f"{where}: {script} does not exist"
+        r = subprocess.run([sys.executable, str(script), "--help"], capture_output=True, text=True, cwd=ROOT)
+        assert r.returncode == 0, f"{where}: {text}: {r.stderr}"
+        for opt in re.findall(r"(--[a-z][a-z-]*)", text):
+            assert opt in r.stdout, f"{where}: {script.name} has no option {opt}"
+        return
+    names = {c.__name__.rsplit(".", 1)[1].replace("_", "-") for c in cli.COMMANDS}
+    if argv == ["..."]:
+        return  # "python -m fcsjax ..."
+    assert argv and argv[0] in names, f"{where}: `{text}` names no command"
+    if len(argv) == 1 and argv[0] != "scenario":
+        return  # prose naming a command
+    if any(tok in ("...", "|") or tok.startswith("[") for tok in argv):
+        return  # a synopsis, not a command
+    parser = cli.parser()
+    try:
+        parser.parse_args(argv)
+    except SystemExit as e:
+        pytest.fail(f"{where}: `{text}` is not accepted by the command line (exit {e.code})")
+    command = argv[0]
+    concrete = not any(re.fullmatch(r"[A-Z][A-Z_.0-9]*(\.toml|\.csv|\.png)?", a) for a in argv[1:])
+    if concrete:
+        for a in argv[1:]:
+            if a.endswith((".toml", ".csv")):
+                assert (ROOT / a).is_file(), f"{where}: {a} does not exist"
+        runner = (TESTS / RUN_BY[command]).read_text()
+        assert f'"{command}"' in runner, f"{where}: no test in {RUN_BY[command]} runs `fcsjax {command}`"
+
+
+def test_the_cheap_documented_commands_run(capsys):
+    assert cli.main(["scenario"]) == 0
+    assert "[simulation]" in capsys.readouterr().out
+    assert cli.main(["montecarlo", "--print-default"]) == 0
+    assert "[[tolerance]]" in capsys.readouterr().out
+
+
+def python_blocks(path: Path) -> list[str]:
+    return re.findall(r"```python\n(.*?)```", path.read_text(), re.S)
+
+
+@pytest.mark.parametrize("path", [README, ROOT / "docs" / "python.md"], ids=lambda p: p.name)
+def test_the_python_examples_run_as_written(path, capsys):
+    blocks = python_blocks(path)
+    assert blocks
+    for code in blocks:
+        exec(compile(code, str(path), "exec"), {"__name__": "__docs__"})  # noqa: S102 - our own docs
