@@ -363,25 +363,35 @@ def fit(experiments, shared, *, method: str = "lm", max_iterations: int = 100, r
 
     groups, canonical, n_exp = residuals.data
 
-    # The records go in as arguments, not as constants of the jitted step: XLA would constant-fold
-    # every operation on them at compile time.
+    # The records go in as arguments, not as constants of the jitted update: XLA would constant-fold
+    # every operation on them at compile time. The cost and its gradient at u come from the residuals'
+    # own compiled forward-mode pass (the one Levenberg-Marquardt uses); only L-BFGS's line search
+    # evaluates the cost inside the update.
     @eqx.filter_jit
-    def step(u, state, groups):
-        cost = _cost_function(groups, canonical, config, n_exp)
-        value, g = jax.value_and_grad(cost)(u)
+    def update(u, state, groups, value, g):
         if method == "lbfgs":
+            cost = _cost_function(groups, canonical, config, n_exp)
             updates, state = opt.update(g, state, u, value=value, grad=g, value_fn=cost)
         else:
             updates, state = opt.update(g, state, u)
-        return optax.apply_updates(u, updates), state, value, g
+        return optax.apply_updates(u, updates), state
+
+    def step(u, state):
+        r, ok, jac = _residuals_and_jacobian(u, groups, canonical, config, n_exp)
+        value = jnp.where(ok, 0.5 * jnp.sum(r * r), jnp.inf)
+        g = jnp.where(ok, jac.T @ r, jnp.nan)
+        u_next, state = update(u, state, groups, value, g)
+        return u_next, state, value, g
 
     t0 = time.perf_counter()
-    state = opt.init(u0)
+    # Strong types for the state's leaves: a weakly typed scalar of init's state (L-BFGS's line-search
+    # info) comes back strongly typed from update, and the step would compile a second time.
+    state = jax.tree.map(lambda x: jnp.array(x, dtype=jnp.result_type(x)), opt.init(u0))
     u, best_u, best = u0, u0, math.inf
     history, stopped, quiet = [], f"{max_iterations} iterations", 0
     try:
         for it in range(max_iterations):
-            u_next, state, value, g = step(u, state, groups)
+            u_next, state, value, g = step(u, state)
             value = float(value)
             history.append(value)
             if progress is not None:

@@ -147,6 +147,26 @@ def test_optax_lbfgs_reaches_the_same_minimum_as_lm():
         assert abs(x - get(truth, p)) <= 0.03 * get(truth, p), p
 
 
+def test_optax_lbfgs_reaches_lms_minimum_on_a_short_record():
+    """The optax path in the default run: L-BFGS (zoom line search, gradients J^T r from forward mode)
+    on a 0.08 s record of the rig reaches Levenberg-Marquardt's minimum, estimates to 1e-3 (on the
+    0.3 s record, slow, below: 7e-5 in 25 iterations)."""
+    truth = replace(RigParams(), "load.stiffness", 2e6)
+    ts = jnp.linspace(0.0, 0.08, 161)
+    inputs = RigInputs(current=Sum((Step(0.01, 1e-3), Chirp(amplitude=1.5e-3, f0=20.0, f1=300.0, duration=0.05,
+                                                            start=0.02))))
+    data, sigma = synthetic_record(3, truth, ts, inputs)
+    fps = [FitParameter(p, 1.2 * get(truth, p), 0.2 * get(truth, p), 5 * get(truth, p)) for p in PATHS]
+    exps = [Experiment(Rig(), truth, inputs, ts, data, sigma, name="short")]
+    lm = fit(exps, fps, max_iterations=60)
+    bfgs = fit(exps, fps, method="lbfgs", max_iterations=60)
+    print(f"L-BFGS: {bfgs.iterations} iterations, {bfgs.stopped}, cost {bfgs.cost_final:.6g} (LM {lm.cost_final:.6g}); "
+          f"estimates / LM - 1: {bfgs.estimates / lm.estimates - 1}")
+    assert lm.converged and bfgs.cost_final < 0.2 * bfgs.cost_initial
+    assert bfgs.cost_final <= lm.cost_final * (1 + 1e-6) + 1e-6
+    np.testing.assert_allclose(bfgs.estimates, lm.estimates, rtol=1e-3)
+
+
 def test_sampled_signal_interpolates_a_logged_column():
     from fcsjax.physics.signals import Sampled
 
