@@ -342,15 +342,9 @@ def _solver(r: _Reader, raw) -> SolverConfig:
         kw["solver"] = r.string("solver.method", raw["method"])
     for name in ("rtol", "atol"):
         if name in raw:
-            v = raw[name]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 < v < 1):
-                raise r.error(f"solver.{name}", f"expected a number between 0 and 1, got {_describe(v)}")
-            kw[name] = float(v)
+            kw[name] = r.fraction(f"solver.{name}", raw[name])
     if "max_steps" in raw:
-        v = raw["max_steps"]
-        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            raise r.error("solver.max_steps", f"expected a positive integer, got {_describe(v)}")
-        kw["max_steps"] = v
+        kw["max_steps"] = r.positive_integer("solver.max_steps", raw["max_steps"])
     if "dtmax" in raw:
         kw["dtmax"] = r.kind("solver.dtmax", raw["dtmax"], "time")
         if kw["dtmax"] <= 0:

@@ -406,15 +406,9 @@ def _options(r: _Reader, raw) -> FitOptions:
     if "method" in raw:
         kw["method"] = r.string("fit.method", raw["method"], METHODS)
     if "max_iterations" in raw:
-        v = raw["max_iterations"]
-        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            raise r.error("fit.max_iterations", f"expected a positive integer, got {_describe(v)}")
-        kw["max_iterations"] = v
+        kw["max_iterations"] = r.positive_integer("fit.max_iterations", raw["max_iterations"])
     if "rtol" in raw:
-        v = raw["rtol"]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 < v < 1):
-            raise r.error("fit.rtol", f"expected a number between 0 and 1, got {_describe(v)}")
-        kw["rtol"] = float(v)
+        kw["rtol"] = r.fraction("fit.rtol", raw["rtol"])
     return FitOptions(**kw)
 
 

@@ -20,7 +20,6 @@ from fcsjax.physics.units import LPM, MA, PSI
 from identification.valve import (FLOW_GAIN, FLOW_VS_DP, LEAKAGE, PRESSURE_GAIN, Conditions, ValveDataError,
                                   fit_valve, polarity, read_curve, write_outputs)
 
-
 _OPTIONS = ((FLOW_GAIN, "flow_gain"), (PRESSURE_GAIN, "pressure_gain"), (LEAKAGE, "leakage"), (FLOW_VS_DP, "flow_vs_dp"))
 
 

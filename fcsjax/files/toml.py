@@ -102,3 +102,15 @@ class Reader:
         if not math.isfinite(raw) or (positive and raw <= 0):
             raise self.error(key, f"{raw!r} must be {'positive and ' if positive else ''}finite")
         return raw
+
+    def positive_integer(self, key: str, raw) -> int:
+        """``raw`` if it is an integer of at least 1 (an iteration or step count)."""
+        if isinstance(raw, bool) or not isinstance(raw, int) or raw < 1:
+            raise self.error(key, f"expected a positive integer, got {describe(raw)}")
+        return raw
+
+    def fraction(self, key: str, raw) -> float:
+        """``raw`` as a float if it is a number strictly between 0 and 1 (a relative tolerance)."""
+        if isinstance(raw, bool) or not isinstance(raw, (int, float)) or not (0 < raw < 1):
+            raise self.error(key, f"expected a number between 0 and 1, got {describe(raw)}")
+        return float(raw)

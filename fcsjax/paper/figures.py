@@ -46,6 +46,11 @@ _BOX = dict(boxstyle="round,pad=0.35", facecolor="white", edgecolor="0.6", alpha
 _LABEL_BOX = dict(boxstyle="round,pad=0.15", facecolor="white", edgecolor="none", alpha=0.8)
 
 
+def _label(ax, text: str, xy, offset, **kw) -> None:
+    """A boxed label at ``xy`` (data coordinates), shifted by ``offset`` points."""
+    ax.annotate(text, xy, xytext=offset, textcoords="offset points", bbox=_LABEL_BOX, **kw)
+
+
 def _save(fig: Figure, path: str | Path) -> None:
     fig.savefig(Path(path), dpi=_DPI)
     fig.clear()  # no pyplot manager holds it; dropping the artists frees the memory at once
@@ -129,17 +134,8 @@ def plot_step(step: Mapping[str, Any], path: str | Path) -> None:
         level = initial + fraction * change
         ax.plot([t[0], tk], [level, level], color=color, lw=0.7, ls="-.", alpha=0.8)
         ax.plot([tk], [level], "o", color=color, ms=5, zorder=5)
-        ax.annotate(
-            f"{name} = {tk:.3f} s ({fraction:.0%})",
-            (tk, level),
-            xytext=(7, 0),
-            textcoords="offset points",
-            va="center",
-            ha="left",
-            fontsize=8,
-            color=color,
-            bbox=_LABEL_BOX,
-        )
+        _label(ax, f"{name} = {tk:.3f} s ({fraction:.0%})", (tk, level), (7, 0),
+               va="center", ha="left", fontsize=8, color=color)
     ax.set_xlim(t[0], t[-1])
     ax.set_ylabel("surface angle (deg)")
     ax.set_title(str(step.get("title", "step response")), fontsize=11)
@@ -184,17 +180,9 @@ def plot_step(step: Mapping[str, Any], path: str | Path) -> None:
         zoom.plot([tp], [peak], "v" if sign < 0 else "^", color="C3", ms=6, zorder=5)
         text = f"Tp = {tp:.3f} s" + (f", Mp = {fmt(mp, '%')} %" if ok(mp) else "")
         where = (tp - t[0]) / (t[-1] - t[0]) if t[-1] > t[0] else 0.5
-        zoom.annotate(
-            text,
-            (tp, peak),
-            xytext=(0, 9 * sign),
-            textcoords="offset points",
-            ha="right" if where > 0.8 else "left" if where < 0.2 else "center",
-            va="bottom" if sign > 0 else "top",
-            fontsize=8,
-            color="C3",
-            bbox=_LABEL_BOX,
-        )
+        _label(zoom, text, (tp, peak), (0, 9 * sign),
+               ha="right" if where > 0.8 else "left" if where < 0.2 else "center",
+               va="bottom" if sign > 0 else "top", fontsize=8, color="C3")
     final_text = f"final = {final:.3f} deg" + (f"\nEss = {ess:.3f} deg" if ok(ess) else "")
     zoom.text(
         0.985,
@@ -259,17 +247,7 @@ def plot_bode_loop(freq: Mapping[str, Any], path: str | Path) -> None:
         ax_phase.plot([f_pc], [-180.0], "o", color="C3", ms=5, zorder=5)
         ax_mag.plot([f_pc], [-gm], "o", color="C3", ms=5, zorder=5)
         ax_mag.annotate("", xy=(f_pc, 0.0), xytext=(f_pc, -gm), arrowprops=dict(arrowstyle="<->", color="C3", lw=1.4))
-        ax_mag.annotate(
-            _gm_text(gm, f_pc),
-            (f_pc, -0.5 * gm),
-            xytext=(8, 0),
-            textcoords="offset points",
-            ha="left",
-            va="center",
-            fontsize=9,
-            color="C3",
-            bbox=_LABEL_BOX,
-        )
+        _label(ax_mag, _gm_text(gm, f_pc), (f_pc, -0.5 * gm), (8, 0), ha="left", va="center", fontsize=9, color="C3")
     else:
         notes.append("no phase crossover in the band")
     if ok(pm) and ok(f_gc):
@@ -280,17 +258,8 @@ def plot_bode_loop(freq: Mapping[str, Any], path: str | Path) -> None:
         ax_phase.annotate(
             "", xy=(f_gc, pm - 180.0), xytext=(f_gc, -180.0), arrowprops=dict(arrowstyle="<->", color="C2", lw=1.4)
         )
-        ax_phase.annotate(
-            f"PM = {pm:.2f} deg\nat {f_gc:.2f} Hz\n(phase {pm - 180:.2f} deg)",
-            (f_gc, -180.0 + 0.5 * pm),
-            xytext=(-8, 0),
-            textcoords="offset points",
-            ha="right",
-            va="center",
-            fontsize=9,
-            color="C2",
-            bbox=_LABEL_BOX,
-        )
+        _label(ax_phase, f"PM = {pm:.2f} deg\nat {f_gc:.2f} Hz\n(phase {pm - 180:.2f} deg)",
+               (f_gc, -180.0 + 0.5 * pm), (-8, 0), ha="right", va="center", fontsize=9, color="C2")
     else:
         notes.append("no gain crossover in the band")
     if notes:
@@ -330,30 +299,12 @@ def plot_bode_closed(freq: Mapping[str, Any], path: str | Path) -> None:
         for a in (ax_mag, ax_phase):
             a.axvline(bw, color="C3", lw=0.8, ls=":")
         ax_mag.plot([bw], [level], "o", color="C3", ms=5, zorder=5)
-        ax_mag.annotate(
-            f"bandwidth (-3 dB)\n{bw:.2f} Hz",
-            (bw, level),
-            xytext=(-10, -8),
-            textcoords="offset points",
-            ha="right",
-            va="top",
-            fontsize=9,
-            color="C3",
-            bbox=_LABEL_BOX,
-        )
+        _label(ax_mag, f"bandwidth (-3 dB)\n{bw:.2f} Hz", (bw, level), (-10, -8),
+               ha="right", va="top", fontsize=9, color="C3")
         phase_at_bw = float(log_interp(np.array([bw]), f, phase)[0])
         ax_phase.plot([bw], [phase_at_bw], "o", color="C3", ms=5, zorder=5)
-        ax_phase.annotate(
-            f"{phase_at_bw:.1f} deg",
-            (bw, phase_at_bw),
-            xytext=(-8, -4),
-            textcoords="offset points",
-            ha="right",
-            va="top",
-            fontsize=8,
-            color="C3",
-            bbox=_LABEL_BOX,
-        )
+        _label(ax_phase, f"{phase_at_bw:.1f} deg", (bw, phase_at_bw), (-8, -4),
+               ha="right", va="top", fontsize=8, color="C3")
     ax_mag.set_xlim(min(f[0], sf.min() if sf.size else f[0]), max(f[-1], sf.max() if sf.size else f[-1]))
     ax_mag.legend(loc="lower left", fontsize=8, framealpha=0.9)
     _phase_ticks(ax_phase, phase)
@@ -393,17 +344,8 @@ def plot_ehsv(ehsv: Mapping[str, Any], path: str | Path) -> None:
         )
     if ok(peak_hz) and ok(peak_db):
         ax_mag.plot([peak_hz], [peak_db], "^", color="C1", ms=7, zorder=5)
-        ax_mag.annotate(
-            f"peak {peak_db:+.2f} dB\nat {peak_hz:.1f} Hz",
-            (peak_hz, peak_db),
-            xytext=(-12, 6),
-            textcoords="offset points",
-            ha="right",
-            va="bottom",
-            fontsize=8.5,
-            color="C1",
-            bbox=_LABEL_BOX,
-        )
+        _label(ax_mag, f"peak {peak_db:+.2f} dB\nat {peak_hz:.1f} Hz", (peak_hz, peak_db), (-12, 6),
+               ha="right", va="bottom", fontsize=8.5, color="C1")
         lo, hi = ax_mag.get_ylim()
         ax_mag.set_ylim(lo, max(hi, peak_db + 0.25 * (hi - lo)))
     ax_mag.legend(loc="lower left", fontsize=8, framealpha=0.9)
