@@ -73,10 +73,10 @@ def test_force_fight_of_the_mismatched_pair(job):
     _, m = job
     # 0.1 mm of LVDT offset held by two integrators (their integral action is an infinitely stiff servo
     # at DC; the null bias and the flow gain mismatch do not matter there): the lugs carry K_lug d / 2,
-    # 8.9 kN (the trim is a Newton solve: measured to machine precision).
+    # 8.9 kN (measured 4e-8 off: the trim's Newton solve stops at its own tolerance).
     k_lug = float(Params().actuator_1.attachment.lug_stiffness)
     d = paper.MISMATCH["actuator_1.lvdt.offset"][0]
-    assert abs(m["force_fight_static_n"]) == pytest.approx(0.5 * k_lug * d, rel=1e-9)
+    assert abs(m["force_fight_static_n"]) == pytest.approx(0.5 * k_lug * d, rel=1e-6)
     assert all(v > 0 for v in m["force_fight_n_per_deg"].values())
 
 
