@@ -6,7 +6,8 @@ parameter of each actuator scatters; :func:`run_montecarlo` draws ``n`` paramete
 sampled-data loop of :mod:`fcsjax.solve.closed_loop`, vmapped over the samples in chunks and sharded over
 every JAX device, and reduces the histories to per-sample metrics (force fight, lug loads, surface
 error, chamber pressures, rainflow/Miner fatigue of the lug loads) and to their statistics and
-sensitivities. ``fcsjax montecarlo TOLERANCES.toml --n N --scenario NAME --out DIR`` (:mod:`fcsjax.cli.montecarlo`) runs it.
+sensitivities. ``fcsjax montecarlo TOLERANCES.toml --n N --scenario NAME --out DIR``
+(:mod:`fcsjax.cli.montecarlo`) runs it.
 
 Scenarios (all start from the closed-loop trim): ``step``, the command step of ``angle`` at 0.1 s with
 a hinge moment step of ``load`` times the design hinge moment, for ``duration``; ``sine``, a sine
@@ -51,7 +52,7 @@ from fcsjax.montecarlo.spec import (DEFAULT_TOLERANCES_TOML, DISTRIBUTIONS, METH
 __all__ = [
     "DEFAULT_CHUNK", "DEFAULT_TOLERANCES_TOML", "DISTRIBUTIONS", "FAILURES", "METHODS", "METRICS", "SCENARIOS",
     "TOLERANCE", "MonteCarloError", "Scenario", "Spec", "ToleranceError", "Variable", "agreement", "batch_params",
-    "default_chunk_size", "devices", "load_tolerances", "loads", "metrics", "plot_results", "program", "progress_bar", "read_table",
-    "run_montecarlo", "sample", "scenario_inputs", "sensitivities", "simulate_chunk", "solver_config", "src", "stats",
-    "summarise", "unit_samples", "write_results", "write_table",
+    "default_chunk_size", "devices", "load_tolerances", "loads", "metrics", "plot_results", "program", "progress_bar",
+    "read_table", "run_montecarlo", "sample", "scenario_inputs", "sensitivities", "simulate_chunk", "solver_config", "src",
+    "stats", "summarise", "unit_samples", "write_results", "write_table",
 ]

@@ -21,7 +21,7 @@ import numpy as np
 from fcsjax.montecarlo.spec import T_STEP, Scenario, Spec
 from fcsjax.physics import params as params_tree
 
-# Samples per device and chunk (see "Memory per chunk" above): on 2 CPU cores 64 ran at 0.041 s per
+# Samples per device and chunk (see "Memory per chunk" in docs/montecarlo.md): on 2 CPU cores 64 ran at 0.041 s per
 # sample, 32 at 0.045 and 16 at 0.058 (python benchmarks/montecarlo.py --chunk-size K).
 DEFAULT_CHUNK = 64
 

@@ -232,7 +232,7 @@ def _starts(curves: dict, cond: Conditions, e0, fluid) -> tuple[dict, dict, dict
 
 
 def _fit_parameters(curves: dict, cond: Conditions, start: dict, hyst: dict, e0) -> list:
-    """The FitParameters this set of curves determines (module docstring)."""
+    """The FitParameters this set of curves determines (:mod:`identification.valve`)."""
     from identification.fit import FitParameter
 
     have = set(curves)
@@ -273,7 +273,8 @@ def _lm(value_jac, u0, max_iterations, rtol, progress):
 
 def fit_valve(curves: dict, cond: Conditions, *, ehsv=None, fluid=None, max_iterations: int = 100,
               rtol: float = 1e-10, passes: int = 2, progress: Callable | None = None) -> ValveFit:
-    """Fit the EHSV to the static curves ``{kind: Curve}`` measured under ``cond`` (module docstring).
+    """Fit the EHSV to the static curves ``{kind: Curve}`` measured under ``cond`` (see
+    :mod:`identification.valve`).
 
     ``ehsv`` and ``fluid`` (default: the parameter tree's defaults) give the fixed parameters; the
     rated current comes from ``cond`` and the torque constant from ``cond.rated_opening``.
