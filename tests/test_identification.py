@@ -126,21 +126,27 @@ def test_standard_errors_match_the_spread_over_noise_seeds():
         assert 0.5 < a / b < 2.0, (p, a, b)
 
 
+def lm_and_lbfgs(ts, inputs, seed: int, start: float, max_iterations: int):
+    """The rig record's truth and its fits from ``start`` times the truth by Levenberg-Marquardt and by
+    optax's L-BFGS, with L-BFGS's way there printed (``-s``)."""
+    truth = replace(RigParams(), "load.stiffness", 2e6)
+    data, sigma = synthetic_record(seed, truth, ts, inputs)
+    fps = [FitParameter(p, start * get(truth, p), 0.2 * get(truth, p), 5 * get(truth, p)) for p in PATHS]
+    exps = [Experiment(Rig(), truth, inputs, ts, data, sigma, name="record")]
+    lm = fit(exps, fps, max_iterations=max_iterations)
+    bfgs = fit(exps, fps, method="lbfgs", max_iterations=max_iterations)
+    print(f"L-BFGS: {bfgs.iterations} iterations, {bfgs.stopped}, cost {bfgs.cost_final:.6g} (LM {lm.cost_final:.6g}); "
+          f"estimates / LM - 1: {bfgs.estimates / lm.estimates - 1}")
+    return truth, lm, bfgs
+
+
 @pytest.mark.slow
 def test_optax_lbfgs_reaches_the_same_minimum_as_lm():
     """optax's L-BFGS on the record of test_fit_recovers_rig_parameters_from_30_percent_off: the same
     estimates as Levenberg-Marquardt to 0.1 %, within 3 % of the truth."""
-    truth = replace(RigParams(), "load.stiffness", 2e6)
-    ts = jnp.linspace(0.0, 0.3, 1201)
     inputs = RigInputs(current=Sum((Step(0.02, 1e-3), Chirp(amplitude=1.5e-3, f0=5.0, f1=300.0, duration=0.18,
                                                             start=0.1))))
-    data, sigma = synthetic_record(1, truth, ts, inputs)
-    fps = [FitParameter(p, 1.3 * get(truth, p), 0.2 * get(truth, p), 5 * get(truth, p)) for p in PATHS]
-    exps = [Experiment(Rig(), truth, inputs, ts, data, sigma, name="chirp")]
-    lm = fit(exps, fps, max_iterations=80)
-    bfgs = fit(exps, fps, method="lbfgs", max_iterations=80)
-    print(f"L-BFGS: {bfgs.iterations} iterations, {bfgs.stopped}, cost {bfgs.cost_final:.6g} (LM {lm.cost_final:.6g}); "
-          f"estimates / LM - 1: {bfgs.estimates / lm.estimates - 1}")
+    truth, lm, bfgs = lm_and_lbfgs(jnp.linspace(0.0, 0.3, 1201), inputs, seed=1, start=1.3, max_iterations=80)
     assert bfgs.cost_final < 0.2 * bfgs.cost_initial
     np.testing.assert_allclose(bfgs.estimates, lm.estimates, rtol=1e-3)
     for p, x in zip(PATHS, bfgs.estimates):
@@ -149,19 +155,11 @@ def test_optax_lbfgs_reaches_the_same_minimum_as_lm():
 
 def test_optax_lbfgs_reaches_lms_minimum_on_a_short_record():
     """The optax path in the default run: L-BFGS (zoom line search, gradients J^T r from forward mode)
-    on a 0.08 s record of the rig reaches Levenberg-Marquardt's minimum, estimates to 1e-3 (on the
-    0.3 s record, slow, below: 7e-5 in 25 iterations)."""
-    truth = replace(RigParams(), "load.stiffness", 2e6)
-    ts = jnp.linspace(0.0, 0.08, 161)
+    on a 0.08 s record of the rig reaches Levenberg-Marquardt's minimum, estimates to 1e-3 (measured
+    6e-7 in 24 iterations; on the 0.3 s record, the slow test above, 7e-5 in 25)."""
     inputs = RigInputs(current=Sum((Step(0.01, 1e-3), Chirp(amplitude=1.5e-3, f0=20.0, f1=300.0, duration=0.05,
                                                             start=0.02))))
-    data, sigma = synthetic_record(3, truth, ts, inputs)
-    fps = [FitParameter(p, 1.2 * get(truth, p), 0.2 * get(truth, p), 5 * get(truth, p)) for p in PATHS]
-    exps = [Experiment(Rig(), truth, inputs, ts, data, sigma, name="short")]
-    lm = fit(exps, fps, max_iterations=60)
-    bfgs = fit(exps, fps, method="lbfgs", max_iterations=60)
-    print(f"L-BFGS: {bfgs.iterations} iterations, {bfgs.stopped}, cost {bfgs.cost_final:.6g} (LM {lm.cost_final:.6g}); "
-          f"estimates / LM - 1: {bfgs.estimates / lm.estimates - 1}")
+    _, lm, bfgs = lm_and_lbfgs(jnp.linspace(0.0, 0.08, 161), inputs, seed=3, start=1.2, max_iterations=60)
     assert lm.converged and bfgs.cost_final < 0.2 * bfgs.cost_initial
     assert bfgs.cost_final <= lm.cost_final * (1 + 1e-6) + 1e-6
     np.testing.assert_allclose(bfgs.estimates, lm.estimates, rtol=1e-3)
