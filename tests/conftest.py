@@ -30,3 +30,12 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "slow" in item.keywords:
             item.add_marker(skip)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Drop JAX's in-memory compiled programs after each test module (no fixture shares them across
+    modules). A full run compiles thousands of programs in one process; kept, their code mappings and
+    memory only grow, and late in the run XLA's CPU compiler aborted (issue 13's notes)."""
+    yield
+    jax.clear_caches()

@@ -1,11 +1,15 @@
-"""The RODAS3 Rosenbrock solver (fcsjax.solve.rosenbrock.Rodas3) on problems with known answers.
+"""The Rosenbrock solvers (fcsjax.solve.rosenbrock: Rodas3, and the W-method Ros34pw2, the default) on
+problems with known answers, each test for both:
 
 * order: on a linear stiff system y' = A y (exact solution expm(A t) y0) with constant steps the
   global error falls as h^3;
 * the time-derivative terms (h gamma_i df/dt): y' = -k (y - sin t), closed-form solution, again h^3;
 * adaptive stepping on stiff problems (Robertson, Van der Pol with mu ~ 1000) agrees with scipy's Radau
   at a much tighter tolerance, to within a small multiple of the tolerance asked for;
-* the cubic Hermite dense output at SaveAt(ts) between steps is third-order accurate.
+* the cubic Hermite dense output at SaveAt(ts) between steps is third-order accurate;
+* the W-method keeps its order with a wrong matrix in W (Rodas3, checked alongside, does not);
+* forward-mode derivatives through the solve converge at third order to the exact sensitivity
+  (Ros34pw2's with W held fixed, Rodas3's of the discrete step).
 
 Every solve is jitted with the step size as a traced argument, so that each problem compiles once.
 """
@@ -19,8 +23,17 @@ import scipy.integrate
 import scipy.linalg
 
 import fcsjax  # noqa: F401  (enables float64)
-from fcsjax.solve.rosenbrock import Rodas3
+import functools
+from typing import ClassVar
+
+from fcsjax.solve.rosenbrock import Rodas3, Ros34pw2
 from fcsjax.solve.simulate import SolverConfig
+
+
+SOLVERS = [Rodas3(), Ros34pw2()]
+IDS = ["rodas3", "ros34pw2"]
+per_solver = pytest.mark.parametrize("solver", SOLVERS, ids=IDS)
+jit_solver = functools.partial(jax.jit, static_argnames="solver")
 
 
 def slope(hs, errs):
@@ -40,22 +53,22 @@ Y0_LIN = np.array([1.0, 0.5, -1.0])  # off the slow manifold: a stiff initial tr
 TS_DENSE = np.array([0.173, 0.611, 1.037, 1.529, 1.913])
 
 
-@jax.jit
-def _solve_linear(dt, A, y0):
+@jit_solver
+def _solve_linear(dt, A, y0, solver):
     term = diffrax.ODETerm(lambda t, y, a: a @ y)
-    return diffrax.diffeqsolve(term, Rodas3(), 0.0, T_LIN, dt, y0, args=A,
+    return diffrax.diffeqsolve(term, solver, 0.0, T_LIN, dt, y0, args=A,
                                saveat=diffrax.SaveAt(ts=jnp.asarray(TS_DENSE), t1=True),
                                stepsize_controller=diffrax.ConstantStepSize(), max_steps=1000)
 
 
-@pytest.fixture(scope="module")
-def linear_errors():
+@pytest.fixture(scope="module", params=SOLVERS, ids=IDS)
+def linear_errors(request):
     exact_t1 = scipy.linalg.expm(A_LIN * T_LIN) @ Y0_LIN
     exact_ts = np.stack([scipy.linalg.expm(A_LIN * t) @ Y0_LIN for t in TS_DENSE])
     hs = T_LIN / np.array([20, 40, 80, 160, 320, 640])
     e_t1, e_ts = [], []
     for h in hs:
-        sol = _solve_linear(jnp.asarray(h), jnp.asarray(A_LIN), jnp.asarray(Y0_LIN))
+        sol = _solve_linear(jnp.asarray(h), jnp.asarray(A_LIN), jnp.asarray(Y0_LIN), request.param)
         assert sol.result == diffrax.RESULTS.successful
         assert int(sol.stats["num_steps"]) == round(T_LIN / h)
         ys = np.asarray(sol.ys)
@@ -67,7 +80,7 @@ def linear_errors():
 def test_linear_stiff_convergence_order(linear_errors):
     hs, e_t1, _ = linear_errors
     p = slope(hs, e_t1)
-    print(f"RODAS3 global error at t={T_LIN}: {e_t1}, fitted order {p:.3f}")
+    print(f"global error at t={T_LIN}: {e_t1}, fitted order {p:.3f}")
     assert 2.7 < p < 3.3
     assert np.all(np.diff(e_t1) < 0)
     # and the stiff mode is damped even at h lambda = -100 (L-stability): the error is small throughout
@@ -96,20 +109,21 @@ def _forced_exact(t, k, y0):
     return (y0 - b) * np.exp(-k * t) + a * np.sin(t) + b * np.cos(t)
 
 
-@jax.jit
-def _solve_forced(dt, k, y0):
-    return diffrax.diffeqsolve(diffrax.ODETerm(_forced), Rodas3(), 0.0, T_LIN, dt, y0, args=k,
+@jit_solver
+def _solve_forced(dt, k, y0, solver):
+    return diffrax.diffeqsolve(diffrax.ODETerm(_forced), solver, 0.0, T_LIN, dt, y0, args=k,
                                saveat=diffrax.SaveAt(ts=jnp.asarray(TS_DENSE), t1=True),
                                stepsize_controller=diffrax.ConstantStepSize(), max_steps=1000)
 
 
+@per_solver
 @pytest.mark.parametrize("k", [1.0, 10.0])
-def test_time_dependent_term_order(k):
+def test_time_dependent_term_order(k, solver):
     """y' = -k (y - sin t): the non-autonomous terms h gamma_i df/dt. Order 3 at the steps and between."""
     hs = T_LIN / np.array([20, 40, 80, 160, 320])
     e_t1, e_ts = [], []
     for h in hs:
-        ys = np.asarray(_solve_forced(jnp.asarray(h), jnp.asarray(k), jnp.asarray(1.0)).ys)
+        ys = np.asarray(_solve_forced(jnp.asarray(h), jnp.asarray(k), jnp.asarray(1.0), solver).ys)
         e_t1.append(abs(ys[-1] - _forced_exact(T_LIN, k, 1.0)))
         e_ts.append(np.abs(ys[:-1] - _forced_exact(TS_DENSE, k, 1.0)).max())
     p, q = slope(hs, e_t1), slope(hs, e_ts)
@@ -118,17 +132,18 @@ def test_time_dependent_term_order(k):
     assert 2.7 < q < 3.3
 
 
-@jax.jit
-def _solve_forced_adaptive(k, y0):
+@jit_solver
+def _solve_forced_adaptive(k, y0, solver):
     ts = jnp.linspace(0.0, 5.0, 21)
-    return diffrax.diffeqsolve(diffrax.ODETerm(_forced), Rodas3(), 0.0, 5.0, 1e-4, y0, args=k,
+    return diffrax.diffeqsolve(diffrax.ODETerm(_forced), solver, 0.0, 5.0, 1e-4, y0, args=k,
                                saveat=diffrax.SaveAt(ts=ts),
                                stepsize_controller=diffrax.PIDController(rtol=1e-8, atol=1e-10), max_steps=100_000)
 
 
+@per_solver
 @pytest.mark.parametrize("k", [1.0, 1e3])
-def test_time_dependent_adaptive(k):
-    sol = _solve_forced_adaptive(jnp.asarray(k), jnp.asarray(1.0))
+def test_time_dependent_adaptive(k, solver):
+    sol = _solve_forced_adaptive(jnp.asarray(k), jnp.asarray(1.0), solver)
     assert sol.result == diffrax.RESULTS.successful
     err = np.abs(np.asarray(sol.ys) - _forced_exact(np.linspace(0.0, 5.0, 21), k, 1.0)).max()
     print(f"k={k}: {int(sol.stats['num_steps'])} steps, max error {err:.2e} (rtol 1e-8)")
@@ -180,8 +195,17 @@ PROBLEMS = {
 }
 
 
+# ROS34PW2's embedded solution is not L-stable (|R(inf)| = 0.48), so where a very stiff component is
+# far from its slow manifold (Van der Pol's initial layer, h / eps ~ 1e3) its error estimate under-reads:
+# its global error there reaches ~2000 local tolerances at rtol 1e-6 (Rodas3 ~130), falling to ~500 at
+# 1e-8; on the plant, which starts at its equilibrium, the two solvers' errors at a tolerance agree
+# (docs/model.md). This is why Rodas3 stays selectable.
+VDP_LAYER_FACTOR = {("vanderpol", "Ros34pw2"): 8.0}
+
+
+@per_solver
 @pytest.mark.parametrize("name", list(PROBLEMS))
-def test_stiff_problem_matches_radau(name):
+def test_stiff_problem_matches_radau(name, solver):
     field, field_np, jac_np, y0, t1, ts, atol, bound = PROBLEMS[name]
     ref = scipy.integrate.solve_ivp(field_np, (0.0, t1), y0, method="Radau", rtol=1e-10, atol=atol * 1e-3,
                                     t_eval=ts, jac=jac_np)
@@ -191,7 +215,7 @@ def test_stiff_problem_matches_radau(name):
     @jax.jit
     def solve(rtol, atol):
         ctrl = diffrax.PIDController(rtol=rtol, atol=atol)
-        return diffrax.diffeqsolve(diffrax.ODETerm(field), Rodas3(), 0.0, t1, 1e-6, jnp.asarray(y0),
+        return diffrax.diffeqsolve(diffrax.ODETerm(field), solver, 0.0, t1, 1e-6, jnp.asarray(y0),
                                    saveat=diffrax.SaveAt(ts=jnp.asarray(ts)), stepsize_controller=ctrl,
                                    max_steps=100_000)
 
@@ -206,9 +230,111 @@ def test_stiff_problem_matches_radau(name):
         print(f"{name}: rtol {rtol:g}: {int(sol.stats['num_steps'])} steps, "
               f"max |error| / (rtol |y| + atol) = {worst[rtol]:.1f}")
         # the global error stays within a small multiple of the local tolerance
-        assert worst[rtol] < bound
+        assert worst[rtol] < bound * VDP_LAYER_FACTOR.get((name, type(solver).__name__), 1.0)
     # the tighter tolerance is much closer in absolute terms (tolerance 100x smaller, error >= 10x smaller)
     assert worst[1e-8] * 1e-8 < 0.1 * worst[1e-6] * 1e-6
+
+
+# --------------------------------------------------------------------------------------------------
+# The W-method: order with a wrong Jacobian, and the order of its derivatives
+# --------------------------------------------------------------------------------------------------
+
+# A mildly nonlinear, non-stiff problem with a forcing (h |lambda| < 0.2 over the step sizes below),
+# where the order conditions, not stability, decide the error.
+A_W = np.array([[-1.0, 2.0, 0.0], [-2.0, -1.0, 0.0], [5.0, 3.0, -3.0]])
+
+
+def _w_field(t, y, a):
+    return a @ y + jnp.stack([jnp.sin(t), 0.0 * t, 0.0 * t]) + 0.1 * y**2
+
+
+class _WrongW(Ros34pw2):
+    """The W-method with a matrix 30 % off the Jacobian plus a dense perturbation in W."""
+
+    def approximate_jacobian(self, jac):
+        return 0.7 * jac + 0.3
+
+
+class _WrongRodas3(Rodas3):
+    def approximate_jacobian(self, jac):
+        return 0.7 * jac + 0.3
+
+
+@jit_solver
+def _solve_w(dt, y0, solver):
+    return diffrax.diffeqsolve(diffrax.ODETerm(_w_field), solver, 0.0, T_LIN, dt, y0, args=jnp.asarray(A_W),
+                               stepsize_controller=diffrax.ConstantStepSize(), max_steps=100_000).ys[-1]
+
+
+def test_w_method_keeps_its_order_with_a_wrong_jacobian():
+    y0 = jnp.array([1.0, 0.5, -1.0])
+    ref = np.asarray(_solve_w(jnp.asarray(T_LIN / 10240), y0, Ros34pw2()))
+    hs = T_LIN / np.array([40, 80, 160, 320, 640])
+    orders = {}
+    for name, solver in (("ros34pw2", Ros34pw2()), ("ros34pw2, wrong W", _WrongW()),
+                         ("rodas3, wrong J", _WrongRodas3())):
+        errs = [np.abs(np.asarray(_solve_w(jnp.asarray(h), y0, solver)) - ref).max() for h in hs]
+        orders[name] = slope(hs, errs)
+        print(f"{name}: errors {np.array(errs)}, order {orders[name]:.2f}")
+    assert 2.8 < orders["ros34pw2"] < 3.3
+    assert 2.8 < orders["ros34pw2, wrong W"] < 3.3
+    # the check can fail: a Rosenbrock method that is not a W-method drops to first order
+    assert orders["rodas3, wrong J"] < 1.5
+
+
+def _forced_exact_jnp(t, k, y0):
+    b = -k / (1 + k * k)
+    a = k * k / (1 + k * k)
+    return (y0 - b) * jnp.exp(-k * t) + a * jnp.sin(t) + b * jnp.cos(t)
+
+
+@per_solver
+@pytest.mark.parametrize("k", [2.0, 10.0])
+def test_forward_sensitivity_order(k, solver):
+    """d y(T) / d k of y' = -k (y - sin t) by jax.jvp through the solve, against the derivative of the
+    closed-form solution. The Jacobian -k depends on k: the W-method's tangent, with W held fixed,
+    leaves out dW/dk and must still converge at third order (at k = 10 the steps span h k = 0.5 to 0.03)."""
+    exact = float(jax.grad(_forced_exact_jnp, argnums=1)(T_LIN, k, 1.0))
+
+    def y_end(kk, h):
+        return diffrax.diffeqsolve(diffrax.ODETerm(_forced), solver, 0.0, T_LIN, h, jnp.asarray(1.0), args=kk,
+                                   stepsize_controller=diffrax.ConstantStepSize(), max_steps=1000,
+                                   adjoint=diffrax.ForwardMode()).ys[-1]
+
+    hs = T_LIN / np.array([40, 80, 160, 320, 640])
+    dy_dk = jax.jit(lambda kk, h: jax.jvp(lambda x: y_end(x, h), (kk,), (jnp.ones_like(kk),))[1])
+    errs = []
+    for h in hs:
+        dy = dy_dk(jnp.asarray(k), jnp.asarray(h))
+        errs.append(abs(float(dy) - exact))
+    p = slope(hs, errs)
+    print(f"k={k}: d y(T)/dk exact {exact:.6e}; errors {np.array(errs)}; order {p:.2f}")
+    assert 2.6 < p < 3.4
+    assert errs[-1] < 1e-6 * max(abs(exact), 1e-3)
+
+
+class _FrozenRodas3(Rodas3):
+    """Rodas3 differentiated with W held fixed, as the W-method is: not a W-method, so inconsistent."""
+
+    w_method: ClassVar[bool] = True
+
+
+def test_holding_w_fixed_needs_a_w_method():
+    """The check above can fail: Rodas3's tangents with W held fixed converge at first order only."""
+    k = 2.0
+    exact = float(jax.grad(_forced_exact_jnp, argnums=1)(T_LIN, k, 1.0))
+
+    @jax.jit
+    def dy_dk(kk, h):
+        def y_end(x):
+            return diffrax.diffeqsolve(diffrax.ODETerm(_forced), _FrozenRodas3(), 0.0, T_LIN, h, jnp.asarray(1.0),
+                                       args=x, stepsize_controller=diffrax.ConstantStepSize(), max_steps=1000,
+                                       adjoint=diffrax.ForwardMode()).ys[-1]
+        return jax.jvp(y_end, (kk,), (jnp.ones_like(kk),))[1]
+
+    hs = T_LIN / np.array([40, 80, 160, 320, 640])
+    errs = [abs(float(dy_dk(jnp.asarray(k), jnp.asarray(h))) - exact) for h in hs]
+    assert slope(hs, errs) < 1.5
 
 
 # --------------------------------------------------------------------------------------------------
@@ -216,15 +342,17 @@ def test_stiff_problem_matches_radau(name):
 # --------------------------------------------------------------------------------------------------
 
 
-def test_solver_declares_its_orders():
-    s = Rodas3()
-    assert s.order(None) == 3 and s.error_order(None) == 3
-    assert isinstance(SolverConfig().make_solver(), Rodas3)
+@per_solver
+def test_solver_declares_its_orders(solver):
+    assert solver.order(None) == 3 and solver.error_order(None) == 3
+    assert isinstance(SolverConfig().make_solver(), Ros34pw2)  # the default
+    assert isinstance(SolverConfig(solver="rodas3").make_solver(), Rodas3)
     with pytest.raises(ValueError, match="unknown solver"):
         SolverConfig(solver="euler").make_solver()
 
 
-def test_pytree_state_and_jump():
+@per_solver
+def test_pytree_state_and_jump(solver):
     """A dict state (raveled inside the step) and a discontinuous forcing declared by jump_ts."""
 
     def f(t, y, args):
@@ -234,7 +362,7 @@ def test_pytree_state_and_jump():
     y0 = {"a": jnp.asarray(0.0), "b": jnp.array([0.0, 1.0])}
     ts = jnp.array([0.25, 0.75, 1.0])
     ctrl = diffrax.ClipStepSizeController(diffrax.PIDController(rtol=1e-9, atol=1e-12), jump_ts=jnp.array([0.5]))
-    sol = diffrax.diffeqsolve(diffrax.ODETerm(f), Rodas3(), 0.0, 1.0, 1e-3, y0, saveat=diffrax.SaveAt(ts=ts),
+    sol = diffrax.diffeqsolve(diffrax.ODETerm(f), solver, 0.0, 1.0, 1e-3, y0, saveat=diffrax.SaveAt(ts=ts),
                               stepsize_controller=ctrl, max_steps=10_000)
     assert sol.result == diffrax.RESULTS.successful
     t = np.asarray(ts)

@@ -1,20 +1,31 @@
-"""A Rosenbrock (linearly implicit) stiff solver, RODAS3, as a diffrax solver.
+"""Rosenbrock (linearly implicit) stiff solvers as diffrax solvers: RODAS3 and the W-method ROS34PW2.
 
 Why not Kvaerno5 alone: diffrax's ESDIRK solvers solve a nonlinear system per stage by a chord Newton
-iteration with a linear solve per iteration. On this plant (32 states, a vector field that costs ~2 us
-and a Jacobian ~18 us on the CPU) that machinery, not the physics, costs ~230 us per step, and its
-inexact Newton solves make the error estimate noisy so that a third of the steps are rejected. A
-Rosenbrock method needs one exact Jacobian (jax.jacfwd) and one LU factorisation per step and then
-only triangular solves, with no iteration that can fail; the exact Jacobian is exactly what JAX gives
-for free. It stays a diffrax solver: diffeqsolve drives it (step-size control, jump_ts, SaveAt,
-adjoints, throw=False), and the Kvaerno solvers remain selectable.
+iteration with a linear solve per iteration. On this plant that machinery, not the physics, costs most
+of each step, and its inexact Newton solves make the error estimate noisy so that a third of the steps
+are rejected. A Rosenbrock method needs one Jacobian (jax.jacfwd) and one LU factorisation per step and
+then only triangular solves, with no iteration that can fail. Both stay diffrax solvers: diffeqsolve
+drives them (step-size control, jump_ts, SaveAt, adjoints, throw=False), and the Kvaerno solvers remain
+selectable.
 
-RODAS3: 4 stages, order 3, embedded order 2, stiffly accurate and L-stable (Sandu et al., Atmos.
-Environ. 31 (1997) 3459-3472, Table 4; the coefficients as in KPP's rosenbrock integrator):
-    (I/(h g) - J) K_i = f(t + alpha_i h, y + sum_j a_ij K_j) + sum_j (c_ij / h) K_j + h gamma_i df/dt
-    y1 = y + sum_i m_i K_i,   error estimate = K_4.
-Dense output between steps is the cubic Hermite interpolant through (y0, f0) and (y1, f1), third
-order like the method.
+Both are 4-stage methods of order 3 with an embedded order-2 solution, stiffly accurate and L-stable,
+written in the transformed form of Hairer & Wanner (Solving ODEs II, IV.7), with W = I/(h g) - J:
+    W u_i = f(t + alpha_i h, y + sum_j a_ij u_j) + sum_j (c_ij / h) u_j + h gamma_i df/dt,
+    y1 = y + sum_i m_i u_i,   error estimate = sum_i e_i u_i.
+Dense output between steps is the cubic Hermite interpolant through (y0, f0) and (y1, f1).
+
+- :class:`Rodas3` (Sandu et al., Atmos. Environ. 31 (1997) 3459, Table 4): a Rosenbrock method, third
+  order only with the exact Jacobian. Differentiated, the linear solves go through
+  lax.custom_linear_solve with W's matrix-free form (x/(h g) - J x, a jvp of f), which is the exact
+  derivative of the discrete step; it needs second derivatives of the field.
+- :class:`Ros34pw2` (Rang & Angermann, BIT 45 (2005) 761): a *W-method*, third order with any matrix in
+  place of J. That is what makes its derivatives cheap: differentiated, W is held fixed (its LU is a
+  constant of the step), so the tangents are the same W-method applied to the forward sensitivity
+  equations S' = f_y S + f_p, with the same steps and the same factorisation and no second derivatives:
+  one jvp of the field per stage and tangent. This is not the derivative of the discrete map (that
+  would differentiate W too) but a third-order integration of the exact sensitivities, as CVODES's
+  forward sensitivities are; tests/test_rosenbrock.py checks its order on a problem with a known
+  sensitivity.
 """
 
 from __future__ import annotations
@@ -25,16 +36,74 @@ import diffrax
 import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
+import numpy as np
 from jax.flatten_util import ravel_pytree
 
-_GAMMA = 0.5  # diagonal of the method
+
+class Tableau:
+    """The transformed coefficients of a Rosenbrock method (plain floats, fixed at import)."""
+
+    def __init__(self, gamma, a, c, alpha, gamma_sum, m, e):
+        self.gamma = float(gamma)
+        self.a = [[float(x) for x in row] for row in a]  # strictly lower: a[i][j], j < i
+        self.c = [[float(x) for x in row] for row in c]
+        self.alpha = [float(x) for x in alpha]
+        self.gamma_sum = [float(x) for x in gamma_sum]
+        self.m = [float(x) for x in m]
+        self.e = [float(x) for x in e]
+        self.stages = len(self.m)
+
+    @classmethod
+    def from_standard(cls, alpha_ij, gamma_ij, b, b_hat):
+        """From the standard form's coefficients (alpha_ij strictly lower, gamma_ij lower with the
+        method's gamma on the diagonal, weights b and embedded weights b_hat) by the transformation
+        u_i = sum_j gamma_ij k_j: a = alpha Gamma^-1, C = diag(1/gamma) - Gamma^-1, m = b Gamma^-1."""
+        A, G = np.asarray(alpha_ij, float), np.asarray(gamma_ij, float)
+        g = G[0, 0]
+        Gi = np.linalg.inv(G)
+        a = A @ Gi
+        C = np.diag(1.0 / np.diag(G)) - Gi
+        m, m_hat = np.asarray(b) @ Gi, np.asarray(b_hat) @ Gi
+        s = len(b)
+        G_sum = np.where(np.abs(G.sum(axis=1)) < 1e-14, 0.0, G.sum(axis=1))  # gamma_4 = 0 up to rounding
+        return cls(g, [a[i, :i] for i in range(s)], [C[i, :i] for i in range(s)], A.sum(axis=1), G_sum,
+                   m, m - m_hat)
 
 
-class Rodas3(diffrax.AbstractAdaptiveSolver):
-    """RODAS3 Rosenbrock method: order 3, L-stable, one Jacobian and one LU per step."""
+# RODAS3 (Sandu et al. 1997, Table 4; as in KPP's rosenbrock integrator), already in transformed form.
+RODAS3 = Tableau(
+    gamma=0.5,
+    a=[[], [0.0], [2.0, 0.0], [2.0, 0.0, 1.0]],
+    c=[[], [4.0], [1.0, -1.0], [1.0, -1.0, -8.0 / 3.0]],
+    alpha=[0.0, 0.0, 1.0, 1.0],
+    gamma_sum=[0.5, 1.5, 0.0, 0.0],
+    m=[2.0, 0.0, 1.0, 1.0],
+    e=[0.0, 0.0, 0.0, 1.0],
+)
+
+# ROS34PW2 (Rang & Angermann 2005, Table 2), from its standard-form coefficients.
+_G = 0.43586652150845900
+ROS34PW2 = Tableau.from_standard(
+    alpha_ij=[[0, 0, 0, 0],
+              [0.87173304301691801, 0, 0, 0],
+              [0.84457060015369423, -0.11299064236484185, 0, 0],
+              [0, 0, 1.0, 0]],
+    gamma_ij=[[_G, 0, 0, 0],
+              [-0.87173304301691801, _G, 0, 0],
+              [-0.90338057013044082, 0.054180672388095326, _G, 0],
+              [0.24212380706095346, -1.2232505839045147, 0.54526025533510214, _G]],
+    b=[0.24212380706095346, -1.2232505839045147, 1.54526025533510214, _G],
+    b_hat=[0.37810903145819369, -0.096042292212423178, 0.5, 0.21793326075422950],
+)
+
+
+class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
+    """A 4-stage Rosenbrock method given by ``tableau``; ``w_method`` says how it is differentiated."""
 
     term_structure: ClassVar = diffrax.AbstractTerm
     interpolation_cls: ClassVar = diffrax.ThirdOrderHermitePolynomialInterpolation
+    tableau: ClassVar[Tableau]
+    w_method: ClassVar[bool]
 
     def order(self, terms):
         return 3
@@ -45,43 +114,87 @@ class Rodas3(diffrax.AbstractAdaptiveSolver):
     def init(self, terms, t0, t1, y0, args):
         return None
 
+    def approximate_jacobian(self, jac):
+        """The matrix in W, given the exact Jacobian (a W-method would take any; tests perturb it)."""
+        return jac
+
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         del solver_state, made_jump
+        tb = self.tableau
         h = t1 - t0
         v0, unravel = ravel_pytree(y0)
+        n = v0.size
 
-        def f(t, v):
+        def f(t, v, args=args):
             return ravel_pytree(terms.vf(t, unravel(v), args))[0]
 
         f0 = f(t0, v0)
-        dfdt = jax.jvp(lambda t: f(t, v0), (t0,), (jnp.ones_like(t0),))[1]
-        # The stage solves with W = I/(h g) - J. Forward, one LU of the exact Jacobian serves all four.
-        # Differentiated, lax.custom_linear_solve goes through W's matrix-free form (x/(h g) - J x, a
-        # jvp of f): the exact derivative of the discrete step with one jvp-vjp per stage instead of
-        # the transpose of the whole jacfwd. (On this plant the measured gradient cost barely moved:
-        # the backward pass is dominated by per-op overhead of the transposed vector field.)
-        jac = jax.lax.stop_gradient(jax.jacfwd(lambda v: f(t0, v))(v0))
-        lu = jsl.lu_factor(jnp.eye(v0.size, dtype=v0.dtype) / (h * _GAMMA) - jac)
+        if self.w_method:
+            # W needs no tangents: the Jacobian and df/dt from one forward-mode pass (n + 1 tangents
+            # of (v, t)) on values cut off from differentiation.
+            t0_, v0_, args_ = jax.lax.stop_gradient((t0, v0, args))
+            vt = jnp.concatenate([v0_, jnp.zeros((1,), v0.dtype)])
+            jac_vt = jax.jacfwd(lambda x: f(t0_ + x[n], x[:n], args_))(vt)
+            jac, dfdt = self.approximate_jacobian(jac_vt[:, :n]), jac_vt[:, n]
+        else:
+            dfdt = jax.jvp(lambda t: f(t, v0), (t0,), (jnp.ones_like(t0),))[1]
+            jac = jax.lax.stop_gradient(self.approximate_jacobian(jax.jacfwd(lambda v: f(t0, v))(v0)))
+        lu = jsl.lu_factor(jnp.eye(n, dtype=v0.dtype) / (h * tb.gamma) - jac)
+        if self.w_method:
+            # W (and the df/dt column of the autonomised system's W) held fixed: the tangents are the
+            # W-method on the sensitivity equations, with this step's factorisation.
+            lu = jax.lax.stop_gradient(lu)
+            dfdt = jax.lax.stop_gradient(dfdt)
 
-        def matvec(x):
-            return x / (h * _GAMMA) - jax.jvp(lambda v: f(t0, v), (v0,), (x,))[1]
+            def solve(b):
+                return jsl.lu_solve(lu, b)
+        else:
+            def matvec(x):
+                return x / (h * tb.gamma) - jax.jvp(lambda v: f(t0, v), (v0,), (x,))[1]
 
-        def solve(b):
-            return jax.lax.custom_linear_solve(
-                matvec, b, solve=lambda _, r: jsl.lu_solve(lu, r), transpose_solve=lambda _, r: jsl.lu_solve(lu, r, trans=1)
-            )
+            def solve(b):
+                return jax.lax.custom_linear_solve(
+                    matvec, b, solve=lambda _, r: jsl.lu_solve(lu, r),
+                    transpose_solve=lambda _, r: jsl.lu_solve(lu, r, trans=1))
 
-        k1 = solve(f0 + h * 0.5 * dfdt)
-        k2 = solve(f0 + (4.0 / h) * k1 + h * 1.5 * dfdt)  # a_21 = 0: same point as stage 1
-        f3 = f(t0 + h, v0 + 2.0 * k1)
-        k3 = solve(f3 + (k1 - k2) / h)
-        f4 = f(t0 + h, v0 + 2.0 * k1 + k3)
-        k4 = solve(f4 + (k1 - k2 - (8.0 / 3.0) * k3) / h)
-        v1 = v0 + 2.0 * k1 + k3 + k4
+        # The stages as one loop (the field traced once): stage i sits at (t0 + alpha_i h,
+        # v0 + sum_j a_ij u_j); stage 0 at (t0, v0), whose f0 is known.
+        s = tb.stages
+        A = jnp.asarray(np.array([list(r) + [0.0] * (s - len(r)) for r in tb.a]), v0.dtype)
+        C = jnp.asarray(np.array([list(r) + [0.0] * (s - len(r)) for r in tb.c]), v0.dtype)
+        alpha = jnp.asarray(tb.alpha, v0.dtype)
+        gsum = jnp.asarray(tb.gamma_sum, v0.dtype)
+        reuse = jnp.asarray([i == 0 or (tb.alpha[i] == 0.0 and not any(tb.a[i])) for i in range(s)])
+        U0 = jnp.zeros((s, n), v0.dtype).at[0].set(solve(f0 + (h * tb.gamma_sum[0]) * dfdt))
+
+        def stage(U, i):
+            vi = v0 + A[i] @ U
+            fi = jnp.where(reuse[i], f0, f(t0 + alpha[i] * h, vi))
+            ui = solve(fi + (C[i] @ U) / h + (h * gsum[i]) * dfdt)
+            return U.at[i].set(ui), None
+
+        U, _ = jax.lax.scan(stage, U0, jnp.arange(1, s))
+        v1 = v0 + jnp.asarray(tb.m, v0.dtype) @ U
+        err = jnp.asarray(tb.e, v0.dtype) @ U
         f1 = f(t1, v1)
         y1 = unravel(v1)
         dense_info = dict(y0=y0, y1=y1, k0=unravel(h * f0), k1=unravel(h * f1))
-        return y1, unravel(k4), dense_info, None, diffrax.RESULTS.successful
+        return y1, unravel(err), dense_info, None, diffrax.RESULTS.successful
 
     def func(self, terms, t0, y0, args):
         return terms.vf(t0, y0, args)
+
+
+class Rodas3(_Rosenbrock):
+    """RODAS3 Rosenbrock method: order 3, L-stable; differentiated exactly through the discrete step."""
+
+    tableau: ClassVar[Tableau] = RODAS3
+    w_method: ClassVar[bool] = False
+
+
+class Ros34pw2(_Rosenbrock):
+    """ROS34PW2 Rosenbrock W-method: order 3 with any Jacobian approximation, L-stable, stiffly
+    accurate; differentiated as the W-method on the sensitivity equations (W held fixed)."""
+
+    tableau: ClassVar[Tableau] = ROS34PW2
+    w_method: ClassVar[bool] = True

@@ -28,7 +28,7 @@ import optimistix as optx
 from jax.flatten_util import ravel_pytree
 
 from fcsjax.physics.params import as_arrays
-from fcsjax.solve.rosenbrock import Rodas3
+from fcsjax.solve.rosenbrock import Rodas3, Ros34pw2
 from fcsjax.physics.signals import max_step
 from fcsjax.physics.system import ActiveActive
 
@@ -36,7 +36,7 @@ from fcsjax.physics.system import ActiveActive
 class SolverConfig(eqx.Module):
     """How a system is integrated (all static: changing one compiles anew)."""
 
-    solver: str = eqx.field(static=True, default="rodas3")
+    solver: str = eqx.field(static=True, default="ros34pw2")
     rtol: float = eqx.field(static=True, default=1e-6)
     atol: float = eqx.field(static=True, default=1e-6)  # on the O(1)-scaled state
     max_steps: int = eqx.field(static=True, default=20_000)
@@ -49,7 +49,7 @@ class SolverConfig(eqx.Module):
     adjoint: str = eqx.field(static=True, default="checkpoint")
 
     def make_solver(self):
-        solvers = {"rodas3": Rodas3, "kvaerno5": diffrax.Kvaerno5, "kvaerno4": diffrax.Kvaerno4, "kvaerno3": diffrax.Kvaerno3,
+        solvers = {"rodas3": Rodas3, "ros34pw2": Ros34pw2, "kvaerno5": diffrax.Kvaerno5, "kvaerno4": diffrax.Kvaerno4, "kvaerno3": diffrax.Kvaerno3,
                    "tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5}
         if self.solver not in solvers:
             raise ValueError(f"unknown solver {self.solver!r} (choose from {', '.join(solvers)})")
