@@ -111,10 +111,11 @@ def test_every_link_resolves(path):
 def test_the_two_setup_commands_and_ci():
     text = README.read_text()
     main_job = "python3 -m venv .venv && .venv/bin/pip install -e . && .venv/bin/fcsjax paper --out paper"
-    tests = "python3 -m venv .venv && .venv/bin/pip install -q -e '.[test]' && .venv/bin/python -m pytest -q"
+    # the bench extra (casadi) too, so that the peer benchmark's transcription test runs in CI
+    tests = "python3 -m venv .venv && .venv/bin/pip install -q -e '.[test,bench]' && .venv/bin/python -m pytest -q"
     assert main_job in text and tests in text
     ci = (ROOT / ".ci" / "run").read_text()
-    assert ".venv/bin/pip install -q -e '.[test]' && .venv/bin/python -m pytest -q" in ci
+    assert ".venv/bin/pip install -q -e '.[test,bench]' && .venv/bin/python -m pytest -q" in ci
 
 
 @pytest.mark.parametrize("where, text", COMMANDS, ids=[w for w, _ in COMMANDS])

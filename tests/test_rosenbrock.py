@@ -1,4 +1,4 @@
-"""The Rosenbrock solvers (fcsjax.solve.rosenbrock: Rodas3, and the W-method Ros34pw2, the default) on
+"""The Rosenbrock solvers (fcsjax.solve.rosenbrock: Rodas3, and the W-method Ros34pw2) on
 problems with known answers, each test for both:
 
 * order: on a linear stiff system y' = A y (exact solution expm(A t) y0) with constant steps the
@@ -14,6 +14,9 @@ problems with known answers, each test for both:
 Every solve is jitted with the step size as a traced argument, so that each problem compiles once.
 """
 
+import functools
+from typing import ClassVar
+
 import diffrax
 import jax
 import jax.numpy as jnp
@@ -23,12 +26,8 @@ import scipy.integrate
 import scipy.linalg
 
 import fcsjax  # noqa: F401  (enables float64)
-import functools
-from typing import ClassVar
-
 from fcsjax.solve.rosenbrock import Rodas3, Ros34pw2
 from fcsjax.solve.simulate import SolverConfig
-
 
 SOLVERS = [Rodas3(), Ros34pw2()]
 IDS = ["rodas3", "ros34pw2"]
@@ -345,8 +344,11 @@ def test_holding_w_fixed_needs_a_w_method():
 @per_solver
 def test_solver_declares_its_orders(solver):
     assert solver.order(None) == 3 and solver.error_order(None) == 3
-    assert isinstance(SolverConfig().make_solver(), Ros34pw2)  # the default
-    assert isinstance(SolverConfig(solver="rodas3").make_solver(), Rodas3)
+    # the default, "auto": Rodas3 to simulate, the W-method where forward-mode derivatives are taken
+    assert isinstance(SolverConfig().make_solver(), Rodas3)
+    assert isinstance(SolverConfig(adjoint="forward").make_solver(), Ros34pw2)
+    assert isinstance(SolverConfig(solver="rodas3", adjoint="forward").make_solver(), Rodas3)
+    assert isinstance(SolverConfig(solver="ros34pw2").make_solver(), Ros34pw2)
     with pytest.raises(ValueError, match="unknown solver"):
         SolverConfig(solver="euler").make_solver()
 

@@ -36,7 +36,11 @@ from fcsjax.physics.system import ActiveActive
 class SolverConfig(eqx.Module):
     """How a system is integrated (all static: changing one compiles anew)."""
 
-    solver: str = eqx.field(static=True, default="ros34pw2")
+    # "auto": Rodas3 to simulate; the W-method ROS34PW2 where forward-mode derivatives are taken
+    # (adjoint "forward", as the fits do). Measured (docs/model.md, Numerics): Rodas3 takes 40 % fewer
+    # steps in the sampled closed loop, whose every period starts at a jump in the current; ROS34PW2's
+    # derivatives cost about half of Rodas3's, with no second derivatives of the field to compile.
+    solver: str = eqx.field(static=True, default="auto")
     rtol: float = eqx.field(static=True, default=1e-6)
     atol: float = eqx.field(static=True, default=1e-6)  # on the O(1)-scaled state
     max_steps: int = eqx.field(static=True, default=20_000)
@@ -51,9 +55,12 @@ class SolverConfig(eqx.Module):
     def make_solver(self):
         solvers = {"rodas3": Rodas3, "ros34pw2": Ros34pw2, "kvaerno5": diffrax.Kvaerno5, "kvaerno4": diffrax.Kvaerno4, "kvaerno3": diffrax.Kvaerno3,
                    "tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5}
-        if self.solver not in solvers:
-            raise ValueError(f"unknown solver {self.solver!r} (choose from {', '.join(solvers)})")
-        return solvers[self.solver]()
+        name = self.solver
+        if name == "auto":
+            name = "ros34pw2" if self.adjoint == "forward" else "rodas3"
+        if name not in solvers:
+            raise ValueError(f"unknown solver {self.solver!r} (choose from auto, {', '.join(solvers)})")
+        return solvers[name]()
 
 
 class Trajectory(eqx.Module):
