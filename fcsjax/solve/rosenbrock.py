@@ -12,7 +12,8 @@ Both are 4-stage methods of order 3 with an embedded order-2 solution, stiffly a
 written in the transformed form of Hairer & Wanner (Solving ODEs II, IV.7), with W = I/(h g) - J:
     W u_i = f(t + alpha_i h, y + sum_j a_ij u_j) + sum_j (c_ij / h) u_j + h gamma_i df/dt,
     y1 = y + sum_i m_i u_i,   error estimate = sum_i e_i u_i.
-Dense output between steps is the cubic Hermite interpolant through (y0, f0) and (y1, f1).
+Dense output between steps is the cubic Hermite interpolant through (y0, f0) and (y1, f1). The stages
+run unrolled (Rodas3) or as one ``lax.scan`` (ROS34PW2), whichever measured cheaper for its use.
 
 - :class:`Rodas3` (Sandu et al., Atmos. Environ. 31 (1997) 3459, Table 4): a Rosenbrock method, third
   order only with the exact Jacobian. Differentiated, the linear solves go through
@@ -104,6 +105,9 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
     interpolation_cls: ClassVar = diffrax.ThirdOrderHermitePolynomialInterpolation
     tableau: ClassVar[Tableau]
     w_method: ClassVar[bool]
+    # Measured (2026-12-15): unrolled, Rodas3's forward step is ~20 % cheaper on the 30-state plant and
+    # its reverse mode much cheaper; in a scan, the W-method's forward-mode Jacobian is ~15 % cheaper.
+    scan_stages: ClassVar[bool]
 
     def order(self, terms):
         return 3
@@ -157,23 +161,35 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
                     matvec, b, solve=lambda _, r: jsl.lu_solve(lu, r),
                     transpose_solve=lambda _, r: jsl.lu_solve(lu, r, trans=1))
 
-        # The stages as one loop (the field traced once): stage i sits at (t0 + alpha_i h,
-        # v0 + sum_j a_ij u_j); stage 0 at (t0, v0), whose f0 is known.
         s = tb.stages
-        A = jnp.asarray(np.array([list(r) + [0.0] * (s - len(r)) for r in tb.a]), v0.dtype)
-        C = jnp.asarray(np.array([list(r) + [0.0] * (s - len(r)) for r in tb.c]), v0.dtype)
-        alpha = jnp.asarray(tb.alpha, v0.dtype)
-        gsum = jnp.asarray(tb.gamma_sum, v0.dtype)
-        reuse = jnp.asarray([i == 0 or (tb.alpha[i] == 0.0 and not any(tb.a[i])) for i in range(s)])
-        U0 = jnp.zeros((s, n), v0.dtype).at[0].set(solve(f0 + (h * tb.gamma_sum[0]) * dfdt))
+        if self.scan_stages:
+            # The stages as one loop, the field traced once: stage i sits at (t0 + alpha_i h,
+            # v0 + sum_j a_ij u_j); stage 0 at (t0, v0), whose f0 is known.
+            A = jnp.asarray(np.array([list(r) + [0.0] * (s - len(r)) for r in tb.a]), v0.dtype)
+            C = jnp.asarray(np.array([list(r) + [0.0] * (s - len(r)) for r in tb.c]), v0.dtype)
+            alpha = jnp.asarray(tb.alpha, v0.dtype)
+            gsum = jnp.asarray(tb.gamma_sum, v0.dtype)
+            U0 = jnp.zeros((s, n), v0.dtype).at[0].set(solve(f0 + (h * tb.gamma_sum[0]) * dfdt))
 
-        def stage(U, i):
-            vi = v0 + A[i] @ U
-            fi = jnp.where(reuse[i], f0, f(t0 + alpha[i] * h, vi))
-            ui = solve(fi + (C[i] @ U) / h + (h * gsum[i]) * dfdt)
-            return U.at[i].set(ui), None
+            def stage(U, i):
+                fi = f(t0 + alpha[i] * h, v0 + A[i] @ U)
+                return U.at[i].set(solve(fi + (C[i] @ U) / h + (h * gsum[i]) * dfdt)), None
 
-        U, _ = jax.lax.scan(stage, U0, jnp.arange(1, s))
+            U, _ = jax.lax.scan(stage, U0, jnp.arange(1, s))
+        else:
+            # Unrolled, each stage with only its nonzero coefficients, and f0 reused where a stage
+            # sits at (t0, v0).
+            us = []
+            for i in range(s):
+                if i == 0 or (tb.alpha[i] == 0.0 and not any(tb.a[i])):
+                    fi = f0
+                else:
+                    fi = f(t0 + tb.alpha[i] * h, v0 + sum(a * u for a, u in zip(tb.a[i], us) if a != 0.0))
+                rhs = fi + sum((c / h) * u for c, u in zip(tb.c[i], us) if c != 0.0)
+                if tb.gamma_sum[i] != 0.0:
+                    rhs = rhs + (h * tb.gamma_sum[i]) * dfdt
+                us.append(solve(rhs))
+            U = jnp.stack(us)
         v1 = v0 + jnp.asarray(tb.m, v0.dtype) @ U
         err = jnp.asarray(tb.e, v0.dtype) @ U
         f1 = f(t1, v1)
@@ -190,6 +206,7 @@ class Rodas3(_Rosenbrock):
 
     tableau: ClassVar[Tableau] = RODAS3
     w_method: ClassVar[bool] = False
+    scan_stages: ClassVar[bool] = False
 
 
 class Ros34pw2(_Rosenbrock):
@@ -198,3 +215,4 @@ class Ros34pw2(_Rosenbrock):
 
     tableau: ClassVar[Tableau] = ROS34PW2
     w_method: ClassVar[bool] = True
+    scan_stages: ClassVar[bool] = True
