@@ -66,7 +66,6 @@ import itertools
 import json
 import os
 import platform
-import statistics
 import subprocess
 import sys
 import time
@@ -77,6 +76,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.extend.core import Literal
 from jax.flatten_util import ravel_pytree
+from run import _timed  # benchmarks/run.py, beside this file: the median wall time of a call
 
 import fcsjax  # noqa: F401  (64-bit floats)
 from fcsjax.physics import units
@@ -92,16 +92,6 @@ TIGHT_TOL = 1e-10
 # CVODES tolerances tried for the equal-accuracy figure, loosest first.
 LADDER = (1e-4, 3e-5, 1e-5, 3e-6, 1e-6, 3e-7, 1e-7, 3e-8, 1e-8, 3e-9, 1e-9)
 MAX_NUM_STEPS = 1_000_000  # CVODES's budget per output interval: never the limit here
-
-
-def _timed(fn, repeats=5):
-    """Median wall time of ``fn()`` (JAX results waited for; CasADi calls are synchronous)."""
-    out = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn())
-        out.append(time.perf_counter() - t)
-    return statistics.median(out)
 
 
 # --------------------------------------------------------------------------------------------------
