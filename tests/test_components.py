@@ -327,13 +327,15 @@ def test_supply_line_constants_by_hand():
     # Hagen-Poiseuille: the laminar loss is linear in the flow, 128 mu L / (pi D^4) per unit flow.
     r = 128 * fl.viscosity * s.line_length / (math.pi * s.line_diameter**4)
     assert float(supply.line_resistance(s, fl)) == pytest.approx(r, rel=1e-12)
-    # Inertance rho L / A over that resistance.
-    inertance = fl.density * s.line_length / (math.pi * s.line_diameter**2 / 4)
-    assert float(supply.inertia_time_constant(s, fl)) == pytest.approx(inertance / r, rel=1e-12)
-    # Steady state of the low-pass is the static pressure.
+    # The pressure line's steady state is the static pressure (eq. 1-4), exactly.
+    from fcsjax.physics.components import line
+
     q = 2e-4
+    k = supply.pressure_line(s, fl)
+    p_pump = float(supply.pump_pressure(s, fl, q, s.pressure))
+    x = line.steady_state(k, p_pump, q)
     ps = float(supply.static_pressure(s, fl, q, s.pressure))
-    assert float(supply.pressure_rate(s, fl, ps, q, s.pressure)) == pytest.approx(0.0, abs=1e-6)
+    assert float(line.port_pressure(k, x, p_pump)) == pytest.approx(ps, rel=1e-12)
 
 
 @pytest.mark.parametrize("lpm", [0.0, 0.01, 5.0, -1.0])

@@ -34,6 +34,7 @@ import fcsjax
 from fcsjax import Rig, RigInputs, RigParams, Step, simulate
 from fcsjax.physics.components import cylinder as cyl
 from fcsjax.physics.components import ehsv as ehsv_mod
+from fcsjax.physics.components import line
 from fcsjax.physics.params import Actuator, as_arrays, replace
 from fcsjax.physics.system import ActuatorState, Drive, Load, actuator_rates
 
@@ -301,16 +302,19 @@ def test_null_steady_state_whole_actuator(null_run):
         q_pt = orifice(float(a.ehsv.cd), float(a.ehsv.pilot_leak_area), p_in - p_r, rho, dpt)
         q_into = 2 * lands.q(lands.a_pa, p_in - p_c)
         q_outof = 2 * lands.q(lands.a_at, p_c - p_r)
-        q_ret = check_flow(a.return_check, p_r - float(sup.return_pressure), rho, dpt)
+        # The return line's steady state: its port sits above the system return by its laminar loss.
+        q_back = q_outof + q_pt
+        r_ret = 128 * mu * float(sup.return_line_length) / (np.pi * float(sup.return_line_diameter) ** 4)
+        q_ret = check_flow(a.return_check, p_r - (float(sup.return_pressure) + r_ret * q_back), rho, dpt)
         net_a, _ = lands.chamber_flows(p_in, p_r, p_c, p_c)
         scale = 1e6  # m^3/s -> cm^3/s
         return [(p_s - static_supply(q_s)) / 1e6, (q_s - q_pt - q_into) * scale,
-                (q_outof + q_pt - q_ret) * scale, net_a * scale]
+                (q_back - q_ret) * scale, net_a * scale]
 
     guess = np.array([float(sup.pressure), float(sup.pressure) - 5 * PSI, float(sup.return_pressure) + 105 * PSI,
                       0.5 * float(sup.pressure)]) / 1e6
     p_s, p_in, p_r, p_c = solve(residual, guess) * 1e6
-    assert float(s.p_supply) == pytest.approx(p_s, rel=1e-7)
+    assert float(out["p_supply_1"][0]) == pytest.approx(p_s, rel=1e-7)
     assert float(s.p_inlet) == pytest.approx(p_in, rel=1e-7)
     assert float(s.p_return) == pytest.approx(p_r, rel=1e-6)
     assert float(s.p_a) == pytest.approx(p_c, rel=1e-6)
@@ -408,15 +412,24 @@ def test_stall_force(stall_run):
     assert bool(tr.ok) and bool(tr.equilibrium_ok)
     a = p.actuator
     ap = float(a.cylinder.piston_area)
+    c, beta = a.cylinder, float(a.fluid.bulk_modulus)
+    # The valve's opening stops the pressure line's flow at once: the surge (water hammer) rings in
+    # the line's first mode (52 Hz, damping ratio about 0.03) for a few tenths of a second, and the
+    # chambers' compressibility V / beta dp/dt (about 1e-4 of the force) takes its share; dp/dt from
+    # central differences of the simulated pressures.
+    dpa, dpb = np.gradient(out["p_a_1"], ts), np.gradient(out["p_b_1"], ts)
     idx = np.flatnonzero(ts >= 0.1)
     for k in idx[::20]:
         p_in, p_r, x_v, mode = out["p_inlet_1"][k], out["p_return_1"][k], out["xv_1"][k], out["mode_1"][k]
         lands = Lands(a, x_v, mode)
         v = out["vp_1"][k]
+        x = out["xp_1"][k]
+        cap_a = (float(c.dead_volume_a) + ap * (float(c.half_stroke) + x)) / beta
+        cap_b = (float(c.dead_volume_b) + ap * (float(c.half_stroke) - x)) / beta
 
         def residual(u):
             net_a, net_b = lands.chamber_flows(p_in, p_r, u[0] * 1e6, u[1] * 1e6)
-            return [(net_a - ap * v) * 1e6, (net_b + ap * v) * 1e6]
+            return [(net_a - ap * v - cap_a * dpa[k]) * 1e6, (net_b + ap * v - cap_b * dpb[k]) * 1e6]
 
         sol = solve(residual, [p_in / 1e6 - 0.1, p_r / 1e6 + 0.1])
         f_pred = ap * (sol[0] - sol[1]) * 1e6
@@ -426,7 +439,10 @@ def test_stall_force(stall_run):
         assert 0.0 < (f_ideal - f_sim) / f_ideal < 5e-3  # leakage correction, ~0.2 %
         # The lug carries it all (the piston is at rest).
         assert out["force_1"][k] == pytest.approx(f_sim, rel=1e-4)
-    assert np.max(np.abs(out["vp_1"][idx])) < 1e-4
+    # At rest but for the ringing: the lug stretches with the force's swing, at the line's 52 Hz.
+    swing = 0.5 * ap * np.ptp((out["p_a_1"] - out["p_b_1"])[idx])
+    bound = 2 * np.pi * 52.0 * swing / float(a.attachment.lug_stiffness)
+    assert np.max(np.abs(out["vp_1"][idx])) < 1.5 * bound
 
 
 # --------------------------------------------------------------------------------------------------
@@ -438,8 +454,9 @@ def _random_states(rng, a: Actuator, n):
     ps = float(a.supply.pressure)
     u = lambda lo, hi: jnp.asarray(rng.uniform(lo, hi, n))  # noqa: E731
     e, c = a.ehsv, a.cylinder
+    lines = lambda: jnp.asarray(rng.uniform(-1.0, 1.0, (n, 3, line.N_MODES + 1))) * jnp.array([ps, 1e-4, 1e-4])[:, None]  # noqa: E731
     return ActuatorState(
-        p_supply=u(0.0, 1.05 * ps), p_inlet=u(0.0, 1.05 * ps), p_return=u(0.0, 0.2 * ps),
+        supply_line=lines(), return_line=lines(), p_inlet=u(0.0, 1.05 * ps), p_return=u(0.0, 0.2 * ps),
         v_reservoir=u(0.0, float(a.reservoir.capacity)), p_a=u(0.0, ps), p_b=u(0.0, ps),
         x_p=u(-0.99 * float(c.half_stroke), 0.99 * float(c.half_stroke)), v_p=u(-0.2, 0.2),
         theta=u(-1e-3, 1e-3), omega=u(-1.0, 1.0), x_v=u(-float(e.spool_stroke), float(e.spool_stroke)),

@@ -61,12 +61,15 @@ class Fluid(eqx.Module):
 
 
 class Supply(eqx.Module):
-    """Hydraulic system: fixed-pressure pump (eq. 1), laminar line loss (eq. 2-4), fluid inertia."""
+    """Hydraulic system: fixed-pressure pump (eq. 1), pressure and return lines (eq. 2-4, transit time)."""
 
     pressure: float = param(3000 * units.PSI, "Pa", "pump stagnation pressure, 3000 psi system", lo=0.0)
     return_pressure: float = param(50 * units.PSI, "Pa", "aircraft return line, typ. 50 psi", lo=0.0, strict=False)
     line_diameter: float = param(7.9e-3, "m", "7.9 mm bore: 9.5 mm (3/8 in) tube with 0.8 mm (0.032 in) wall", lo=0.0)
     line_length: float = param(6.0, "m", "pressure line from the system manifold to the actuator", lo=0.0)
+    return_line_diameter: float = param(
+        10.9e-3, "m", "10.9 mm bore: 12.7 mm (1/2 in) tube with 0.9 mm (0.035 in) wall", lo=0.0)
+    return_line_length: float = param(6.0, "m", "return line from the actuator to the system manifold", lo=0.0)
     loss_time: float = param(0.02, "s", "decay time of the pump pressure when the system is lost", lo=0.0)
 
 

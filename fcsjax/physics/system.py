@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from fcsjax.physics.smooth import orifice_flow, ramp, series_area
-from fcsjax.physics.components import check_valves, cylinder, ehsv, fluid, mode_valve, reservoir, supply, surface
+from fcsjax.physics.components import check_valves, cylinder, ehsv, fluid, line, mode_valve, reservoir, supply, surface
 from fcsjax.physics.params import Actuator, Params, param, stack
 from fcsjax.physics.signals import Constant, Failures, Signal
 
@@ -25,7 +25,8 @@ from fcsjax.physics.signals import Constant, Failures, Signal
 class ActuatorState(eqx.Module):
     """State of one actuator (SI). Pressures are gauge."""
 
-    p_supply: jax.Array  # Pa, hydraulic system pressure at the actuator's inlet port
+    supply_line: jax.Array  # (3, M + 1): the pressure line's modal states (components/line.py)
+    return_line: jax.Array  # (3, M + 1): the return line's
     p_inlet: jax.Array  # Pa, line between inlet check valve and EHSV P port
     p_return: jax.Array  # Pa, line between EHSV T port and return check valve
     v_reservoir: jax.Array  # m^3, fluid stored in the compensator
@@ -67,9 +68,13 @@ def actuator_rates(a: Actuator, s: ActuatorState, d: Drive, x_att, v_att):
     fl = a.fluid
     rho, dpt = fl.density, fl.laminar_transition
 
-    # Hydraulic system and inlet check valve (eq. 1-5).
-    q_supply = check_valves.flow(a.inlet_check, fl, s.p_supply, s.p_inlet)
-    dp_supply = supply.pressure_rate(a.supply, fl, s.p_supply, q_supply, d.stagnation)
+    # Hydraulic system (eq. 1-4): the pump's constant stagnation pressure less the dynamic head at the
+    # line's pump end, the pressure line to the actuator's port, and the inlet check valve (eq. 5).
+    ks, kr = supply.pressure_line(a.supply, fl, s.supply_line), supply.return_line(a.supply, fl, s.return_line)
+    p_pump = supply.pump_pressure(a.supply, fl, line.source_flow(ks, s.supply_line), d.stagnation)
+    p_port = line.port_pressure(ks, s.supply_line, p_pump)
+    q_supply = check_valves.flow(a.inlet_check, fl, p_port, s.p_inlet)
+    d_supply_line = line.rates(ks, s.supply_line, p_pump, q_supply)
 
     # Mode select valve: in series with the EHSV's control ports, or interconnecting the chambers.
     m_target = mode_valve.target(a.mode_valve, d.solenoid, s.p_inlet, s.p_return)
@@ -90,7 +95,9 @@ def actuator_rates(a: Actuator, s: ActuatorState, d: Drive, x_att, v_att):
     dx_v, dv_v, dp_pilot = ehsv.pilot_rates(e, fl, s.theta, s.x_v, s.v_v, s.p_pilot, s.p_inlet - s.p_return, d.jam)
 
     # Return side: check valve to the system's return, anti-cavitation valves, compensator.
-    q_return = check_valves.flow(a.return_check, fl, s.p_return, a.supply.return_pressure)
+    p_return_port = line.port_pressure(kr, s.return_line, a.supply.return_pressure)
+    q_return = check_valves.flow(a.return_check, fl, s.p_return, p_return_port)
+    d_return_line = line.rates(kr, s.return_line, a.supply.return_pressure, -q_return)
     q_ac_a = check_valves.flow(a.anticavitation, fl, s.p_return, s.p_a)
     q_ac_b = check_valves.flow(a.anticavitation, fl, s.p_return, s.p_b)
     q_res = reservoir.flow(a.reservoir, s.p_return, s.v_reservoir)
@@ -119,16 +126,16 @@ def actuator_rates(a: Actuator, s: ActuatorState, d: Drive, x_att, v_att):
     dv_p = cylinder.piston_force(c, s.p_a, s.p_b, s.x_p, s.v_p, f_lug) / c.piston_mass
 
     rates = ActuatorState(
-        p_supply=dp_supply, p_inlet=dp_inlet, p_return=dp_return, v_reservoir=q_res, p_a=dp_a, p_b=dp_b,
+        supply_line=d_supply_line, return_line=d_return_line, p_inlet=dp_inlet, p_return=dp_return, v_reservoir=q_res, p_a=dp_a, p_b=dp_b,
         x_p=s.v_p, v_p=dv_p, theta=dtheta, omega=domega, x_v=dx_v, v_v=dv_v, p_pilot=dp_pilot,
         mode=mode_valve.rate(a.mode_valve, s.mode, m_target),
     )
-    aux = dict(force=f_lug, q_supply=q_supply, q_return=q_return, q_external=q_ep_a + q_ep_b,
+    aux = dict(force=f_lug, p_supply=p_port, q_supply=q_supply, q_return=q_return, q_external=q_ep_a + q_ep_b,
                q_internal=q_ip, q_anticavitation=q_ac_a + q_ac_b, q_interconnect=q_inter)
     return rates, aux
 
 
-def actuator_scales(a: Actuator) -> ActuatorState:
+def actuator_scales(a: Actuator, n_modes: int = line.N_MODES) -> ActuatorState:
     """Reference magnitude of each state, so that the solver sees an O(1) state."""
     e = a.ehsv
     rb = e.flapper_length + e.feedback_length
@@ -136,14 +143,16 @@ def actuator_scales(a: Actuator) -> ActuatorState:
     w_arm = jnp.sqrt(e.feedback_spring * rb**2 / e.armature_inertia)
     p = a.supply.pressure
     one = jnp.ones_like(p)
+    flow = 0.1 * a.cylinder.piston_area  # m^3/s: the ram at 0.1 m/s
     return jax.lax.stop_gradient(ActuatorState(
-        p_supply=p, p_inlet=p, p_return=p, v_reservoir=a.reservoir.capacity, p_a=p, p_b=p,
+        supply_line=line.scales(supply.pressure_line(a.supply, a.fluid, n_modes=n_modes), p, flow),
+        return_line=line.scales(supply.return_line(a.supply, a.fluid, n_modes=n_modes), p, flow), p_inlet=p, p_return=p, v_reservoir=a.reservoir.capacity, p_a=p, p_b=p,
         x_p=a.cylinder.half_stroke, v_p=2.0 * a.cylinder.half_stroke * one, theta=theta_ref, omega=theta_ref * w_arm,
         x_v=e.spool_stroke, v_v=250.0 * e.spool_stroke, p_pilot=0.1 * p, mode=one,
     ))
 
 
-def actuator_guess(a: Actuator, d: Drive, x_att) -> ActuatorState:
+def actuator_guess(a: Actuator, d: Drive, x_att, n_modes: int = line.N_MODES) -> ActuatorState:
     """A state near the powered equilibrium at null: the starting point of the equilibrium solve."""
     p_s = d.stagnation
     ic, rc = a.inlet_check, a.return_check
@@ -156,7 +165,9 @@ def actuator_guess(a: Actuator, d: Drive, x_att) -> ActuatorState:
     x_v = jnp.clip(ehsv.static_gain(a.ehsv) * (d.current + a.ehsv.null_bias), -a.ehsv.spool_stroke, a.ehsv.spool_stroke)
     zero = jnp.zeros_like(p_s)
     return ActuatorState(
-        p_supply=p_s, p_inlet=p_in, p_return=p_r, v_reservoir=frac * r.capacity, p_a=p_mid, p_b=p_mid,
+        supply_line=line.steady_state(supply.pressure_line(a.supply, a.fluid, n_modes=n_modes), p_s),
+        return_line=line.steady_state(supply.return_line(a.supply, a.fluid, n_modes=n_modes), a.supply.return_pressure),
+        p_inlet=p_in, p_return=p_r, v_reservoir=frac * r.capacity, p_a=p_mid, p_b=p_mid,
         x_p=x_att + zero, v_p=zero, theta=zero, omega=zero, x_v=x_v, v_v=zero, p_pilot=zero,
         mode=mode_valve.target(a.mode_valve, d.solenoid, p_s, p_r),
     )
@@ -192,7 +203,13 @@ class PlantInputs(eqx.Module):
 
 
 class ActiveActive(eqx.Module):
-    """Two actuators, each with its own hydraulic system, driving one surface in parallel."""
+    """Two actuators, each with its own hydraulic system, driving one surface in parallel.
+
+    ``line_modes``: quarter-wave modes of each pressure and return line (plus a tail mode; 3 states
+    each), :data:`fcsjax.physics.components.line.N_MODES` by default.
+    """
+
+    line_modes: int = eqx.field(static=True, default=line.N_MODES)
 
     def drives(self, t, params: Params, inputs: PlantInputs) -> Drive:
         ds = [drive(a, inputs.failures, k, t, inputs.current[k](t))
@@ -214,12 +231,13 @@ class ActiveActive(eqx.Module):
 
     def scales(self, params: Params) -> State:
         acts = stack([params.actuator_1, params.actuator_2])
-        return State(jax.vmap(actuator_scales)(acts), SurfaceState(jnp.asarray(0.5), jnp.asarray(1.0)))
+        scales = jax.vmap(lambda a: actuator_scales(a, self.line_modes))(acts)
+        return State(scales, SurfaceState(jnp.asarray(0.5), jnp.asarray(1.0)))
 
     def guess(self, t, params: Params, inputs: PlantInputs) -> State:
         acts = stack([params.actuator_1, params.actuator_2])
         x_att, _ = jax.vmap(surface.attachment_motion, (0, None, None))(acts.attachment, 0.0, 0.0)
-        a = jax.vmap(actuator_guess)(acts, self.drives(t, params, inputs), x_att)
+        a = jax.vmap(lambda a, d, x: actuator_guess(a, d, x, self.line_modes))(acts, self.drives(t, params, inputs), x_att)
         return State(a, SurfaceState(jnp.asarray(0.0), jnp.asarray(0.0)))
 
     def outputs(self, t, y: State, params: Params, inputs: PlantInputs) -> dict:
@@ -228,7 +246,7 @@ class ActiveActive(eqx.Module):
         d = self.drives(t, params, inputs)
         out = {"theta_s": y.surface.theta, "omega_s": y.surface.omega, "hinge_moment": hm,
                "force_fight": 0.5 * (aux["force"][0] - aux["force"][1])}
-        per = dict(current=d.current, xp=s.x_p, vp=s.v_p, xv=s.x_v, p_a=s.p_a, p_b=s.p_b, p_supply=s.p_supply,
+        per = dict(current=d.current, xp=s.x_p, vp=s.v_p, xv=s.x_v, p_a=s.p_a, p_b=s.p_b, p_supply=aux["p_supply"],
                    p_inlet=s.p_inlet, p_return=s.p_return, q_supply=aux["q_supply"], q_return=aux["q_return"],
                    force=aux["force"], mode=s.mode)
         for name, v in per.items():
@@ -275,7 +293,10 @@ class RigInputs(eqx.Module):
 
 
 class Rig(eqx.Module):
-    """One actuator with its hydraulic system driving a mass/spring load on a test rig."""
+    """One actuator with its hydraulic system driving a mass/spring load on a test rig (``line_modes``
+    as :class:`ActiveActive`'s)."""
+
+    line_modes: int = eqx.field(static=True, default=line.N_MODES)
 
     def _parts(self, t, y: RigState, params: RigParams, inputs: RigInputs):
         a = params.actuator
@@ -290,18 +311,19 @@ class Rig(eqx.Module):
         return self._parts(t, y, params, inputs)[0]
 
     def scales(self, params: RigParams) -> RigState:
-        a = actuator_scales(params.actuator)
+        a = actuator_scales(params.actuator, self.line_modes)
         return RigState(a, a.x_p, a.v_p)
 
     def guess(self, t, params: RigParams, inputs: RigInputs) -> RigState:
         d = drive(params.actuator, inputs.failures, 0, t, inputs.current(t))
-        return RigState(actuator_guess(params.actuator, d, jnp.asarray(0.0)), jnp.asarray(0.0), jnp.asarray(0.0))
+        guess = actuator_guess(params.actuator, d, jnp.asarray(0.0), self.line_modes)
+        return RigState(guess, jnp.asarray(0.0), jnp.asarray(0.0))
 
     def outputs(self, t, y: RigState, params: RigParams, inputs: RigInputs) -> dict:
         _, aux, d, f_ext = self._parts(t, y, params, inputs)
         s = y.actuator
         return dict(current_1=d.current, xp_1=s.x_p, vp_1=s.v_p, xv_1=s.x_v, p_a_1=s.p_a, p_b_1=s.p_b,
-                    p_supply_1=s.p_supply, p_inlet_1=s.p_inlet, p_return_1=s.p_return, q_supply_1=aux["q_supply"],
+                    p_supply_1=aux["p_supply"], p_inlet_1=s.p_inlet, p_return_1=s.p_return, q_supply_1=aux["q_supply"],
                     q_return_1=aux["q_return"], force_1=aux["force"], mode_1=s.mode, x_load=y.x_load,
                     external_force=f_ext)
 
