@@ -161,3 +161,34 @@ def test_differentiable_in_the_bulk_modulus():
     g = float(jax.jacfwd(zin_at_50)(BETA))
     fd = (float(zin_at_50(BETA * 1.0001)) - float(zin_at_50(BETA * 0.9999))) / (BETA * 2e-4)
     assert g == pytest.approx(fd, rel=1e-4)
+
+
+def test_a_vapour_cavity_floors_the_port_after_the_source_is_lost():
+    """The source drops from 3000 psi to 0 while the port draws its steady flow and then nothing (the
+    inlet check valve shutting): the linear line's port swings far below vacuum, and with the cavity's
+    flow it stays within 0.2 % of the 20 MPa drop of the vapour pressure (the cavity's conductance is
+    1000 wave admittances); above the floor the cavity lets in nothing."""
+    from scipy.integrate import solve_ivp
+
+    fl = Fluid()
+    floor = -float(fl.atmospheric_pressure) + 1e3
+    k = line.coefficients(L, D, RHO, MU, BETA)
+    q0 = 2e-4
+    x0 = np.asarray(line.steady_state(k, 2e7, q0)).reshape(-1)
+
+    def run(cavity):
+        def f(t, x):
+            s = jnp.asarray(x).reshape(3, -1)
+            q = q0 * max(0.0, 1.0 - t / 2e-3)
+            q_cav = line.cavity_flow(k, line.port_pressure(k, s, 0.0), floor) if cavity else 0.0
+            return np.asarray(line.rates(k, s, 0.0, q - q_cav)).reshape(-1)
+
+        sol = solve_ivp(f, (0.0, 0.1), x0, method="Radau", rtol=1e-8, atol=1e-6 * np.abs(x0).max(),
+                        t_eval=np.linspace(0.0, 0.1, 2001))
+        assert sol.success
+        return np.array([float(line.port_pressure(k, jnp.asarray(x).reshape(3, -1), 0.0)) for x in sol.y.T])
+
+    assert run(False).min() < floor - 5e6  # the linear line alone: tens of bar below vacuum
+    assert run(True).min() > floor - 0.002 * 2e7
+    assert float(line.cavity_flow(k, floor + 1.0, floor)) == 0.0
+    assert float(line.cavity_flow(k, 2e7, floor)) == 0.0

@@ -74,7 +74,8 @@ def actuator_rates(a: Actuator, s: ActuatorState, d: Drive, x_att, v_att):
     p_pump = supply.pump_pressure(a.supply, fl, line.source_flow(ks, s.supply_line), d.stagnation)
     p_port = line.port_pressure(ks, s.supply_line, p_pump)
     q_supply = check_valves.flow(a.inlet_check, fl, p_port, s.p_inlet)
-    d_supply_line = line.rates(ks, s.supply_line, p_pump, q_supply)
+    p_vapour = fluid.vapour_pressure(fl)
+    d_supply_line = line.rates(ks, s.supply_line, p_pump, q_supply - line.cavity_flow(ks, p_port, p_vapour))
 
     # Mode select valve: in series with the EHSV's control ports, or interconnecting the chambers.
     m_target = mode_valve.target(a.mode_valve, d.solenoid, s.p_inlet, s.p_return)
@@ -97,7 +98,8 @@ def actuator_rates(a: Actuator, s: ActuatorState, d: Drive, x_att, v_att):
     # Return side: check valve to the system's return, anti-cavitation valves, compensator.
     p_return_port = line.port_pressure(kr, s.return_line, a.supply.return_pressure)
     q_return = check_valves.flow(a.return_check, fl, s.p_return, p_return_port)
-    d_return_line = line.rates(kr, s.return_line, a.supply.return_pressure, -q_return)
+    d_return_line = line.rates(kr, s.return_line, a.supply.return_pressure,
+                               -q_return - line.cavity_flow(kr, p_return_port, p_vapour))
     q_ac_a = check_valves.flow(a.anticavitation, fl, s.p_return, s.p_a)
     q_ac_b = check_valves.flow(a.anticavitation, fl, s.p_return, s.p_b)
     q_res = reservoir.flow(a.reservoir, s.p_return, s.v_reservoir)
@@ -126,7 +128,8 @@ def actuator_rates(a: Actuator, s: ActuatorState, d: Drive, x_att, v_att):
     dv_p = cylinder.piston_force(c, s.p_a, s.p_b, s.x_p, s.v_p, f_lug) / c.piston_mass
 
     rates = ActuatorState(
-        supply_line=d_supply_line, return_line=d_return_line, p_inlet=dp_inlet, p_return=dp_return, v_reservoir=q_res, p_a=dp_a, p_b=dp_b,
+        supply_line=d_supply_line, return_line=d_return_line, p_inlet=dp_inlet, p_return=dp_return,
+        v_reservoir=q_res, p_a=dp_a, p_b=dp_b,
         x_p=s.v_p, v_p=dv_p, theta=dtheta, omega=domega, x_v=dx_v, v_v=dv_v, p_pilot=dp_pilot,
         mode=mode_valve.rate(a.mode_valve, s.mode, m_target),
     )
@@ -146,7 +149,8 @@ def actuator_scales(a: Actuator, n_modes: int = line.N_MODES) -> ActuatorState:
     flow = 0.1 * a.cylinder.piston_area  # m^3/s: the ram at 0.1 m/s
     return jax.lax.stop_gradient(ActuatorState(
         supply_line=line.scales(supply.pressure_line(a.supply, a.fluid, n_modes=n_modes), p, flow),
-        return_line=line.scales(supply.return_line(a.supply, a.fluid, n_modes=n_modes), p, flow), p_inlet=p, p_return=p, v_reservoir=a.reservoir.capacity, p_a=p, p_b=p,
+        return_line=line.scales(supply.return_line(a.supply, a.fluid, n_modes=n_modes), p, flow),
+        p_inlet=p, p_return=p, v_reservoir=a.reservoir.capacity, p_a=p, p_b=p,
         x_p=a.cylinder.half_stroke, v_p=2.0 * a.cylinder.half_stroke * one, theta=theta_ref, omega=theta_ref * w_arm,
         x_v=e.spool_stroke, v_v=250.0 * e.spool_stroke, p_pilot=0.1 * p, mode=one,
     ))

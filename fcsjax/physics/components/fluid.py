@@ -2,9 +2,17 @@
 
 from __future__ import annotations
 
-
 from fcsjax.physics.smooth import smooth_relu
 from fcsjax.physics.params import Fluid
+
+# Pa absolute: the pressure below which a liquid column parts (vapour and released air). Mineral
+# hydraulic oil's vapour pressure is well below it; the air-release pressure of aerated oil above it.
+ABSOLUTE_FLOOR = 1e3
+
+
+def vapour_pressure(fluid: Fluid):
+    """Gauge pressure (Pa) at which the oil cavitates: :data:`ABSOLUTE_FLOOR` absolute."""
+    return ABSOLUTE_FLOOR - fluid.atmospheric_pressure
 
 
 def bulk_modulus(fluid: Fluid, p):
@@ -17,6 +25,6 @@ def bulk_modulus(fluid: Fluid, p):
     The absolute pressure is floored smoothly at 1 kPa: below it the mixture is all air anyway.
     """
     pa = fluid.atmospheric_pressure
-    p_abs = 1e3 + smooth_relu(p + pa - 1e3, 1e3)
+    p_abs = ABSOLUTE_FLOOR + smooth_relu(p + pa - ABSOLUTE_FLOOR, 1e3)
     x = fluid.air_fraction * pa / p_abs
     return (1.0 + x) / (1.0 / fluid.bulk_modulus + x / p_abs)

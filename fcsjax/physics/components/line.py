@@ -35,6 +35,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from fcsjax.physics.smooth import contact_depth
+
 F_MAX = 300.0  # Hz, the top of the band the tail mode is fitted for
 PHI = 0.3  # friction pole of each mode, as a fraction of its frequency
 N_MODES = 3  # default number of quarter-wave modes (plus the tail): 12 states per line
@@ -105,7 +107,8 @@ def coefficients(length, diameter, density, viscosity, beta, n_modes: int = N_MO
     sig = PHI * w
     dr = (jnp.real(zw) - r_steady) * (1.0 + PHI**2)
     lm = (jnp.imag(zw) - PHI * (jnp.real(zw) - r_steady)) / w
-    return dict(kap=kap, h=h, e=e, g=g, d=d, w=w, sig=sig, dr=dr, lm=lm, r_steady=r_steady, area=area, beta=beta)
+    return dict(kap=kap, h=h, e=e, g=g, d=d, w=w, sig=sig, dr=dr, lm=lm, r_steady=r_steady, area=area, beta=beta,
+                impedance=density * c / area)
 
 
 def rates(k: dict, state, p0, q_out):
@@ -125,6 +128,23 @@ def port_pressure(k: dict, state, p0):
 def source_flow(k: dict, state):
     """q_0 (m^3/s): the flow leaving the source end (from the states; exact in steady state)."""
     return jnp.sum(k["g"] * state[1])
+
+
+CAVITY_ADMITTANCE = 1000.0  # the cavity's conductance, in units of the line's wave admittance A / (rho c)
+CAVITY_WIDTH = 2e3  # Pa: the pressure over which the cavity's flow rounds in below the floor
+
+
+def cavity_flow(k: dict, p_port, p_floor):
+    """Flow (m^3/s) that a vapour cavity at the port lets into the line when its pressure would
+    fall below ``p_floor`` (the oil's vapour pressure, gauge): a linear line has no floor, and after
+    a hydraulic loss its port swings below vacuum. The cavity is a flow source at the port, exactly 0
+    above the floor (:func:`fcsjax.physics.smooth.contact_depth` over :data:`CAVITY_WIDTH`), with a
+    conductance :data:`CAVITY_ADMITTANCE` times the line's wave admittance A / (rho c): a wave of
+    pressure swing dp carries the flow dp A / (rho c), so the port stays within about 0.1 % of the
+    swing of the floor (tests/test_line.py: 27 kPa below it after a 20 MPa drop of the source). The
+    cavity's volume is not a state, so the flow it lets in is not given back when it collapses (the
+    collapse's water hammer is not modelled)."""
+    return CAVITY_ADMITTANCE / k["impedance"] * contact_depth(p_floor - p_port, CAVITY_WIDTH)
 
 
 def steady_state(k: dict, p0, q_out=0.0):
