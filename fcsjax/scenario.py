@@ -29,7 +29,9 @@ from fcsjax.files import parameters as parameter_files
 from fcsjax.physics import params as _params
 from fcsjax.physics import units
 from fcsjax.physics.signals import NEVER, Chirp, Constant, Failures, Multisine, Sine, Step
-from fcsjax.solve.closed_loop import ClosedLoop, ClosedLoopInputs, RigClosedLoopInputs, rig_loop, simulate_closed_loop
+from fcsjax.physics.components import line
+from fcsjax.solve.closed_loop import (ClosedLoop, ClosedLoopInputs, HeldPlant, RigClosedLoopInputs, rig_loop,
+                                      simulate_closed_loop)
 from fcsjax.solve.simulate import SolverConfig, simulate
 from fcsjax.physics.system import ActiveActive, PlantInputs, Rig, RigInputs, RigParams
 
@@ -380,13 +382,32 @@ def _time_axis(r: _Reader, sim: dict) -> np.ndarray:
     return np.arange(n + 1, dtype=float) * dt
 
 
+def system_for(rig: str, line_modes: int = line.N_MODES):
+    """The system a rig kind names (one of :data:`RIGS`), its lines with ``line_modes`` modes each."""
+    if rig == ACTIVE_ACTIVE:
+        return ActiveActive(line_modes=line_modes)
+    if rig == CLOSED_LOOP:
+        return ClosedLoop(held=HeldPlant(ActiveActive(line_modes=line_modes)))
+    if rig == RIG_CLOSED_LOOP:
+        return rig_loop(plant=Rig(line_modes=line_modes))
+    return Rig(line_modes=line_modes)
+
+
+def line_modes(r: _toml.Reader, key: str, raw) -> int:
+    """A ``line_modes`` value from a file: the number of quarter-wave modes of each line, 1 to 32."""
+    n = r.positive_integer(key, raw)
+    if n > 32:
+        raise r.error(key, f"{raw!r}: at most 32 modes per line")
+    return n
+
+
 def from_table(table: dict, source: str = "<scenario>", base_dir: str | Path | None = None) -> Scenario:
     """A scenario from a dict as read from TOML; ``source`` names it in errors, ``base_dir`` is the
     folder that a relative ``simulation.parameters`` file is taken from."""
     r = _Reader(source, Path(base_dir) if base_dir is not None else None)
     r.table("", table, ("simulation", "inputs", "failures", "parameters", "solver", "noise"), ("simulation",))
-    sim = r.table("simulation", table["simulation"], ("duration", "sample_time", "rig", "description", "parameters"),
-                  ("duration", "sample_time"))
+    sim = r.table("simulation", table["simulation"],
+                  ("duration", "sample_time", "rig", "description", "parameters", "line_modes"), ("duration", "sample_time"))
     rig = r.string("simulation.rig", sim.get("rig", ACTIVE_ACTIVE), RIGS)
     description = r.string("simulation.description", sim.get("description", ""))
     ts = _time_axis(r, sim)
@@ -406,12 +427,12 @@ def from_table(table: dict, source: str = "<scenario>", base_dir: str | Path | N
     config = _solver(r, table.get("solver"))
     noise = _noise(r, table.get("noise"), rig)
 
+    system = system_for(rig, line_modes(r, "simulation.line_modes", sim["line_modes"]) if "line_modes" in sim
+                        else line.N_MODES)
     if rig == ACTIVE_ACTIVE:
-        system = ActiveActive()
         inputs = PlantInputs(current=(sig["current_1"], sig["current_2"]), hinge_moment=sig["hinge_moment"],
                              failures=failures)
     elif rig in LOOPS:
-        system = ClosedLoop() if rig == CLOSED_LOOP else rig_loop()
         stride = (ts[1] - ts[0]) * system.sample_rate if len(ts) > 1 else 1.0
         if abs(stride - round(stride)) > 1e-6 * stride or round(stride) < 1:
             raise r.error("simulation.sample_time", f"{sim['sample_time']!r}: the closed loop's outputs are at its "
@@ -421,7 +442,6 @@ def from_table(table: dict, source: str = "<scenario>", base_dir: str | Path | N
         else:
             inputs = RigClosedLoopInputs(theta_cmd=sig["theta_cmd"], force=sig["external_force"], failures=failures)
     else:
-        system = Rig()
         inputs = RigInputs(current=sig["current_1"], force=sig["external_force"], failures=failures)
     return Scenario(system=system, params=p, inputs=inputs, ts=ts, rig=rig, config=config, source=source,
                     description=description, noise=noise)

@@ -28,10 +28,12 @@ from fcsjax.files import records as _io
 from fcsjax.files import parameters as _parameters
 from fcsjax.physics import params as _params
 from fcsjax.physics import units
-from fcsjax.scenario import ACTIVE_ACTIVE, CLOSED_LOOP, OUTPUTS, RIG_CLOSED_LOOP, RIG_TREES, RIGS, SINGLE_ACTUATOR
+from fcsjax.physics.components import line
+from fcsjax.scenario import (ACTIVE_ACTIVE, CLOSED_LOOP, OUTPUTS, RIG_CLOSED_LOOP, RIG_TREES, RIGS, SINGLE_ACTUATOR,
+                             line_modes, system_for)
 from fcsjax.physics.signals import Constant, Sampled
-from fcsjax.solve.closed_loop import ClosedLoop, ClosedLoopInputs, RigClosedLoopInputs, rig_loop
-from fcsjax.physics.system import ActiveActive, PlantInputs, Rig, RigInputs, RigParams
+from fcsjax.solve.closed_loop import ClosedLoopInputs, RigClosedLoopInputs
+from fcsjax.physics.system import PlantInputs, RigInputs, RigParams
 
 from identification.fit import Experiment, FitParameter
 
@@ -301,7 +303,8 @@ def _experiment(r: _Reader, k: int, raw, base_dir: Path, names: set) -> tuple:
         raise r.error(f"{where}.name", f"{name!r} is used by another experiment")
     names.add(name)
     where = f"experiment.{name}"
-    r.table(where, raw, ("name", "csv", "rig", "window", "inputs", "interpolation", "fit", "parameters", "local"),
+    r.table(where, raw, ("name", "csv", "rig", "window", "inputs", "interpolation", "fit", "parameters", "local",
+                         "line_modes"),
             ("csv", "rig", "fit"))
     rig = r.string(f"{where}.rig", raw["rig"], RIGS)
     interpolation = r.string(f"{where}.interpolation", raw.get("interpolation", "cubic"), INTERPOLATIONS)
@@ -373,12 +376,12 @@ def _experiment(r: _Reader, k: int, raw, base_dir: Path, names: set) -> tuple:
         data[c] = jnp.asarray(y)
         sigma[c] = value
 
+    system = system_for(rig, line_modes(r, f"{where}.line_modes", raw["line_modes"]) if "line_modes" in raw
+                        else line.N_MODES)
     if rig == SINGLE_ACTUATOR:
-        system = Rig()
         inputs = RigInputs(current=signals.get("current_1", Constant(0.0)),
                            force=signals.get("external_force", Constant(0.0)))
     elif rig in (CLOSED_LOOP, RIG_CLOSED_LOOP):
-        system = ClosedLoop() if rig == CLOSED_LOOP else rig_loop()
         period = 1.0 / system.sample_rate
         steps = np.diff(ts)
         if ts.size > 1 and np.max(np.abs(steps - period)) > 1e-6 * period:
@@ -392,7 +395,6 @@ def _experiment(r: _Reader, k: int, raw, base_dir: Path, names: set) -> tuple:
             inputs = RigClosedLoopInputs(theta_cmd=signals.get("theta_cmd", Constant(0.0)),
                                          force=signals.get("external_force", Constant(0.0)))
     else:
-        system = ActiveActive()
         inputs = PlantInputs(current=(signals.get("current_1", Constant(0.0)), signals.get("current_2", Constant(0.0))),
                              hinge_moment=signals.get("hinge_moment", Constant(0.0)))
     e = Experiment(system=system, params=params, inputs=inputs, ts=jnp.asarray(ts), data=data, sigma=sigma, name=name,

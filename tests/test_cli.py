@@ -372,6 +372,22 @@ def test_parameter_file_and_solver_table(tmp_path):
         scenario.loads(scenario_text(extra='[solver]\nmethod = "euler"'), "s.toml")
 
 
+@pytest.mark.parametrize("rig", scenario.RIGS)
+def test_line_modes_from_the_simulation_table(rig):
+    """``[simulation] line_modes`` sets the modes of every line of the rig's system (the line's states
+    follow); a count out of 1-32 is refused naming the key."""
+    text = scenario_text(replace={'rig = "active-active"': f'rig = "{rig}"\nline_modes = 2',
+                                  'sample_time = "0.1 ms"': 'sample_time = "1 ms"'})
+    text = text.split("[inputs")[0]  # the rig kinds have different inputs: none here
+    sc = scenario.loads(text, "s.toml")
+    plant = sc.system.held.plant if rig in scenario.LOOPS else sc.system
+    assert plant.line_modes == 2
+    assert scenario.loads(text.replace("line_modes = 2\n", ""), "s.toml").system == scenario.system_for(rig)
+    for bad, match in (("0", "positive"), ("33", "at most 32"), ('"three"', "integer")):
+        with pytest.raises(scenario.ScenarioError, match=rf"^s\.toml: simulation\.line_modes: .*{match}"):
+            scenario.loads(text.replace("line_modes = 2", f"line_modes = {bad}"), "s.toml")
+
+
 # --------------------------------------------------------------------------------------------------
 # CSV reader and atomic writers
 # --------------------------------------------------------------------------------------------------

@@ -125,8 +125,14 @@ def test_loss_goes_damped(runs, kind, k):
     np.testing.assert_allclose(dp(o, k)[sel], pred, rtol=3e-2)
     # The force it puts on the surface is now a damper's, not a fight: hundreds of N, not tens of kN.
     assert np.max(np.abs(ap * dp(o, k)[late])) < 500.0
-    # The healthy actuator's hydraulic system is untouched.
-    assert np.all(np.abs(o[f"p_inlet_{other}"] / base[f"p_inlet_{other}"] - 1) < 1e-3)
+    # The healthy actuator's hydraulic system is its own: its inlet pressure moves only with its own
+    # flow, through its line, by less than the Joukowsky surge rho c / A of the largest change of that
+    # flow (28 kPa against 98 kPa after a loss of system 2).
+    a = getattr(params, f"actuator_{other}")
+    rho, line_area = float(a.fluid.density), np.pi * float(a.supply.line_diameter) ** 2 / 4
+    surge = rho * np.sqrt(float(a.fluid.bulk_modulus) / rho) / line_area
+    dq = np.max(np.abs(o[f"q_supply_{other}"] - base[f"q_supply_{other}"]))
+    assert np.max(np.abs(o[f"p_inlet_{other}"] - base[f"p_inlet_{other}"])) < surge * dq
 
 
 def test_electrical_loss_mode_valve_lag(runs):

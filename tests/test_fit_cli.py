@@ -118,6 +118,18 @@ def test_good_file_loads_into_si_experiments(folder):
     assert lp.paths == ("actuator.lvdt.offset",) and (lp.lower, lp.upper) == pytest.approx((-1e-3, 1e-3))
 
 
+def test_line_modes_per_experiment(folder):
+    """An experiment's ``line_modes`` sets its rig's lines (a short bench hose needs fewer modes than
+    the aircraft's 6 m line); out of range it is refused naming the experiment's key."""
+    setup = load_experiments(_write(folder, GOOD.replace('rig = "single-actuator"\n',
+                                                         'rig = "single-actuator"\nline_modes = 1\n')))
+    assert setup.experiments[0].system == Rig(line_modes=1)
+    assert load_experiments(_write(folder, GOOD)).experiments[0].system == Rig()
+    with pytest.raises(ExperimentError, match=r"experiment\.step\.line_modes: .*at most 32"):
+        load_experiments(_write(folder, GOOD.replace('rig = "single-actuator"\n',
+                                                     'rig = "single-actuator"\nline_modes = 40\n')))
+
+
 def test_active_active_ties_both_actuators(folder):
     text = GOOD.replace('rig = "single-actuator"', 'rig = "active-active"').replace(
         'inputs = { current_1 = "current_1" }',

@@ -334,11 +334,11 @@ class ClosedLoop(eqx.Module):
         return ts, states, outputs, final["result"], final["steps"], trim_ok
 
 
-def rig_loop(sample_rate: float = 1000.0) -> ClosedLoop:
-    """One actuator's position loop closed on the single-actuator test rig (:class:`fcsjax.Rig`): its
-    lane reads :class:`RigClosedLoopInputs`' command and its LVDT, and drives its valve; the rig's
-    parameters are :class:`fcsjax.RigParams` (the lane is ``actuator.controller``)."""
-    return ClosedLoop(sample_rate=sample_rate, held=HeldPlant(Rig()))
+def rig_loop(sample_rate: float = 1000.0, plant: Rig | None = None) -> ClosedLoop:
+    """One actuator's position loop closed on the single-actuator test rig (``plant``, a
+    :class:`fcsjax.Rig`): its lane reads :class:`RigClosedLoopInputs`' command and its LVDT, and drives
+    its valve; the rig's parameters are :class:`fcsjax.RigParams` (the lane is ``actuator.controller``)."""
+    return ClosedLoop(sample_rate=sample_rate, held=HeldPlant(Rig() if plant is None else plant))
 
 
 @eqx.filter_jit
