@@ -33,6 +33,7 @@ first M modes and lose accuracy above.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from fcsjax.physics.smooth import contact_depth
@@ -46,13 +47,14 @@ def _bessel_ratio(s_hat):
     """2 I1(z) / (z I0(z)) with z = sqrt(s_hat) (complex), by series for |z| < 12, asymptotics beyond."""
     z = jnp.sqrt(s_hat)
     t = s_hat / 4.0
-    term0 = jnp.ones_like(s_hat)
-    term1 = jnp.ones_like(s_hat)
-    s0, s1 = term0, term1
-    for m in range(1, 32):
-        term0 = term0 * t / (m * m)
-        term1 = term1 * t / (m * (m + 1))
-        s0, s1 = s0 + term0, s1 + term1
+
+    def term(m, c):  # one loop, not 31 unrolled terms: a smaller program to compile at every call
+        term0, term1, s0, s1 = c
+        term0, term1 = term0 * t / (m * m), term1 * t / (m * (m + 1))
+        return term0, term1, s0 + term0, s1 + term1
+
+    one = jnp.ones_like(s_hat)
+    _, _, s0, s1 = jax.lax.fori_loop(1, 32, term, (one, one, one, one))
     series = s1 / s0
     u = 1.0 / jnp.where(jnp.abs(z) > 1.0, z, 1.0)
     r10 = (1 - u / 2 - u**2 / 8 - u**3 / 8 - 25 * u**4 / 128 - 13 * u**5 / 32 - 1073 * u**6 / 1024
