@@ -8,7 +8,7 @@ spring, a 4 mA valve-current step at 0.1 s (``RigInputs(current=Step(0.1, 0.004)
 ``actuator.fluid.bulk_modulus``, ``actuator.cylinder.internal_leak_area`` and ``actuator.ehsv.area_gradient``
 (the identification example's).
 
-Both tools integrate the *same* vector field: fcsjax's scaled, flattened field (the 16 states divided by
+Both tools integrate the *same* vector field: fcsjax's scaled, flattened field (the states divided by
 their reference scales, :func:`fcsjax.solve.simulate.scaled_field`, flattened with ``ravel_pytree``). The
 CasADi side is not a hand transcription: :func:`to_casadi` traces the JAX function with
 ``jax.make_jaxpr`` and evaluates the jaxpr with a small interpreter over numpy object arrays of
@@ -121,7 +121,7 @@ class Field:
     """fcsjax's scaled, flat vector field of the rig with the three parameters as an argument.
 
     ``g(t, z, u)``: the field with the case's inputs; ``g_current(t, z, u, current)``: the same with the
-    valve current a constant argument (what CasADi integrates piecewise). ``z`` is the 16-vector of
+    valve current a constant argument (what CasADi integrates piecewise). ``z`` is the vector of
     scaled states, ``u`` the three parameters in SI.
     """
 
@@ -136,8 +136,14 @@ class Field:
         self.z_guess = np.asarray(z)
         self.n = z.size
         self.u_nominal = u0
-        self.names = [".".join(str(getattr(k, "name", k)) for k in path)
-                      for path, _ in jax.tree_util.tree_flatten_with_path(self.unravel(z))[0]]
+        # One name per element of z: a leaf's path, with the flat index for a leaf of several
+        # elements (the lines' modal states: ``actuator.supply_line[0]``, ...).
+        self.names = []
+        for path, leaf in jax.tree_util.tree_flatten_with_path(self.unravel(z))[0]:
+            name = ".".join(str(getattr(k, "name", k)) for k in path)
+            size = int(np.size(leaf))
+            self.names += [name] if size == 1 else [f"{name}[{j}]" for j in range(size)]
+        assert len(self.names) == self.n
         self._field = scaled_field(system)
 
     def g(self, t, z, u):
@@ -151,7 +157,7 @@ class Field:
         return self.names.index(name)
 
     def quantities(self, zs):
-        """Scaled states (n, 16) -> x_p (m) and the chamber pressures p_a, p_b (Pa) over time."""
+        """Scaled states (n, n_states) -> x_p (m) and the chamber pressures p_a, p_b (Pa) over time."""
         zs = np.asarray(zs)
         a = self.scale.actuator
         return {"xp_1": zs[:, self.index("actuator.x_p")] * float(a.x_p),
@@ -286,8 +292,23 @@ def eval_jaxpr_casadi(jaxpr, consts, args):
         name = eqn.primitive.name
         xs = [read(v) for v in eqn.invars]
         p = eqn.params
-        inner = _inner_jaxpr(eqn)
-        if inner is not None:
+        inner = _inner_jaxpr(eqn) if name != "scan" else None
+        if name == "scan":
+            # A loop of fixed length (lax.fori_loop, lax.scan): unrolled into the SX graph.
+            body = p["jaxpr"]
+            nc, ncarry = int(p["num_consts"]), int(p["num_carry"])
+            consts_, carry, xs_in = xs[:nc], xs[nc:nc + ncarry], xs[nc + ncarry:]
+            ys = []
+            order = range(int(p["length"]))
+            for k in (reversed(order) if p["reverse"] else order):
+                res = eval_jaxpr_casadi(body.jaxpr, list(body.consts), consts_ + carry + [x[k] for x in xs_in])
+                carry, y = res[:ncarry], res[ncarry:]
+                ys.append(y)
+            if p["reverse"]:
+                ys = ys[::-1]
+            stacked = [np.stack([y[j] for y in ys]) for j in range(len(ys[0]))] if ys and ys[0] else []
+            outs = list(carry) + stacked
+        elif inner is not None:
             # jit / pjit / closed_call / remat: the inner jaxpr on the operands. custom_jvp_call and
             # custom_vjp_call: their primal computation, which CasADi then differentiates itself (the
             # custom rules of this model, e.g. softplus's, are for robustness at extreme arguments, and
@@ -313,6 +334,10 @@ def eval_jaxpr_casadi(jaxpr, consts, args):
                 outs = [_elementwise(lambda x: ca.sign(x) * ca.floor(ca.fabs(x)), xs[0])]
             else:
                 raise NotImplementedError(f"convert_element_type to {dt}")
+        elif name == "iota":
+            shape, dim = tuple(p["shape"]), int(p["dimension"])
+            idx = np.arange(shape[dim], dtype=float).reshape([-1 if d == dim else 1 for d in range(len(shape))])
+            outs = [_const(np.broadcast_to(idx, shape))]
         elif name == "select_n":
             outs = [_select_n(*xs)]
         elif name == "clamp":
@@ -335,6 +360,8 @@ def eval_jaxpr_casadi(jaxpr, consts, args):
             outs = [np.expand_dims(xs[0], tuple(p["dimensions"]))]
         elif name == "transpose":
             outs = [np.transpose(xs[0], tuple(p["permutation"]))]
+        elif name == "stack":
+            outs = [np.stack(xs, axis=int(p["axis"]))]
         elif name == "concatenate":
             outs = [np.concatenate(xs, axis=int(p["dimension"]))]
         elif name == "split":
@@ -457,7 +484,7 @@ class CasadiRig:
         return self.rootfinder(self.field.z_guess, self.ca.vertcat(s, self.current0))
 
     def run(self, s, tol, max_order=2):
-        """States (n_ts, 16) at ``ts`` and CVODES's step counts, by direct calls (the stats per piece)."""
+        """States (n_ts, n_states) at ``ts`` and CVODES's step counts, by direct calls (the stats per piece)."""
         ca = self.ca
         z = self.equilibrium(s)
         out, steps = [np.asarray(z).reshape(1, -1)], 0
@@ -470,7 +497,7 @@ class CasadiRig:
         return np.concatenate(out), steps
 
     def trajectory(self, tol, max_order=2, with_jacobian=False, extra=None):
-        """One CasADi Function of the scaled parameters ``s``: the states (16 x n_ts) and, if asked, the
+        """One CasADi Function of the scaled parameters ``s``: the states (n_states x n_ts) and, if asked, the
         Jacobian of x_p, p_a, p_b (3 n_ts, time fastest) with respect to ``s``."""
         ca = self.ca
         s = ca.MX.sym("s", 3)

@@ -80,7 +80,8 @@ def test_the_reference_reduces_to_the_steady_laminar_line_at_low_frequency():
     assert z.real == pytest.approx(128 * MU / (np.pi * D**4), rel=1e-6)
     assert z.imag == pytest.approx(4 / 3 * RHO * w / (np.pi * r**2), rel=1e-6)
     omega = np.logspace(-2, 4, 50)
-    ours = np.asarray(line.series_impedance(jnp.asarray(omega), RHO, MU, D))
+    re, im = line.series_impedance(jnp.asarray(omega), RHO, MU, D)
+    ours = np.asarray(re) + 1j * np.asarray(im)
     xr = (1j) ** 1.5 * r * np.sqrt(omega / nu)
     ref = (RHO * 1j * omega / (np.pi * r**2)) / (1 - 2 * special.jv(1, xr) / (xr * special.jv(0, xr)))
     np.testing.assert_allclose(ours, ref, rtol=1e-8)  # the power / asymptotic series without Bessel calls

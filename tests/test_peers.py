@@ -32,7 +32,7 @@ ca = pytest.importorskip("casadi")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import peers
 
-from fcsjax.physics.components import check_valves
+from fcsjax.physics.components import check_valves, fluid, line, supply
 from fcsjax.solve.simulate import SolverConfig, simulate_arrays
 
 T1 = 0.05
@@ -46,22 +46,43 @@ def case():
     return system, params, inputs, ts, field, peers.CasadiRig(field, ts)
 
 
+def ports(field, z):
+    """The pressure and return lines' port pressures (Pa) at scaled state ``z``."""
+    y = jax.tree.map(jnp.multiply, field.unravel(jnp.asarray(z)), field.scale).actuator
+    a = field.params.actuator
+    ks = supply.pressure_line(a.supply, a.fluid, y.supply_line)
+    kr = supply.return_line(a.supply, a.fluid, y.return_line)
+    p_pump = supply.pump_pressure(a.supply, a.fluid, line.source_flow(ks, y.supply_line), a.supply.pressure)
+    return (float(line.port_pressure(ks, y.supply_line, p_pump)),
+            float(line.port_pressure(kr, y.return_line, a.supply.return_pressure)))
+
+
 def states(field, z_eq):
     """Scaled states visiting every branch: (label, z, current, s)."""
     i = field.index
     rng = np.random.default_rng(3)
-    ps = z_eq[i("actuator.p_supply")]
+    lines = np.array([n.startswith(("actuator.supply_line[", "actuator.return_line[")) for n in field.names])
+    scale = float(field.params.actuator.supply.pressure)
+    ps = ports(field, z_eq)[0] / scale  # the pressure line's port, held at equilibrium below
     r_ret = 50 / 3000  # return pressure / supply (the scale of every pressure)
     out = []
 
-    def make(label, current=0.004, **kw):
+    def make(label, current=0.004, line_states=None, **kw):
         z = z_eq * (1 + 0.05 * rng.standard_normal(z_eq.size)) + 0.05 * rng.standard_normal(z_eq.size)
+        z[lines] = z_eq[lines]  # the lines at equilibrium: the check valves' pressure drops are set against them
+        if line_states is not None:
+            line_states(z)
         z[i("actuator.mode")] = 1.0
-        z[i("actuator.p_supply")] = ps  # the check valves' pressure drops below are set against it
         for k, v in kw.items():
             z[i("actuator." + k if k not in ("x_load", "v_load") else k)] = v
         s = 1.0 + 0.2 * rng.uniform(-1, 1, 3)
         out.append((label, z, current, s))
+
+    def cavitating(name):
+        def set_(z):  # every modal pressure of the line far negative: its port below vacuum
+            first = field.names.index(name + "[0]")
+            z[first:first + 4] = -0.3  # row a of the (3, M + 1) modal states
+        return set_
 
     make("near equilibrium", current=0.0, x_p=0.2, p_inlet=ps - 0.02, p_return=0.05)
     # Check valves shut: inlet reversed, return below its cracking (100 psi), chambers above the return line.
@@ -77,18 +98,25 @@ def states(field, z_eq):
     make("piston beyond - stop", x_p=-1.3, v_p=-0.4, current=-0.006)
     # The spool past its end stop, the armature deflected.
     make("spool past its stop", x_v=1.02, v_v=0.5, theta=2.0, current=0.012)
+    # Each line's port below the oil's vapour pressure: its cavity lets flow in.
+    make("pressure line cavitating", line_states=cavitating("actuator.supply_line"))
+    make("return line cavitating", line_states=cavitating("actuator.return_line"))
     return out
 
 
 def valve_openings(field, z):
-    """Fractions of full Cd (0..1) of the inlet, return and anti-cavitation (A, B) check valves at z."""
+    """Fractions of full Cd (0..1) of the inlet, return and anti-cavitation (A, B) check valves at z,
+    and whether a line's port is below the vapour pressure."""
     y = jax.tree.map(jnp.multiply, field.unravel(jnp.asarray(z)), field.scale).actuator
     a = field.params.actuator
+    p_port, p_return_port = ports(field, z)
+    floor = float(fluid.vapour_pressure(a.fluid))
     return {
-        "inlet": float(check_valves.opening(a.inlet_check, y.p_supply - y.p_inlet)),
-        "return": float(check_valves.opening(a.return_check, y.p_return - a.supply.return_pressure)),
+        "inlet": float(check_valves.opening(a.inlet_check, p_port - y.p_inlet)),
+        "return": float(check_valves.opening(a.return_check, y.p_return - p_return_port)),
         "anticavitation": max(float(check_valves.opening(a.anticavitation, y.p_return - y.p_a)),
                               float(check_valves.opening(a.anticavitation, y.p_return - y.p_b))),
+        "cavity": float(min(p_port, p_return_port) < floor),
     }
 
 
@@ -99,7 +127,7 @@ def test_field_and_jacobian_match_jax(case):
     g = jax.jit(field.g_current)
     jac = jax.jit(jax.jacfwd(field.g_current, argnums=1))
     cjac = ca.Function("J", [crig.t, crig.z, crig.s, crig.c], [ca.jacobian(crig.rhs, crig.z)])
-    seen = {k: set() for k in ("inlet", "return", "anticavitation")}
+    seen = {k: set() for k in ("inlet", "return", "anticavitation", "cavity")}
     half, i_xp = float(params.actuator.cylinder.half_stroke), field.index("actuator.x_p")
     x_ps = []
     for label, z, current, s in states(field, z_eq):
@@ -117,7 +145,9 @@ def test_field_and_jacobian_match_jax(case):
             seen[k].add("shut" if v == 0.0 else "open" if v == 1.0 else "part")
         x_ps.append(z[i_xp] * float(field.scale.actuator.x_p))
     # the states visited every regime of every check valve, and both hard stops
+    cavity = seen.pop("cavity")
     assert all(v == {"shut", "part", "open"} for v in seen.values()), seen
+    assert cavity == {"shut", "open"}  # a port above its vapour pressure, and one below
     x_ps = np.asarray(x_ps)
     assert np.sum(x_ps > half) == 2 and np.sum(x_ps < -half) == 1 and np.sum(np.abs(x_ps) < half) >= 3
 

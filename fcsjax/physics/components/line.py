@@ -43,32 +43,55 @@ PHI = 0.3  # friction pole of each mode, as a fraction of its frequency
 N_MODES = 3  # default number of quarter-wave modes (plus the tail): 12 states per line
 
 
-def _bessel_ratio(s_hat):
-    """2 I1(z) / (z I0(z)) with z = sqrt(s_hat) (complex), by series for |z| < 12, asymptotics beyond."""
-    z = jnp.sqrt(s_hat)
-    t = s_hat / 4.0
+def _cmul(a, b):
+    return a[0] * b[0] - a[1] * b[1], a[0] * b[1] + a[1] * b[0]
 
-    def term(m, c):  # one loop, not 31 unrolled terms: a smaller program to compile at every call
-        term0, term1, s0, s1 = c
-        term0, term1 = term0 * t / (m * m), term1 * t / (m * (m + 1))
-        return term0, term1, s0 + term0, s1 + term1
 
-    one = jnp.ones_like(s_hat)
-    _, _, s0, s1 = jax.lax.fori_loop(1, 32, term, (one, one, one, one))
-    series = s1 / s0
-    u = 1.0 / jnp.where(jnp.abs(z) > 1.0, z, 1.0)
-    r10 = (1 - u / 2 - u**2 / 8 - u**3 / 8 - 25 * u**4 / 128 - 13 * u**5 / 32 - 1073 * u**6 / 1024
-           - 103 * u**7 / 32)
-    return jnp.where(jnp.abs(z) < 12.0, series, 2.0 * u * r10)
+def _cdiv(a, b):
+    d = b[0] * b[0] + b[1] * b[1]
+    return (a[0] * b[0] + a[1] * b[1]) / d, (a[1] * b[0] - a[0] * b[1]) / d
+
+
+def _bessel_ratio(omega_hat):
+    """2 I1(z) / (z I0(z)) with z = sqrt(j omega_hat), omega_hat > 0, as (real, imaginary): by its power
+    series for |z| < 12, asymptotics beyond. Real arithmetic throughout (the model has no complex
+    numbers, so that every transformation and the CasADi transcription of benchmarks/peers.py see
+    plain float operations)."""
+    q = omega_hat / 4.0  # t = z^2 / 4 = j q
+
+    def term(m, c):  # multiply the terms by t / (m m) and t / (m (m + 1)); one loop, not 31 unrolled
+        (r0, i0), (r1, i1), (s0r, s0i), (s1r, s1i) = c
+        k0, k1 = q / (m * m), q / (m * (m + 1))
+        r0, i0, r1, i1 = -i0 * k0, r0 * k0, -i1 * k1, r1 * k1
+        return (r0, i0), (r1, i1), (s0r + r0, s0i + i0), (s1r + r1, s1i + i1)
+
+    one, zero = jnp.ones_like(q), jnp.zeros_like(q)
+    _, _, s0, s1 = jax.lax.fori_loop(1, 32, term, ((one, zero), (one, zero), (one, zero), (one, zero)))
+    series = _cdiv(s1, s0)
+    # u = 1 / z = (1 - j) / sqrt(2 omega_hat); rho = 2 u (1 - u / 2 - u^2 / 8 - ...).
+    big = omega_hat > 1.0
+    g = 1.0 / jnp.sqrt(2.0 * jnp.where(big, omega_hat, 1.0))
+    u = (g, -g)
+    coef = (-1 / 2, -1 / 8, -1 / 8, -25 / 128, -13 / 32, -1073 / 1024, -103 / 32)
+    acc, power = (one, zero), (one, zero)
+    for c in coef:
+        power = _cmul(power, u)
+        acc = (acc[0] + c * power[0], acc[1] + c * power[1])
+    asym = _cmul((2.0 * u[0], 2.0 * u[1]), acc)
+    near = omega_hat < 144.0  # |z| < 12
+    return jnp.where(near, series[0], asym[0]), jnp.where(near, series[1], asym[1])
 
 
 def series_impedance(omega, density, viscosity, diameter):
-    """Z(j omega) (Pa s/m^4, complex): the dissipative laminar line's series impedance per unit length,
-    (rho s / A) / (1 - 2 I1(z) / (z I0(z))), z = sqrt(s r^2 / nu)."""
+    """Z(j omega) (Pa s/m^4) as (real, imaginary): the dissipative laminar line's series impedance per
+    unit length, (rho s / A) / (1 - 2 I1(z) / (z I0(z))), z = sqrt(s r^2 / nu)."""
     r = 0.5 * diameter
     nu = viscosity / density
-    s_hat = 1j * omega * r**2 / nu
-    return (density * nu / (jnp.pi * r**4)) * s_hat / (1.0 - _bessel_ratio(s_hat))
+    omega_hat = omega * r**2 / nu
+    ratio = _bessel_ratio(omega_hat)
+    zr, zi = _cdiv((jnp.zeros_like(omega_hat), omega_hat), (1.0 - ratio[0], -ratio[1]))
+    k = density * nu / (jnp.pi * r**4)
+    return k * zr, k * zi
 
 
 def _tail(n_modes: int, x_fit):
@@ -105,10 +128,10 @@ def coefficients(length, diameter, density, viscosity, beta, n_modes: int = N_MO
     e = jnp.concatenate([2.0 * (-1.0) ** jnp.arange(m), eps[None]]) / length
     g = jnp.concatenate([(-1.0) ** jnp.arange(m), (d_m * lr / eta)[None]])
     w = c * kap
-    zw = series_impedance(w, density, viscosity, diameter)
+    zr, zi = series_impedance(w, density, viscosity, diameter)
     sig = PHI * w
-    dr = (jnp.real(zw) - r_steady) * (1.0 + PHI**2)
-    lm = (jnp.imag(zw) - PHI * (jnp.real(zw) - r_steady)) / w
+    dr = (zr - r_steady) * (1.0 + PHI**2)
+    lm = (zi - PHI * (zr - r_steady)) / w
     return dict(kap=kap, h=h, e=e, g=g, d=d, w=w, sig=sig, dr=dr, lm=lm, r_steady=r_steady, area=area, beta=beta,
                 impedance=density * c / area)
 
