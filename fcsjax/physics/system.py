@@ -60,17 +60,25 @@ def drive(a: Actuator, failures: Failures, k: int, t, current) -> Drive:
     return Drive(current=current * (1.0 - elec), stagnation=p0, solenoid=1.0 - elec, jam=jam)
 
 
-def actuator_rates(a: Actuator, s: ActuatorState, d: Drive, x_att, v_att):
+def line_coefficients(a: Actuator, n_modes: int = line.N_MODES) -> tuple[dict, dict]:
+    """The modal coefficients of actuator ``a``'s pressure and return lines (functions of its
+    parameters only: a solve computes them once, :meth:`ActiveActive.prepare`)."""
+    return (supply.pressure_line(a.supply, a.fluid, n_modes=n_modes),
+            supply.return_line(a.supply, a.fluid, n_modes=n_modes))
+
+
+def actuator_rates(a: Actuator, s: ActuatorState, d: Drive, x_att, v_att, lines=None):
     """Time derivative of one actuator's state, and its named flows and forces (all SI).
 
-    ``x_att``, ``v_att``: position and velocity of the structure the rod end's lug is attached to.
+    ``x_att``, ``v_att``: position and velocity of the structure the rod end's lug is attached to;
+    ``lines``: :func:`line_coefficients` of ``a``, computed here where not given.
     """
     fl = a.fluid
     rho, dpt = fl.density, fl.laminar_transition
 
     # Hydraulic system (eq. 1-4): the pump's constant stagnation pressure less the dynamic head at the
     # line's pump end, the pressure line to the actuator's port, and the inlet check valve (eq. 5).
-    ks, kr = supply.pressure_line(a.supply, fl, s.supply_line), supply.return_line(a.supply, fl, s.return_line)
+    ks, kr = line_coefficients(a, s.supply_line.shape[-1] - 1) if lines is None else lines
     p_pump = supply.pump_pressure(a.supply, fl, line.source_flow(ks, s.supply_line), d.stagnation)
     p_port = line.port_pressure(ks, s.supply_line, p_pump)
     q_supply = check_valves.flow(a.inlet_check, fl, p_port, s.p_inlet)
@@ -214,6 +222,16 @@ class ActiveActive(eqx.Module):
     """
 
     line_modes: int = eqx.field(static=True, default=line.N_MODES)
+    # The lines' coefficients for the parameters of one solve (:meth:`prepare`); None: computed at
+    # every evaluation of the field.
+    lines: tuple | None = None
+
+    def prepare(self, params: Params) -> "ActiveActive":
+        """This system with its lines' coefficients computed for ``params``: they depend on the
+        parameters only, so a solve computes them (and their derivatives) once instead of at every
+        evaluation of the field, and compiles them once."""
+        acts = stack([params.actuator_1, params.actuator_2])
+        return ActiveActive(self.line_modes, jax.vmap(lambda a: line_coefficients(a, self.line_modes))(acts))
 
     def drives(self, t, params: Params, inputs: PlantInputs) -> Drive:
         ds = [drive(a, inputs.failures, k, t, inputs.current[k](t))
@@ -223,7 +241,8 @@ class ActiveActive(eqx.Module):
     def _parts(self, t, y: State, params: Params, inputs: PlantInputs):
         acts = stack([params.actuator_1, params.actuator_2])
         x_att, v_att = jax.vmap(surface.attachment_motion, (0, None, None))(acts.attachment, y.surface.theta, y.surface.omega)
-        rates, aux = jax.vmap(actuator_rates)(acts, y.actuators, self.drives(t, params, inputs), x_att, v_att)
+        rates, aux = jax.vmap(actuator_rates)(acts, y.actuators, self.drives(t, params, inputs), x_att, v_att,
+                                              self.lines)
         arm = jax.vmap(surface.effective_arm, (0, None))(acts.attachment, y.surface.theta)
         torque = jnp.sum(aux["force"] * arm)
         hm = inputs.hinge_moment(t)
@@ -301,11 +320,16 @@ class Rig(eqx.Module):
     as :class:`ActiveActive`'s)."""
 
     line_modes: int = eqx.field(static=True, default=line.N_MODES)
+    lines: tuple | None = None  # as ActiveActive's
+
+    def prepare(self, params: RigParams) -> "Rig":
+        """As :meth:`ActiveActive.prepare`."""
+        return Rig(self.line_modes, line_coefficients(params.actuator, self.line_modes))
 
     def _parts(self, t, y: RigState, params: RigParams, inputs: RigInputs):
         a = params.actuator
         d = drive(a, inputs.failures, 0, t, inputs.current(t))
-        rates, aux = actuator_rates(a, y.actuator, d, y.x_load, y.v_load)
+        rates, aux = actuator_rates(a, y.actuator, d, y.x_load, y.v_load, self.lines)
         L = params.load
         f_ext = inputs.force(t)
         acc = (aux["force"] + f_ext - L.damping * y.v_load - L.stiffness * y.x_load) / L.mass

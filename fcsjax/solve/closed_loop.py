@@ -97,6 +97,10 @@ class HeldPlant(eqx.Module):
 
     plant: ActiveActive | Rig = ActiveActive()
 
+    def prepare(self, params) -> "HeldPlant":
+        """The plant's :meth:`fcsjax.ActiveActive.prepare`."""
+        return HeldPlant(self.plant.prepare(params))
+
     def rates(self, t, y: HeldState, params, inputs) -> HeldState:
         lv = _lane_actuators(self.plant, params).lvdt
         sensed = (1.0 + lv.gain_error) * _ram_positions(self.plant, y.plant) + lv.offset
@@ -151,7 +155,7 @@ class ClosedLoop(eqx.Module):
         for a lane with integral action, zero error (else the current equal to Kp times the error).
         """
         lanes = self.lanes(params)
-        held = self.held
+        held = self.held.prepare(params)
         scale = held.scales(params)
         theta_cmd = inputs.theta_cmd(t0)
         x_cmd = jax.vmap(lambda c: fcc.reference_to_ram(c, jnp.clip(theta_cmd, -c.angle_limit, c.angle_limit)))(lanes)
@@ -210,7 +214,7 @@ class ClosedLoop(eqx.Module):
         (``jax.grad``) through the stepping loop is not supported, whatever ``config.adjoint`` says.
         """
         T = self.period
-        held = self.held
+        held = self.held.prepare(params)
         cap = config.max_steps_per_sample if self.max_steps_per_sample is None else self.max_steps_per_sample
         lanes = self.lanes(params)
         n_lanes = self.n_lanes

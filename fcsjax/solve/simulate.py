@@ -150,12 +150,19 @@ def scaled_field(system):
     return f
 
 
+def prepared(system, params):
+    """``system`` with what depends on ``params`` alone computed once (its ``prepare``, where it has one)."""
+    prepare = getattr(system, "prepare", None)
+    return system if prepare is None else prepare(params)
+
+
 def equilibrium(system, params, inputs, t0=0.0, guess=None):
     """The steady state of ``system`` with its inputs frozen at ``t0``, by Newton on the scaled field.
 
     Returns ``(state, ok)``; where Newton does not converge (e.g. a depressurised actuator has no
     steady state) the initial guess is returned with ``ok`` False.
     """
+    system = prepared(system, params)
     scale = system.scales(params)
     y_guess = system.guess(t0, params, inputs) if guess is None else guess
     z_guess = jax.tree.map(jnp.divide, y_guess, scale)
@@ -185,6 +192,7 @@ def step_controller(config: SolverConfig, inputs) -> diffrax.PIDController:
 def solve_segment(system, params, inputs, y0, t0, t1, saveat, config: SolverConfig = SolverConfig(), dt0=None):
     """Integrate ``system`` from state ``y0`` (SI) at ``t0`` to ``t1``; returns the diffrax Solution
     with states in SI. The building block both of :func:`simulate` and of a sampled-data loop."""
+    system = prepared(system, params)
     scale = system.scales(params)
     # The solver works on one flat, O(1)-scaled vector: every step-size, interpolation and save
     # operation is then one array op instead of one per state leaf.
@@ -225,7 +233,8 @@ def simulate_arrays(system, params, inputs, ts, y0, config):
     else:
         eq_ok = jnp.asarray(True)
     sol = solve_segment(system, params, inputs, y0, ts[0], ts[-1], diffrax.SaveAt(ts=ts), config)
-    outputs = jax.vmap(lambda t, y: system.outputs(t, y, params, inputs))(ts, sol.ys)
+    plant = prepared(system, params)
+    outputs = jax.vmap(lambda t, y: plant.outputs(t, y, params, inputs))(ts, sol.ys)
     return Trajectory(ts=ts, states=sol.ys, outputs=outputs, result=sol.result,
                       num_steps=sol.stats["num_steps"], equilibrium_ok=eq_ok)
 
