@@ -25,14 +25,15 @@ from fcsjax.physics import params as params_tree
 # sample, 32 at 0.045 and 16 at 0.058 (python benchmarks/montecarlo.py --chunk-size K).
 DEFAULT_CHUNK = 64
 
-# The solver's tolerance for the Monte Carlo runs (rtol = atol, on the scaled state): 1e-4, ten times
-# the paper's 1e-5, for 1574 steps per 1.5 s step instead of 2365. With the ADC and DAC quantisation
-# taken out (40-bit words), 4 drawn samples of the built-in set agree with rtol 1e-8 to 8.5e-8 in the
-# force-fight peak, 4.1e-7 in its RMS, 8e-6 in the lug load peak, 2.7e-6 in the pressure extremes and
-# 1.6e-5 in the surface error peak (tests/test_montecarlo.py::test_the_solver_tolerance_is_converged);
-# with the 16-bit quantisation in, one LSB read differently moves the peak by about 2e-3 at any
-# tolerance.
-TOLERANCE = 1e-4
+# The solver's tolerance for the Monte Carlo runs (rtol = atol, on the scaled state): 5e-5, five times
+# the paper's 1e-5, for 1636 steps per 1.5 s step instead of 2185. With the ADC and DAC quantisation
+# taken out (40-bit words), 4 drawn samples of the built-in set agree with rtol 1e-8 to 7.0e-8 in the
+# force-fight peak, 2.9e-7 in its RMS, 5.3e-6 in the lug load peak, 7.3e-6 in the pressure extremes and
+# 1.4e-5 in the surface error peak (tests/test_montecarlo.py::test_the_solver_tolerance_is_converged).
+# 1e-4 (1553 steps) was enough before the lines' pressure waves (in the plant since 2026-12-15): with
+# them its lug load peak is 2.0e-5 off. With the 16-bit quantisation in, one LSB read differently moves
+# the peak by about 2e-3 at any tolerance.
+TOLERANCE = 5e-5
 
 
 def _jax():
