@@ -36,8 +36,10 @@ def test_the_example_files_agree():
         assert fp.lower < truth[fp.name] < fp.upper
     for e in setup.experiments:
         sc = scenarios[e.name]
-        for p in ("actuator.supply.pressure", "load.stiffness"):
+        for p in ("actuator.supply.pressure", "load.stiffness", "actuator.supply.line_length",
+                  "actuator.supply.return_line_length"):
             assert float(get(e.params, p)) == pytest.approx(float(get(sc.params, p)), rel=1e-12), (e.name, p)
+        assert e.system == sc.system  # the same lines' modes
         assert sc.noise.channels == {c: (0.01, True) for c in e.channels()}
         assert e.ts.shape == (1001,) and float(e.ts[-1]) == pytest.approx(1.0)
 

@@ -64,6 +64,10 @@ def test_failure_case_goes_damped_and_actuator_2_holds(job):
     f = m["failure_hydraulic_loss_1"]
     assert f["mode_1_final"] < 0.05  # actuator 1 in damped mode
     assert f["time_to_damped_s"] < 0.5
+    # the order of events: the inlet check valve shuts, then the mode valve moves, then it is damped;
+    # the pressure line's port stays above vacuum but for its cavity's 0.1 % (docs/model.md)
+    assert 0 < f["inlet_check_shut_s"] < f["mode_1_moving_s"] < f["time_to_damped_s"]
+    assert -16.5 < f["p_supply_1_min_psi"] < 3000
     # The surface still follows the 5 deg sine on actuator 2 alone, dragging actuator 1's damping.
     assert f["surface_error_settled_deg"] < 1.0
     assert f["force_2_max_after_n"] > 2 * f["force_2_max_before_n"]

@@ -75,12 +75,14 @@ SCALES = {"xp_1": 0.05, "xp_2": 0.05, "theta_s": 0.5, "p_a_1": 2.07e7, "force_fi
 
 def assert_same_trajectory(a, b, what):
     """vmap and a loop run the same algorithm, but batched kernels round differently and the adaptive
-    step-size control amplifies that into slightly different steps (a few in ~700): they agree to well
-    within the solver's tolerance (measured: <= 1e-7 of the scale), not bitwise."""
+    step-size control amplifies that into slightly different steps (up to 13 in ~600): they agree to
+    well within the solver's tolerance (measured: <= 1e-7 of the scale), not bitwise."""
     for name, scale in SCALES.items():
         x, y = np.asarray(a.outputs[name]), np.asarray(b.outputs[name])
         np.testing.assert_allclose(x, y, rtol=0, atol=1e-6 * scale, err_msg=f"{what}: {name}")
-    assert abs(int(a.num_steps) - int(b.num_steps)) <= 0.02 * int(b.num_steps), what
+    # Measured with the lines in the plant (76 states): 595/595, 608/608 and 585/598 steps; a rounding
+    # difference that flips one accept/reject decision moves the rest of the run's steps.
+    assert abs(int(a.num_steps) - int(b.num_steps)) <= 0.05 * int(b.num_steps), what
 
 
 def test_vmap_matches_loop(singles, batched):
@@ -95,6 +97,9 @@ def test_vmap_matches_loop(singles, batched):
                                / s for n, s in SCALES.items()))
     print(f"vmap vs loop: max difference {worst:.1e} of the scale; steps {np.asarray(tr.num_steps)} vs "
           f"{[int(s.num_steps) for s in singles]}")
+    # each sample of the batch stepped on its own (a batch in lockstep would give all the same count)
+    steps = np.asarray(tr.num_steps)
+    assert len(set(steps.tolist())) == len({int(s.num_steps) for s in singles}) > 1
     # the parameter sets really differ in their response
     xp = np.asarray(tr.outputs["xp_1"])
     assert np.min(np.ptp(xp, axis=0)[-10:]) > 1e-5  # > 10 um between the sets at the end

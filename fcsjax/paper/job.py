@@ -194,6 +194,11 @@ def force_fight(params: Params, f_hz, sine_f_hz, amplitude_deg: float, duration:
                 mismatch={k: v[1] for k, v in MISMATCH.items()})
 
 
+def _first(t, mask, t0):
+    """The first time (s after ``t0``) where ``mask`` holds, NaN if never."""
+    return float(t[np.argmax(mask)] - t0) if np.any(mask) else float("nan")
+
+
 def failure_case(params: Params, *, loop: ClosedLoop | None = None, duration: float = 2.0,
                  failure_time: float = 0.75, amplitude_deg: float = 5.0, frequency_hz: float = 1.0) -> dict:
     """Hydraulic loss of system 1 at ``failure_time`` during a sine command: actuator 1 goes to damped
@@ -215,8 +220,12 @@ def failure_case(params: Params, *, loop: ClosedLoop | None = None, duration: fl
         "force_2_max_after_n": float(np.max(np.abs(o["force_2"][after]))),
         "force_2_max_before_n": float(np.max(np.abs(o["force_2"][before]))),
         "mode_1_final": float(o["mode_1"][-1]),
-        "time_to_damped_s": float(t[np.argmax(after & (o["mode_1"] < 0.1))] - failure_time)
-        if np.any(after & (o["mode_1"] < 0.1)) else float("nan"),
+        "time_to_damped_s": _first(t, after & (o["mode_1"] < 0.1), failure_time),
+        # How it gets there: the inlet check valve shuts (its port below the inlet manifold), the
+        # mode valve starts to move, and how low the pressure line's port goes (its vapour floor).
+        "inlet_check_shut_s": _first(t, after & (o["p_supply_1"] < o["p_inlet_1"]), failure_time),
+        "mode_1_moving_s": _first(t, after & (o["mode_1"] < 0.9), failure_time),
+        "p_supply_1_min_psi": float(np.min(o["p_supply_1"][after]) / PSI),
         "p_return_1_final_psi": float(o["p_return_1"][-1] / PSI),
     }
     return dict(t=t, reference_deg=ref, theta_deg=theta, force_1=o["force_1"], force_2=o["force_2"],
