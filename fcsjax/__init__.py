@@ -21,7 +21,7 @@ _jax.config.update("jax_enable_x64", True)
 
 from fcsjax.files.parameters import dumps as dumps_params, load as load_params, save as save_params  # noqa: E402
 from fcsjax.physics.params import ParameterError, Params, get, replace  # noqa: E402
-from fcsjax.physics.signals import NEVER, Chirp, Constant, Failures, Multisine, Sampled, Sine, Step, Sum  # noqa: E402
+from fcsjax.physics.signals import NEVER, Chirp, Constant, Failures, Multisine, Sampled, Sequence, Sine, Step, Sum  # noqa: E402
 from fcsjax.physics.system import ActiveActive, PlantInputs, Rig, RigInputs, RigParams  # noqa: E402
 from fcsjax.solve.closed_loop import ClosedLoop, ClosedLoopInputs, simulate_closed_loop  # noqa: E402
 from fcsjax.solve.linear import linearise  # noqa: E402
@@ -33,7 +33,7 @@ __version__ = "0.2.0"
 __all__ = [
     "ActiveActive", "Chirp", "ClosedLoop", "ClosedLoopInputs", "Constant", "Failures", "Multisine", "NEVER",
     "ParameterError", "Params", "PlantInputs", "Rig", "RigInputs", "RigParams", "Sampled", "Sine", "SolverConfig",
-    "Step", "Sum", "Trajectory", "__version__", "default_scenario", "dumps_params", "equilibrium", "get",
+    "Sequence", "Step", "Sum", "Trajectory", "__version__", "default_scenario", "dumps_params", "equilibrium", "get",
     "linearise", "load_params", "load_scenario", "replace", "save_params", "simulate", "simulate_closed_loop",
     "solve_segment",
 ]

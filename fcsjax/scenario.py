@@ -3,9 +3,12 @@
 A scenario names the rig (``active-active`` open loop, ``single-actuator`` on a mass/spring test rig,
 ``closed-loop``: the surface with both position loops closed, ``single-actuator-closed-loop``: the rig
 under its own lane), the output time axis, the input signals (``constant``, ``step``, ``sine``,
-``chirp``, ``multisine``), the failures, parameter overrides, sensor noise on the written record and
-the solver settings. The file's form, key by key: ``docs/files.md`` (Scenario files);
-:data:`DEFAULT_SCENARIO_TOML` is a commented example (``fcsjax scenario`` prints it).
+``chirp``, ``multisine``; ``sequence``: steps and ramps at given times; ``sum`` of any signals;
+``table``: samples interpolated, inline or from a CSV column), the failures, parameter overrides,
+sensor noise on the written record and the solver settings. The file's form, key by key:
+``docs/files.md`` (Scenario files); :data:`DEFAULT_SCENARIO_TOML` is a commented example
+(``fcsjax scenario`` prints it). :func:`read_signal` reads one input's signal for any
+:class:`fcsjax.files.toml.Reader`, so that other files can use the same form.
 
 Every problem raises :class:`ScenarioError`, one line naming the file and the key. Noise is
 measurement noise, added to the outputs ``fcsjax simulate`` writes, never to the model's states.
@@ -21,6 +24,7 @@ from typing import Any
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from fcsjax.files import toml as _toml
@@ -28,7 +32,7 @@ from fcsjax.files import records as _io
 from fcsjax.files import parameters as parameter_files
 from fcsjax.physics import params as _params
 from fcsjax.physics import units
-from fcsjax.physics.signals import NEVER, Chirp, Constant, Failures, Multisine, Sine, Step
+from fcsjax.physics.signals import NEVER, Chirp, Constant, Failures, Multisine, Sampled, Sequence, Sine, Step, Sum
 from fcsjax.physics.components import line
 from fcsjax.solve.closed_loop import (ClosedLoop, ClosedLoopInputs, HeldPlant, RigClosedLoopInputs, rig_loop,
                                       simulate_closed_loop)
@@ -184,19 +188,43 @@ _INPUTS = {
 }
 
 
+SIGNAL_TYPES = (*_SIGNALS, "sequence", "sum", "table")
+"""Every ``type`` of an input signal in a scenario file."""
+
+INTERPOLATIONS = ("linear", "cubic")
+
+
 def _signal(r: _Reader, key: str, raw, kind: str):
+    return read_signal(r, key, raw, kind, r.base_dir)
+
+
+def read_signal(r: _toml.Reader, key: str, raw, kind: str, base_dir: str | Path | None = None):
+    """The signal (:mod:`fcsjax.physics.signals`, SI) of the TOML value ``raw`` at ``key``: a table with a
+    ``type`` (:data:`SIGNAL_TYPES`) or a value such as ``"2 mA"`` (a constant). ``kind`` is what the input
+    measures (``"current"``, ``"force"``, ``"torque"``, ``"angle"``, ...: a :data:`_KINDS` name); ``base_dir``
+    is the folder a table's relative ``csv`` is taken from (default: the working folder). Any
+    :class:`fcsjax.files.toml.Reader` works; every problem is its ``error``, one line naming ``key``."""
+    if kind not in _KINDS:
+        raise ValueError(f"unknown signal kind {kind!r} (one of {', '.join(_KINDS)})")
+    q = lambda k, v, kd: r.quantity(k, v, *_KINDS[kd])  # noqa: E731
     if isinstance(raw, str):  # shorthand for a constant
-        return Constant(r.kind(key, raw, kind))
+        return Constant(q(key, raw, kind))
     if not isinstance(raw, dict):
-        raise r.error(key, f"expected a signal table (type = constant | step | sine | chirp) or a value such as "
+        raise r.error(key, f"expected a signal table (type = {' | '.join(SIGNAL_TYPES)}) or a value such as "
                            f"'1 {_KINDS[kind][1]}', got {_describe(raw)}")
     if "type" not in raw:
-        raise r.error(_join(key, "type"), f"missing (one of {', '.join(_SIGNALS)})")
-    typ = r.string(_join(key, "type"), raw["type"], tuple(_SIGNALS))
+        raise r.error(_join(key, "type"), f"missing (one of {', '.join(SIGNAL_TYPES)})")
+    typ = r.string(_join(key, "type"), raw["type"], SIGNAL_TYPES)
+    if typ == "sequence":
+        return _sequence(r, key, raw, kind)
+    if typ == "sum":
+        return _sum(r, key, raw, kind, base_dir)
+    if typ == "table":
+        return _table_signal(r, key, raw, kind, base_dir)
     cls, fields, required = _SIGNALS[typ]
     r.table(key, raw, ("type", *fields), required)
     values = {name: _count(r, _join(key, name), raw[name]) if fkind == "count" else
-              r.kind(_join(key, name), raw[name], fkind or kind) for name, fkind in fields.items() if name in raw}
+              q(_join(key, name), raw[name], fkind or kind) for name, fkind in fields.items() if name in raw}
     for name in ("frequency", "f0", "f1"):
         if name in values and values[name] < 0:
             raise r.error(_join(key, name), f"{raw[name]!r}: a frequency must not be negative")
@@ -206,6 +234,124 @@ def _signal(r: _Reader, key: str, raw, kind: str):
         if values["f0"] <= 0 or values["f1"] < values["f0"]:
             raise r.error(key, f"f0 = {raw['f0']!r}, f1 = {raw['f1']!r}: need 0 < f0 <= f1")
     return cls(**values)
+
+
+def _tables(r: _toml.Reader, key: str, raw, what: str) -> list:
+    """``raw`` if it is a non-empty array of tables (``[[key]]`` or an inline array)."""
+    if not isinstance(raw, list) or not raw:
+        got = "an empty array" if raw == [] else _describe(raw)
+        raise r.error(key, f"expected a non-empty array of {what} ([[{key}]] or [{{...}}, ...]), got {got}")
+    return raw
+
+
+def _sequence(r: _toml.Reader, key: str, raw, kind: str) -> Sequence:
+    r.table(key, raw, ("type", "initial", "steps"), ("steps",))
+    skey = _join(key, "steps")
+    entries = _tables(r, skey, raw["steps"], "steps such as {time = '0.1 s', value = '2 mA'}")
+    initial = r.quantity(_join(key, "initial"), raw["initial"], *_KINDS[kind]) if "initial" in raw else 0.0
+    times, values, ramps = [], [], []
+    for i, e in enumerate(entries):
+        ekey = f"{skey}[{i + 1}]"
+        r.table(ekey, e, ("time", "value", "ramp"), ("time", "value"))
+        t = r.quantity(_join(ekey, "time"), e["time"], *_KINDS["time"])
+        if times and not t > times[-1]:
+            raise r.error(_join(ekey, "time"), f"{e['time']!r} is not after the previous entry's time "
+                                               f"{entries[i - 1]['time']!r} (times must increase)")
+        ramp = r.quantity(_join(ekey, "ramp"), e["ramp"], *_KINDS["time"]) if "ramp" in e else 0.0
+        if ramp < 0:
+            raise r.error(_join(ekey, "ramp"), f"{e['ramp']!r}: must not be negative")
+        times.append(t)
+        values.append(r.quantity(_join(ekey, "value"), e["value"], *_KINDS[kind]))
+        ramps.append(ramp)
+    for i in range(len(times) - 1):
+        if times[i] + ramps[i] - times[i + 1] > 1e-12 * max(1.0, abs(times[i + 1])):
+            raise r.error(f"{skey}[{i + 1}].ramp", f"{entries[i]['ramp']!r} from {entries[i]['time']!r} ends after "
+                                                   f"the next entry's time {entries[i + 1]['time']!r}")
+    return Sequence(times=np.asarray(times), values=np.asarray(values), ramps=np.asarray(ramps), initial=initial)
+
+
+def _sum(r: _toml.Reader, key: str, raw, kind: str, base_dir) -> Sum:
+    r.table(key, raw, ("type", "terms"), ("terms",))
+    tkey = _join(key, "terms")
+    terms = _tables(r, tkey, raw["terms"], "signal tables")
+    return Sum(tuple(read_signal(r, f"{tkey}[{i + 1}]", t, kind, base_dir) for i, t in enumerate(terms)))
+
+
+def _numbers(r: _toml.Reader, key: str, raw) -> np.ndarray:
+    if not isinstance(raw, list):
+        raise r.error(key, f"expected an array of numbers, got {_describe(raw)}")
+    return np.asarray([float(r.number(f"{key}[{i + 1}]", v)) for i, v in enumerate(raw)], dtype=float)
+
+
+def _unit(r: _toml.Reader, key: str, raw, si: str) -> float:
+    """The factor to SI of the unit string ``raw`` (of the dimension of ``si``)."""
+    try:
+        return units.conversion_factor(r.string(key, raw), si)
+    except units.UnitError as e:
+        raise r.error(key, str(e)) from None
+
+
+def _table_signal(r: _toml.Reader, key: str, raw, kind: str, base_dir) -> Sampled:
+    inline = ("times", "time_unit", "values", "unit")
+    r.table(key, raw, ("type", "csv", "column", *inline, "interpolation"))
+    interpolation = r.string(_join(key, "interpolation"), raw.get("interpolation", "linear"), INTERPOLATIONS)
+    si = _KINDS[kind][0]
+    if "csv" in raw:
+        for k in inline:
+            if k in raw:
+                raise r.error(_join(key, k), "not with csv (a table is either csv and column, or times and values)")
+        if "column" not in raw:
+            raise r.error(_join(key, "column"), "missing (required with csv)")
+        ts, ys = _csv_column(r, key, raw, si, base_dir)
+    else:
+        if "column" in raw:
+            raise r.error(_join(key, "column"), "only with csv")
+        for k in inline:
+            if k not in raw:
+                raise r.error(_join(key, k), "missing (required: csv and column, or times, time_unit, values, unit)")
+        ts = _numbers(r, _join(key, "times"), raw["times"]) * _unit(r, _join(key, "time_unit"), raw["time_unit"], "s")
+        ys = _numbers(r, _join(key, "values"), raw["values"]) * _unit(r, _join(key, "unit"), raw["unit"], si)
+        if len(ts) != len(ys):
+            raise r.error(_join(key, "values"), f"{len(ys)} values for {len(ts)} times (need one per time)")
+        if len(ts) < 2:
+            raise r.error(_join(key, "times"), f"{len(ts)} point(s), at least 2 needed")
+        bad = np.flatnonzero(np.diff(ts) <= 0)
+        if bad.size:
+            i = int(bad[0]) + 1
+            raise r.error(f"{key}.times[{i + 1}]", f"{raw['times'][i]!r} is not after {raw['times'][i - 1]!r} "
+                                                   "(times must increase)")
+    if interpolation == "cubic":
+        return Sampled.spline(ts, ys)
+    return Sampled(times=jnp.asarray(ts), values=jnp.asarray(ys))
+
+
+def _csv_column(r: _toml.Reader, key: str, raw, si: str, base_dir):
+    ckey = _join(key, "csv")
+    path = Path(r.string(ckey, raw["csv"]))
+    if not path.is_absolute() and base_dir is not None:
+        path = Path(base_dir) / path
+    try:
+        ts, cols = _io.read_csv(path)
+        with open(path, newline="", encoding="utf-8-sig") as f:  # as read_csv: a BOM (Excel's) dropped
+            header = {p[0]: p[1] for p in map(_io.header_cell, f.readline().split(",")) if p is not None}
+    except _io.CsvError as e:
+        raise r.error(ckey, " ".join(str(e).split())) from None
+    except FileNotFoundError:
+        raise r.error(ckey, f"no such file {str(path)!r}") from None
+    except UnicodeDecodeError as e:
+        raise r.error(ckey, f"{str(path)!r} is not a UTF-8 text file ({e.reason} at byte {e.start})") from None
+    except OSError as e:
+        raise r.error(ckey, f"cannot read {str(path)!r}: {e.strerror or e}") from None
+    col = r.string(_join(key, "column"), raw["column"])
+    if col not in cols:
+        raise r.error(_join(key, "column"), f"{str(path)!r} has no column {col!r} (has: {', '.join(cols) or 'none'})")
+    have = header[col]
+    if units.dimension(have) != units.dimension(si):
+        raise r.error(_join(key, "column"), f"column {col!r} [{have}] is a {units.describe(have)}, the input needs "
+                                            f"a {units.describe(si)}")
+    if len(ts) < 2:
+        raise r.error(ckey, f"{str(path)!r} has {len(ts)} data row(s), at least 2 needed")
+    return ts, cols[col]
 
 
 def _count(r: _Reader, key: str, raw) -> int:
@@ -335,29 +481,36 @@ def _parameters(r: _Reader, raw, rig: str, base: _params.Params):
     return rig_params
 
 
-def _solver(r: _Reader, raw) -> SolverConfig:
-    if raw is None:
-        return SolverConfig()
-    r.table("solver", raw, ("method", "rtol", "atol", "max_steps", "max_steps_per_sample", "dtmax"))
-    kw = {}
+SOLVER_KEYS = ("method", "rtol", "atol", "max_steps", "max_steps_per_sample", "dtmax")
+
+
+def read_solver(r: _toml.Reader, key: str, raw, allowed=SOLVER_KEYS, **fixed) -> SolverConfig:
+    """A :class:`SolverConfig` from a solver table at ``key`` (the keys ``allowed`` of :data:`SOLVER_KEYS`),
+    with ``fixed`` settings (e.g. ``adjoint="forward"``) on top; any :class:`fcsjax.files.toml.Reader`."""
+    r.table(key, raw, allowed)
+    kw = dict(fixed)
     if "method" in raw:
-        kw["solver"] = r.string("solver.method", raw["method"])
+        kw["solver"] = r.string(f"{key}.method", raw["method"])
     for name in ("rtol", "atol"):
         if name in raw:
-            kw[name] = r.fraction(f"solver.{name}", raw[name])
+            kw[name] = r.fraction(f"{key}.{name}", raw[name])
     for name in ("max_steps", "max_steps_per_sample"):
         if name in raw:
-            kw[name] = r.positive_integer(f"solver.{name}", raw[name])
+            kw[name] = r.positive_integer(f"{key}.{name}", raw[name])
     if "dtmax" in raw:
-        kw["dtmax"] = r.kind("solver.dtmax", raw["dtmax"], "time")
-        if kw["dtmax"] <= 0:
-            raise r.error("solver.dtmax", f"{raw['dtmax']!r}: must be positive")
+        kw["dtmax"] = r.quantity(f"{key}.dtmax", raw["dtmax"], *_KINDS["time"])
+        if not kw["dtmax"] > 0:
+            raise r.error(f"{key}.dtmax", f"{raw['dtmax']!r}: must be positive")
     config = SolverConfig(**kw)
     try:
         config.make_solver()
     except ValueError as e:
-        raise r.error("solver.method", str(e)) from None
+        raise r.error(f"{key}.method", str(e)) from None
     return config
+
+
+def _solver(r: _Reader, raw) -> SolverConfig:
+    return SolverConfig() if raw is None else read_solver(r, "solver", raw)
 
 
 # --------------------------------------------------------------------------------------------------

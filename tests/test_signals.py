@@ -140,3 +140,58 @@ after = "3 deg"
     with pytest.raises(scenario.ScenarioError, match="inputs.current_1: not an input"):
         scenario.loads(base.format(rig="single-actuator-closed-loop", extra='[inputs.current_1]\ntype = "constant"\n'
                                                                             'value = "1 mA"'))
+
+
+# --------------------------------------------------------------------------------------------------
+# Sequence: a step programme
+# --------------------------------------------------------------------------------------------------
+
+SEQ = dict(times=[0.1, 0.2, 0.3], values=[2.0, 4.0, 1.0], ramps=[0.0, 0.05, 0.0], initial=0.5)
+
+
+def test_sequence_steps_and_ramps_between_its_entries():
+    from fcsjax.physics.signals import Sequence
+
+    s = Sequence(**SEQ)
+    want = {0.0: 0.5, 0.0999: 0.5, 0.1: 2.0, 0.15: 2.0, 0.2: 2.0, 0.21: 2.4, 0.225: 3.0, 0.25: 4.0, 0.29: 4.0,
+            0.3: 1.0, 5.0: 1.0}
+    got = np.asarray(jax.vmap(s)(jnp.asarray(list(want))))
+    np.testing.assert_allclose(got, list(want.values()), rtol=1e-12, atol=0)
+    # a zero ramp is an exact step (no division by it), at the entry's time like Step's
+    assert float(s(np.nextafter(0.1, 0.0))) == 0.5 and float(s(0.1)) == 2.0
+    assert float(s(np.nextafter(0.3, 0.0))) == 4.0 and float(s(0.3)) == 1.0
+    assert np.all(np.isfinite(np.asarray(jax.vmap(jax.grad(s))(jnp.linspace(0.0, 0.4, 81)))))
+    assert float(jax.grad(s)(0.22)) == pytest.approx(2.0 / 0.05)
+    # each entry's time and each ramp's end (the zero ramps' ends repeat their times)
+    assert sorted(np.asarray(s.jump_times()).tolist()) == pytest.approx([0.1, 0.1, 0.2, 0.25, 0.3, 0.3])
+    assert np.isinf(float(s.max_step()))
+
+
+def test_sequences_of_one_length_jit_and_vmap():
+    from fcsjax.physics.signals import Sequence
+
+    a = Sequence(**SEQ)
+    b = Sequence(times=[0.05, 0.1, 0.4], values=[-1.0, 0.0, 3.0], ramps=[0.02, 0.0, 0.1], initial=0.0)
+    both = jax.tree.map(lambda x, y: jnp.stack([x, y]), a, b)
+    t = jnp.linspace(0.0, 0.6, 61)
+    got = jax.jit(jax.vmap(lambda s: jax.vmap(s)(t)))(both)
+    np.testing.assert_allclose(np.asarray(got[0]), np.asarray(jax.vmap(a)(t)), rtol=0, atol=0)
+    np.testing.assert_allclose(np.asarray(got[1]), np.asarray(jax.vmap(b)(t)), rtol=0, atol=0)
+    assert float(got[1][6]) == pytest.approx(-0.5)  # t = 0.06: halfway down the first ramp of b
+    assert jax.tree.structure(a) == jax.tree.structure(b)
+
+
+def test_a_step_sequence_drives_the_rig_like_a_sum_of_steps():
+    from fcsjax.physics.signals import Sequence, Step, Sum
+    from fcsjax.physics.system import Rig, RigInputs, RigParams
+    from fcsjax.solve.simulate import simulate
+
+    ts = np.linspace(0.0, 0.2, 101)
+    seq = Sequence(times=[0.02, 0.1], values=[2e-3, -1e-3])
+    steps = Sum((Step(time=0.02, after=2e-3), Step(time=0.1, after=-3e-3)))
+    assert float(steps(0.15)) == float(seq(0.15))
+    a = simulate(RigParams(), RigInputs(current=seq), ts, system=Rig()).check()
+    b = simulate(RigParams(), RigInputs(current=steps), ts, system=Rig()).check()
+    xa, xb = np.asarray(a.outputs["xp_1"]), np.asarray(b.outputs["xp_1"])
+    assert np.ptp(xa) > 1e-4  # the ram moved (out and back)
+    np.testing.assert_allclose(xa, xb, rtol=0, atol=1e-9 * np.ptp(xb))

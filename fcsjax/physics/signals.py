@@ -156,6 +156,41 @@ class Sum(Signal):
         return max_step(self.terms)
 
 
+class Sequence(Signal):
+    """A step programme: ``initial`` until ``times[0]``, then at each ``times[i]`` a move to
+    ``values[i]``, a step where ``ramps[i]`` is 0, else linear over ``ramps[i]`` seconds.
+
+    ``times`` increasing, each ramp ending no later than the next time (the file reader checks both).
+    All four fields are arrays, so sequences of one length share a structure (vmap, one compile).
+    """
+
+    times: object  # s, shape (n,)
+    values: object  # shape (n,)
+    ramps: object  # s, shape (n,), >= 0
+    initial: object  # the value before times[0]
+
+    def __init__(self, times, values, ramps=None, initial=0.0):
+        self.times = jnp.asarray(times, dtype=float)
+        self.values = jnp.asarray(values, dtype=float)
+        self.ramps = jnp.zeros_like(self.times) if ramps is None else jnp.asarray(ramps, dtype=float)
+        self.initial = jnp.asarray(initial, dtype=float)
+
+    def __call__(self, t):
+        ts, rs = self.times, self.ramps
+        levels = jnp.concatenate([jnp.atleast_1d(self.initial), self.values])  # the value before entry i, then after
+        j = jnp.searchsorted(ts, t, side="right")  # entries started by t (a step applies from its time on)
+        k = jnp.maximum(j - 1, 0)
+        ramp = rs[k]
+        frac = jnp.where(ramp > 0, jnp.clip((t - ts[k]) / jnp.where(ramp > 0, ramp, 1.0), 0.0, 1.0), 1.0)
+        # (1 - f) a + f b: exactly a at f = 0 and exactly b at f = 1
+        moving = (1.0 - frac) * levels[k] + frac * levels[k + 1]
+        return jnp.where(j > 0, moving, levels[0])
+
+    def jump_times(self):
+        """Each entry's time and each ramp's end: the kinks and steps."""
+        return jnp.concatenate([self.times, self.times + self.ramps])
+
+
 class Failures(eqx.Module):
     """Times (s) at which failures begin, per actuator; ``NEVER`` for none.
 
