@@ -48,8 +48,12 @@ def main(argv=None) -> int:
     se = r["figure_std_errors"]
     for k, unit in (("flow_gain_lpm_per_ma", "L/min/mA"), ("rated_flow_lpm", "L/min"), ("null_leakage_lpm", "L/min"),
                     ("pressure_gain_bar_per_ma", "bar/mA")):
+        if r[k] is None:  # a figure its curves do not determine
+            print(f"  {k:26s} not determined: {r.get('not_determined', {}).get(k, '')}")
+            continue
         print(f"  {k:26s} {r[k]:10.4g} +- {se[k] if se[k] is not None else float('nan'):.2g} {unit}")
-    print(f"  null current {r['null_current_ma']:.4g} mA (data: {r['null_current_measured_ma']:.4g} mA); "
+    ma = lambda v: "not determined" if v is None else f"{v:.4g} mA"  # noqa: E731
+    print(f"  null current {ma(r['null_current_ma'])} (data: {ma(r['null_current_measured_ma'])}); "
           f"polarity {r['polarity']}")
     for k, h in r["hysteresis"].items():
         print(f"  hysteresis {k}: measured {h['measured_ma']:.3g} mA, fitted {h['fitted_ma']:.3g} mA")

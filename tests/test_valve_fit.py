@@ -149,3 +149,105 @@ def test_bad_input_one_line_error_exit_2_no_output(tmp_path, capsys, case, text,
 def test_no_curve_and_missing_file(tmp_path, capsys):
     assert "no curve given" in _bad(tmp_path, capsys, ARGS)
     assert "no such file" in _bad(tmp_path, capsys, ["--leakage", str(tmp_path / "nope.csv"), *ARGS])
+
+
+# --------------------------------------------------------------------------------------------------
+# A byte order mark (Excel's) before the header; curves from one side of null; absent curves
+# --------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("header", ["current [mA],flow [L/min]", "current_mA,flow_lpm"])
+def test_a_byte_order_mark_reads_like_the_same_curve_without_it(tmp_path, header):
+    text = header + "\n" + GOOD.split("\n", 1)[1]
+    plain, marked = tmp_path / "plain.csv", tmp_path / "excel.csv"
+    plain.write_bytes(text.encode())
+    marked.write_bytes(b"\xef\xbb\xbf" + text.encode())
+    a, b = vf.read_curve(plain, vf.FLOW_GAIN), vf.read_curve(marked, vf.FLOW_GAIN)
+    np.testing.assert_array_equal(b.x, a.x)
+    np.testing.assert_array_equal(b.y, a.y)
+    assert (b.x_column, b.y_column, b.x_unit, b.y_unit) == (a.x_column, a.y_column, a.x_unit, a.y_unit)
+    assert a.x_column == header.split(",")[0] and a.n == 40
+
+
+def _one_side(curve, below=None, above=None):
+    m = np.ones(curve.n, bool)
+    if below is not None:
+        m &= curve.x < below
+    if above is not None:
+        m &= curve.x > above
+    return dataclasses.replace(curve, x=curve.x[m], y=curve.y[m])
+
+
+@pytest.fixture(scope="module")
+def small_curves():
+    return vf.synthetic_curves(TRUE, Fluid(), COND, n=200, noise=0.003, hysteresis=HYST, seed=5)
+
+
+def _fit_cli(tmp_path, capsys, curves):
+    files = _write(tmp_path, curves)
+    opts = {vf.FLOW_GAIN: "--flow-gain", vf.PRESSURE_GAIN: "--pressure-gain", vf.LEAKAGE: "--leakage",
+            vf.FLOW_VS_DP: "--flow-vs-dp"}
+    out = tmp_path / "out"
+    argv = ["fit-valve", *[a for k, p in files.items() for a in (opts[k], str(p))], *ARGS, "--out", str(out)]
+    rc = cli.main(argv)
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    assert "Traceback" not in err and "error" not in err
+    return err, json.loads((out / "valve_fit.json").read_text())
+
+
+def test_absent_pressure_curve_gives_no_pressure_gain(tmp_path, capsys, small_curves):
+    """A full flow-gain curve alone: its two figures and the null, nothing from the other tests."""
+    err, r = _fit_cli(tmp_path, capsys, {vf.FLOW_GAIN: small_curves[vf.FLOW_GAIN]})
+    assert "warning" not in err
+    assert r["pressure_gain_bar_per_ma"] is None and r["figure_std_errors"]["pressure_gain_bar_per_ma"] is None
+    assert "no pressure-gain curve given (--pressure-gain)" in r["not_determined"]["pressure_gain_bar_per_ma"]
+    assert r["null_leakage_lpm"] is None and "--leakage" in r["not_determined"]["null_leakage_lpm"]
+    assert set(r["not_determined"]) == {"pressure_gain_bar_per_ma", "null_leakage_lpm"}
+    assert r["flow_gain_lpm_per_ma"] > 0 and r["rated_flow_lpm"] > 0 and r["warnings"] == []
+    assert r["null_current_ma"] == pytest.approx(-TRUE.null_bias / MA, abs=0.05)
+    assert {"lap", "null_bias"} <= set(r["parameters"]) and "radial_clearance" not in r["parameters"]
+
+
+def test_one_sided_flow_curve_warns_and_reports_only_its_side(tmp_path, capsys, small_curves):
+    """Negative currents only (null at -0.4 mA): the gain of that side is measured, the null is not."""
+    fg = _one_side(small_curves[vf.FLOW_GAIN], below=-2e-3)
+    assert vf.flow_one_sided(fg) and not vf.flow_one_sided(small_curves[vf.FLOW_GAIN])
+    err, r = _fit_cli(tmp_path, capsys, {vf.FLOW_GAIN: fg})
+    warnings = [line for line in err.splitlines() if line.startswith("fcsjax: warning: ")]
+    assert len(warnings) == 1, err
+    assert "the flow-gain curve lies on one side of null (currents -20 mA to -2" in warnings[0]
+    assert "not determined: the other side's gain and rated flow" in warnings[0]
+    assert "the null current" in warnings[0] and "lap is held at 0 um" in warnings[0]
+    assert r["warnings"] == [warnings[0].removeprefix("fcsjax: warning: ")]
+    assert r["curves"]["flow_gain"]["one_sided"] is True
+    # the null is not reported: one side sees only null_bias + lap / Ks (the lap is not fitted)
+    assert r["null_current_ma"] is None and r["null_current_measured_ma"] is None
+    assert "one side of null" in r["not_determined"]["null_current_ma"]
+    assert "lap" not in r["parameters"] and r["fixed_parameters"]["lap"]["value"] == 0.0
+    ks = COND.rated_opening / COND.rated_current
+    b_eff = TRUE.null_bias + TRUE.lap / ks  # 0.8 mA, where null_bias alone is 0.4 mA
+    assert r["parameters"]["null_bias"]["estimate"] == pytest.approx(b_eff, abs=0.1e-3)
+    # the measured side's gain is the figure; the absent curves' figures are null
+    m = (fg.x < -3e-3) & (fg.x > -0.5 * COND.rated_current)
+    slope = abs(np.polyfit(fg.x[m], fg.y[m], 1)[0]) * MA / LPM
+    assert r["flow_gain_lpm_per_ma"] == pytest.approx(slope, rel=0.02)
+    assert r["pressure_gain_bar_per_ma"] is None and r["null_leakage_lpm"] is None
+    assert r["figures_depend_on_unfitted"] == {"flow_gain_lpm_per_ma": ["lap"]}
+
+
+@pytest.mark.parametrize("kind, side, message", [
+    (vf.PRESSURE_GAIN, dict(below=-2e-3), "the pressure-gain curve does not pass through null: its load pressure goes "
+                                          "from -30"),
+    (vf.PRESSURE_GAIN, dict(above=0.0), "-40 % to +40 % of the supply (-1200 to 1200 psi); a curve from one side"),
+    (vf.LEAKAGE, dict(above=2e-3), "the internal-leakage curve shows no null peak: its leakage stays flat"),
+    (vf.LEAKAGE, dict(below=-0.6e-3), "its leakage rises to its highest current over currents -20 mA to -0.6"),
+])
+def test_one_sided_pressure_or_leakage_curve_is_refused(tmp_path, capsys, small_curves, kind, side, message):
+    """Their figures are read at null (the +-40 % slope, the null peak): one side of null cannot give them."""
+    curves = {vf.FLOW_GAIN: small_curves[vf.FLOW_GAIN], kind: _one_side(small_curves[kind], **side)}
+    files = _write(tmp_path, curves)
+    opt = "--pressure-gain" if kind == vf.PRESSURE_GAIN else "--leakage"
+    err = _bad(tmp_path, capsys, ["--flow-gain", str(files[vf.FLOW_GAIN]), opt, str(files[kind]), *ARGS])
+    assert message in err, err
+    assert str(files[kind]) in err

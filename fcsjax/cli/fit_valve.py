@@ -9,6 +9,8 @@ Every input is checked before any compiling; the outputs are moved into DIR toge
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 
 from fcsjax.cli.common import PROG
@@ -18,9 +20,11 @@ from fcsjax.files.parameters import load
 from fcsjax.physics.params import Params
 from fcsjax.physics.units import LPM, MA, PSI
 from identification.valve import (FLOW_GAIN, FLOW_VS_DP, LEAKAGE, PRESSURE_GAIN, Conditions, ValveDataError,
-                                  fit_valve, polarity, read_curve, write_outputs)
+                                  check_curves, fit_valve, read_curve, write_outputs)
 
 _OPTIONS = ((FLOW_GAIN, "flow_gain"), (PRESSURE_GAIN, "pressure_gain"), (LEAKAGE, "leakage"), (FLOW_VS_DP, "flow_vs_dp"))
+_FIGURES = (("flow_gain_lpm_per_ma", "flow gain", "L/min/mA"), ("rated_flow_lpm", "rated flow", "L/min"),
+            ("null_leakage_lpm", "null leakage", "L/min"), ("pressure_gain_bar_per_ma", "pressure gain", "bar/mA"))
 
 
 def add_parser(sub, common) -> None:
@@ -75,9 +79,8 @@ def run(args) -> int:
     if not files:
         raise ValveDataError("no curve given: name at least one of --flow-gain, --pressure-gain, --leakage, --flow-vs-dp")
     curves = {k: read_curve(f, k) for k, f in files.items()}
-    for k in (FLOW_GAIN, PRESSURE_GAIN):
-        if k in curves:
-            polarity(curves[k])
+    for warning in check_curves(curves, cond, float(base.actuator_1.ehsv.lap)):  # refuses a useless curve
+        print(f"{PROG}: warning: {warning}", file=sys.stderr, flush=True)
     n = sum(c.n for c in curves.values())
     print(f"{PROG}: fit-valve: {len(curves)} curve(s) ({', '.join(curves)}), {n} points", flush=True)
 
@@ -89,9 +92,12 @@ def run(args) -> int:
         raise RuntimeError(f"the valve fit failed: {res.stopped} (final cost {res.cost_final:g})")
     names = write_outputs(out, res, base)
     f = res.figures
-    print(f"{PROG}: fit-valve: flow gain {f['flow_gain_lpm_per_ma']:.4g} L/min/mA, rated flow {f['rated_flow_lpm']:.4g} "
-          f"L/min, null leakage {f['null_leakage_lpm']:.4g} L/min, pressure gain {f['pressure_gain_bar_per_ma']:.4g} "
-          "bar/mA")
+    shown = [f"{label} {f[k]:.4g} {unit}" for k, label, unit in _FIGURES if f[k] is not None]
+    if shown:
+        print(f"{PROG}: fit-valve: {', '.join(shown)}")
+    for k, label, _ in _FIGURES:
+        if f[k] is None:
+            print(f"{PROG}: fit-valve: {label} not determined: {res.not_determined[k]}")
     for name, entry in res.parameters().items():
         print(f"{PROG}: fit-valve: {name} = {entry['estimate']:.6g} +- {entry['std_error']:.3g} {entry['unit']}")
     for k, v in res.rms.items():

@@ -132,9 +132,16 @@ def write_csv(path, ts, outputs) -> None:
 _HEADER = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*\[([^\[\]]*)\]\s*$")
 
 
+BOM = "\ufeff"
+"""The UTF-8 byte order mark that Excel writes at the start of a CSV file: read past (``encoding=ENCODING``)."""
+ENCODING = "utf-8-sig"
+"""The encoding every CSV reader opens with: UTF-8, a leading byte order mark dropped if there is one."""
+
+
 def header_cell(cell: str) -> tuple[str, str] | None:
-    """``(name, unit)`` of a CSV header cell ``name [unit]`` (the unit stripped); None for another form."""
-    m = _HEADER.match(cell)
+    """``(name, unit)`` of a CSV header cell ``name [unit]`` (the unit stripped); None for another form.
+    A leading byte order mark (a first cell read without ``encoding=ENCODING``) is ignored."""
+    m = _HEADER.match(cell.lstrip(BOM))
     return (m.group(1), m.group(2).strip()) if m else None
 
 
@@ -175,10 +182,14 @@ def read_csv(path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     given in a unit of its dimension (any such unit is converted); other columns are converted to
     coherent SI. Raises CsvError naming the file and line for a malformed header, an unknown or
     mis-dimensioned unit, a non-number or NaN, a short row, or a time axis that does not increase.
+    The file is UTF-8, with or without a byte order mark (Excel writes one).
     """
     path = Path(path)
-    with open(path, newline="") as f:
-        lines = f.read().splitlines()
+    try:
+        with open(path, newline="", encoding=ENCODING) as f:
+            lines = f.read().splitlines()
+    except UnicodeDecodeError as e:
+        raise CsvError(f"{path}: not a UTF-8 text CSV file (byte {e.start}: {e.reason})") from None
     if not lines or not lines[0].strip():
         raise CsvError(f"{path}:1: empty file, expected a header such as 'time [s],theta_s [deg],...'")
     names, factors = [], []

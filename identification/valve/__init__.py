@@ -59,6 +59,14 @@ point), ``<curve>.png`` (model on measurement) and ``valve_parameters.toml`` (th
 tree, or ``--parameters``, with both actuators' EHSV replaced by the fitted one), which scenario files
 load as ``simulation.parameters``.
 
+What the curves support (:func:`~identification.valve.fit.check_curves`): each figure needs the curve
+that defines it (:data:`~identification.valve.fit.FIGURE_CURVES`); without it the figure is None (JSON
+null) with the reason in ``not_determined``. A curve on one side of null is refused where its figure
+is read at null (pressure gain: the slope from -40 % to +40 % of supply; null leakage: the peak), and
+fitted with a warning where it is a slope away from null (flow gain, rated flow): the other side's gain
+is then not measured, and without a curve through null neither is the null current (one side sees
+only ``null_bias + lap / Ks``: the lap is held, the null bias fitted as that sum).
+
 The room: :mod:`~identification.valve.curves` (reading the curves, the test conditions),
 :mod:`~identification.valve.features` (what the data say without the model),
 :mod:`~identification.valve.fit` (the model fit, synthetic curves) and
@@ -68,13 +76,15 @@ The room: :mod:`~identification.valve.curves` (reading the curves, the test cond
 from identification.valve.curves import (COLUMNS, CURVES, FLOW_GAIN, FLOW_VS_DP, LEAKAGE, LPM, MA, MIN_POINTS,
                                          PRESSURE_GAIN, PSI, SWEPT, Conditions, Curve, ValveDataError, read_curve,
                                          write_curve_csv)
-from identification.valve.features import leakage_peak, null_and_hysteresis, polarity, sweep_direction
-from identification.valve.fit import FIGURES, ValveFit, fit_valve, synthetic_curves
+from identification.valve.features import (flow_one_sided, leakage_peak, leakage_without_peak, null_and_hysteresis,
+                                           polarity, pressure_through_null, sweep_direction)
+from identification.valve.fit import FIGURE_CURVES, FIGURES, ValveFit, check_curves, fit_valve, synthetic_curves
 from identification.valve.output import parameter_file_text, plot_curve, result_json, write_model_csv, write_outputs
 
 __all__ = [
-    "COLUMNS", "CURVES", "FIGURES", "FLOW_GAIN", "FLOW_VS_DP", "LEAKAGE", "LPM", "MA", "MIN_POINTS", "PRESSURE_GAIN",
-    "PSI", "SWEPT", "Conditions", "Curve", "ValveDataError", "ValveFit", "fit_valve", "leakage_peak",
-    "null_and_hysteresis", "parameter_file_text", "plot_curve", "polarity", "read_curve", "result_json",
-    "sweep_direction", "synthetic_curves", "write_curve_csv", "write_model_csv", "write_outputs",
+    "COLUMNS", "CURVES", "FIGURE_CURVES", "FIGURES", "FLOW_GAIN", "FLOW_VS_DP", "LEAKAGE", "LPM", "MA", "MIN_POINTS",
+    "PRESSURE_GAIN", "PSI", "SWEPT", "Conditions", "Curve", "ValveDataError", "ValveFit", "check_curves", "fit_valve",
+    "flow_one_sided", "leakage_peak", "leakage_without_peak", "null_and_hysteresis", "parameter_file_text",
+    "plot_curve", "polarity", "pressure_through_null", "read_curve", "result_json", "sweep_direction",
+    "synthetic_curves", "write_curve_csv", "write_model_csv", "write_outputs",
 ]

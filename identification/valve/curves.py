@@ -71,7 +71,7 @@ def _header_cell(cell: str) -> tuple[str, str | None]:
     bracketed = records.header_cell(cell)
     if bracketed is not None:
         return bracketed[0].lower(), bracketed[1]
-    cell = cell.strip()
+    cell = cell.lstrip(records.BOM).strip()
     if "_" in cell:
         name, suffix = cell.rsplit("_", 1)
         if suffix.lower() in _SUFFIX:
@@ -87,14 +87,14 @@ def read_curve(path, kind: str) -> Curve:
         raise ValueError(f"unknown curve {kind!r} (one of {', '.join(CURVES)})")
     path = str(path)
     try:
-        with open(path, newline="") as f:
+        with open(path, newline="", encoding=records.ENCODING) as f:  # Excel's byte order mark dropped
             lines = f.read().splitlines()
     except FileNotFoundError:
         raise ValveDataError(f"{path}: no such file") from None
     except IsADirectoryError:
         raise ValveDataError(f"{path}: is a folder, expected a CSV file") from None
     except UnicodeDecodeError:
-        raise ValveDataError(f"{path}: not a text CSV file") from None
+        raise ValveDataError(f"{path}: not a UTF-8 text CSV file") from None
     if not lines or not lines[0].strip():
         raise ValveDataError(f"{path}:1: empty file, expected a header such as {COLUMNS[kind][0].example}")
     cells = [c.strip() for c in lines[0].split(",")]

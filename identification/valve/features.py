@@ -76,4 +76,35 @@ def leakage_peak(curve: Curve, direction) -> tuple[float, float, float, float]:
     return i_peak, peak, floor, hyst
 
 
+def flow_one_sided(curve: Curve, share: float = 0.1) -> bool:
+    """Whether a flow-gain curve lies on one side of null: its flow of one sign only, the other sign's
+    largest flow under ``share`` of the first's (noise about zero flow does not count as the other side)."""
+    pos, neg = max(float(np.max(curve.y)), 0.0), max(float(-np.min(curve.y)), 0.0)
+    return min(pos, neg) < share * max(pos, neg)
+
+
+def pressure_through_null(curve: Curve, supply: float, fraction: float = 0.4) -> bool:
+    """Whether a pressure-gain curve passes through null: its load pressure reaches both -``fraction``
+    and +``fraction`` of the supply (ARP490's pressure gain is the slope between those two points)."""
+    return float(np.min(curve.y)) <= -fraction * supply and float(np.max(curve.y)) >= fraction * supply
+
+
+def leakage_without_peak(curve: Curve, direction) -> str | None:
+    """Why an internal-leakage curve shows no null peak (None where it does): the smoothed leakage must
+    rise above its floor by more than ten times the point-to-point noise, to a maximum more than 5 % of
+    the current range from either end. A curve measured on one side of null either stays flat (far
+    from null) or rises to its current nearest null."""
+    i_peak, peak, floor, _ = leakage_peak(curve, direction)
+    lo, hi = float(np.min(curve.x)), float(np.max(curve.x))
+    d = np.diff(curve.y)
+    noise = 1.4826 * float(np.median(np.abs(d - np.median(d)))) / np.sqrt(2.0)
+    if not peak - floor > 10.0 * noise:
+        return "stays flat (no peak above its noise)"
+    if i_peak <= lo + 0.05 * (hi - lo):
+        return "rises to its lowest current"
+    if i_peak >= hi - 0.05 * (hi - lo):
+        return "rises to its highest current"
+    return None
+
+
 # --------------------------------------------------------------------------------------------------

@@ -14,7 +14,8 @@ import numpy as np
 from fcsjax.physics import units
 from identification.valve.curves import (COLUMNS, CURVES, FLOW_GAIN, FLOW_VS_DP, LEAKAGE, LPM, MA, PRESSURE_GAIN, SWEPT,
                                          Conditions, Curve, ValveDataError)
-from identification.valve.features import leakage_peak, null_and_hysteresis, polarity, sweep_direction
+from identification.valve.features import (flow_one_sided, leakage_peak, leakage_without_peak, null_and_hysteresis,
+                                           polarity, pressure_through_null, sweep_direction)
 
 
 _UNITS = dict(area_gradient="m", lap="m", radial_clearance="m", pilot_leak_area="m^2", null_bias="A",
@@ -117,6 +118,10 @@ def _jitted():
 
 _JIT = None
 FIGURES = ("flow_gain_lpm_per_ma", "rated_flow_lpm", "null_leakage_lpm", "pressure_gain_bar_per_ma")
+FIGURE_CURVES = dict(flow_gain_lpm_per_ma=FLOW_GAIN, rated_flow_lpm=FLOW_GAIN, null_leakage_lpm=LEAKAGE,
+                     pressure_gain_bar_per_ma=PRESSURE_GAIN)
+"""The test curve that defines each acceptance figure (ARP490): a figure is reported only with its curve."""
+OPTIONS = {FLOW_GAIN: "--flow-gain", PRESSURE_GAIN: "--pressure-gain", LEAKAGE: "--leakage", FLOW_VS_DP: "--flow-vs-dp"}
 _FIGURE_NEEDS = dict(flow_gain_lpm_per_ma=("area_gradient", "lap"), rated_flow_lpm=("area_gradient",),
                      null_leakage_lpm=("area_gradient", "radial_clearance", "pilot_leak_area"),
                      pressure_gain_bar_per_ma=("radial_clearance", "lap"))
@@ -133,13 +138,13 @@ class ValveFit:
     upper: np.ndarray
     std_errors: np.ndarray
     correlation: np.ndarray
-    figures: dict  # FIGURES -> value
-    figure_std_errors: dict
+    figures: dict  # FIGURES -> value, None where not determined (see not_determined)
+    figure_std_errors: dict  # FIGURES -> value, None where not determined
     rms: dict  # kind -> rms residual in the curve's own unit
     sigma: dict  # kind -> the weight used, SI
     polarity: dict
     hysteresis_measured: dict  # kind -> A
-    null_current_measured: float  # A, from the data
+    null_current_measured: float | None  # A, from the data; None where no curve passes through null
     model: dict  # kind -> model at the data points (SI, measured convention, with hysteresis)
     mid_curve: dict  # kind -> (x, model without hysteresis) on a grid
     ehsv: object  # the fitted Ehsv
@@ -155,6 +160,9 @@ class ValveFit:
     wall_s: float
     fvd_current: float
     unfitted: dict  # figure -> parameters it needs that no curve determined
+    not_determined: dict = dataclasses.field(default_factory=dict)  # figure or null_current* -> why it is None
+    warnings: list = dataclasses.field(default_factory=list)  # what the curves cannot determine (check_curves)
+    one_sided: tuple = ()  # the curves on one side of null (fitted, with a warning)
 
     def parameters(self) -> dict:
         return {n: dict(estimate=float(x), unit=_unit(n), std_error=float(s), initial=float(i), lower=float(lo),
@@ -167,8 +175,63 @@ def _unit(name: str) -> str:
     return "A" if name.startswith("hysteresis_") else _UNITS[name]
 
 
-def _starts(curves: dict, cond: Conditions, e0, fluid) -> tuple[dict, dict, dict, float]:
-    """Starting values from the data, the measured hysteresis per curve, directions, null current."""
+def _ma(x) -> str:
+    return f"{x / MA:.4g} mA"
+
+
+def check_curves(curves: dict, cond: Conditions, lap: float = 0.0) -> list[str]:
+    """Check that each curve supports its figure; returns the warnings (one line each) of what the curves
+    cannot determine, raises :class:`ValveDataError` (one line) for a curve that supports nothing.
+
+    A figure read at null needs its curve through null: a pressure-gain curve that does not reach both
+    -40 % and +40 % of supply, or an internal-leakage curve without its null peak (its currents on one
+    side of null), is refused. A slope away from null can be read on one side: a one-sided flow-gain
+    curve is fitted, with a warning that the other side's gain (the symmetry) and, unless another curve
+    passes through null, the null current are not determined. ``lap`` (m) is the value the lap is held
+    at then, for the message. Also checks the polarity of the flow- and pressure-gain curves."""
+    if PRESSURE_GAIN in curves:
+        c = curves[PRESSURE_GAIN]
+        if not pressure_through_null(c, cond.supply):
+            to = lambda v: units.from_si(v, COLUMNS[PRESSURE_GAIN][1].si_unit, c.y_unit)  # noqa: E731
+            raise ValveDataError(
+                f"{c.path}: the pressure-gain curve does not pass through null: its load pressure goes from "
+                f"{to(np.min(c.y)):.4g} to {to(np.max(c.y)):.4g} {c.y_unit}, and the pressure gain is the slope from "
+                f"-40 % to +40 % of the supply ({to(-0.4 * cond.supply):.4g} to {to(0.4 * cond.supply):.4g} "
+                f"{c.y_unit}); a curve from one side of null cannot give it")
+    if LEAKAGE in curves:
+        c = curves[LEAKAGE]
+        shape = leakage_without_peak(c, sweep_direction(c.x))
+        if shape is not None:
+            lo, hi = np.min(c.x), np.max(c.x)
+            raise ValveDataError(
+                f"{c.path}: the internal-leakage curve shows no null peak: its leakage {shape} over currents "
+                f"{_ma(lo)} to {_ma(hi)}, as on one side of null; the null leakage is the peak at null and cannot "
+                "be read without it")
+    for k in (FLOW_GAIN, PRESSURE_GAIN):
+        if k in curves:
+            polarity(curves[k])
+    warnings = []
+    if FLOW_GAIN in curves and flow_one_sided(curves[FLOW_GAIN]):
+        c = curves[FLOW_GAIN]
+        sign = "positive" if np.mean(c.y) > 0 else "negative"
+        w = (f"{c.path}: the flow-gain curve lies on one side of null (currents {_ma(np.min(c.x))} to "
+             f"{_ma(np.max(c.x))}, {sign} flow only): fitted with the model's symmetric lands; not determined: the "
+             "other side's gain and rated flow (the gain symmetry: the figures assume it)")
+        if not set(curves) & {PRESSURE_GAIN, LEAKAGE}:
+            w += (", and the null current (one side sees only the null bias plus the lap over the static gain: the "
+                  f"lap is held at {lap * 1e6:.4g} um, the null bias fitted as their sum)")
+        warnings.append(w)
+    return warnings
+
+
+def _through_null(curves: dict) -> set:
+    """The swept curves that pass through the valve's null (after :func:`check_curves`)."""
+    return {k for k in curves if k in SWEPT and not (k == FLOW_GAIN and flow_one_sided(curves[k]))}
+
+
+def _starts(curves: dict, cond: Conditions, e0, fluid) -> tuple[dict, dict, dict, float | None]:
+    """Starting values from the data, the measured hysteresis per curve, directions, null current (None
+    where no curve passes through null)."""
     ks = cond.rated_opening / cond.rated_current
     rho, cd = float(fluid.density), float(e0.cd)
     ir = cond.rated_current
@@ -180,23 +243,29 @@ def _starts(curves: dict, cond: Conditions, e0, fluid) -> tuple[dict, dict, dict
         i0, h = null_and_hysteresis(c, dirs[PRESSURE_GAIN], 0.4 * cond.supply)
         hyst[PRESSURE_GAIN] = h
         nulls.append(i0)
+    extrapolated = None
     if FLOW_GAIN in curves:
         c = curves[FLOW_GAIN]
         i0, h = null_and_hysteresis(c, dirs[FLOW_GAIN], 0.4 * np.max(np.abs(c.y)))
         hyst[FLOW_GAIN] = h
-        nulls.append(i0)
+        if flow_one_sided(c):  # its zero crossing lies outside the data: a starting value, not a measurement
+            extrapolated = i0
+        else:
+            nulls.append(i0)
     leak = None
     if LEAKAGE in curves:
         leak = leakage_peak(curves[LEAKAGE], dirs[LEAKAGE])
         hyst[LEAKAGE] = leak[3]
         if not nulls:
             nulls.append(leak[0])
-    i_null = float(np.mean(nulls)) if nulls else 0.0
+    i_null = float(np.mean(nulls)) if nulls else (extrapolated if extrapolated is not None else 0.0)
     start["null_bias"] = float(np.clip(-i_null, -0.15 * ir, 0.15 * ir))
     w = None
     if FLOW_GAIN in curves:
         c = curves[FLOW_GAIN]
         m = np.abs(c.x - i_null) <= cond.linear_range * ir
+        if m.sum() < 3:  # a one-sided curve far from its extrapolated null
+            m = np.abs(c.x - c.x[np.argmin(np.abs(c.x - i_null))]) <= cond.linear_range * ir
         if m.sum() >= 3:
             slope = abs(np.polyfit(c.x[m], c.y[m], 1)[0])
             w = slope / (cd * ks * math.sqrt(cond.flow_gain_dp / rho))
@@ -228,7 +297,7 @@ def _starts(curves: dict, cond: Conditions, e0, fluid) -> tuple[dict, dict, dict
     start["area_gradient"] = float(w) if w is not None else float(e0.area_gradient)
     start["radial_clearance"] = float(cr) if cr is not None else float(e0.radial_clearance)
     start["lap"] = 0.0
-    return start, hyst, dirs, i_null
+    return start, hyst, dirs, (i_null if nulls else None)
 
 
 def _fit_parameters(curves: dict, cond: Conditions, start: dict, hyst: dict, e0) -> list:
@@ -237,11 +306,12 @@ def _fit_parameters(curves: dict, cond: Conditions, start: dict, hyst: dict, e0)
 
     have = set(curves)
     ir, x_r = cond.rated_current, cond.rated_opening
+    through_null = _through_null(curves)
     out = []
     if have & {FLOW_GAIN, FLOW_VS_DP, LEAKAGE}:
         w = start["area_gradient"]
         out.append(FitParameter("area_gradient", w, w / 20.0, w * 20.0))
-    if have & set(SWEPT):
+    if through_null:  # one side of null sees only null_bias + lap / Ks: the lap needs a curve through null
         out.append(FitParameter("lap", start["lap"], -0.2 * x_r, 0.2 * x_r))
     if have & {PRESSURE_GAIN, LEAKAGE}:
         c = start["radial_clearance"]
@@ -278,6 +348,10 @@ def fit_valve(curves: dict, cond: Conditions, *, ehsv=None, fluid=None, max_iter
 
     ``ehsv`` and ``fluid`` (default: the parameter tree's defaults) give the fixed parameters; the
     rated current comes from ``cond`` and the torque constant from ``cond.rated_opening``.
+
+    Only the figures whose curves are given are reported (``figures[f]`` None, and ``not_determined[f]``
+    the reason, for the others); :func:`check_curves` refuses a curve from one side of null where its
+    figure is read at null, and returns the warnings (``warnings``) of a one-sided flow-gain curve.
     """
     import jax
     import jax.numpy as jnp
@@ -298,6 +372,8 @@ def fit_valve(curves: dict, cond: Conditions, *, ehsv=None, fluid=None, max_iter
     e0 = jax.tree.map(float, e0)
     fluid = jax.tree.map(float, fluid)
 
+    warnings = check_curves(curves, cond, float(e0.lap))
+    one_sided = tuple(k for k in kinds if k in SWEPT and k not in _through_null(curves))
     pol = {}
     for k in kinds:
         pol[k] = polarity(curves[k]) if k in (FLOW_GAIN, PRESSURE_GAIN) else 1.0
@@ -364,19 +440,29 @@ def fit_valve(curves: dict, cond: Conditions, *, ehsv=None, fluid=None, max_iter
             fixed[name] = (float(getattr(e_fit, name)), _UNITS[name])
     if "torque_constant" in values:
         fixed.pop("torque_constant")
-    unfitted = {f: [n for n in need if n not in values] for f, need in _FIGURE_NEEDS.items()}
+    not_determined = {f: f"no {k.replace('_', '-')} curve given ({OPTIONS[k]})" for f, k in FIGURE_CURVES.items()
+                      if k not in curves}
+    if not _through_null(curves):
+        why = ("the flow-gain curve lies on one side of null" if FLOW_GAIN in one_sided else
+               "no flow-gain, pressure-gain or leakage curve")
+        not_determined["null_current_ma"] = f"no curve passes through null ({why})"
+        not_determined["null_current_measured_ma"] = not_determined["null_current_ma"]
+    unfitted = {f: [n for n in need if n not in values] for f, need in _FIGURE_NEEDS.items() if f not in not_determined}
     unfitted = {f: v for f, v in unfitted.items() if v}
+    figures = {f: (None if f in not_determined else float(v)) for f, v in zip(FIGURES, fig)}
+    figure_se = {f: (None if f in not_determined else float(v)) for f, v in zip(FIGURES, fig_se)}
     converged = stopped.startswith(("gradient", "cost changed", "no step"))
     return ValveFit(
         names=names, estimates=x, initial=np.asarray([fp.initial for fp in fitted]),
         lower=np.asarray([fp.lower for fp in fitted]), upper=np.asarray([fp.upper for fp in fitted]),
-        std_errors=se, correlation=corr, figures=dict(zip(FIGURES, map(float, fig))),
-        figure_std_errors=dict(zip(FIGURES, map(float, fig_se))), rms=rms, sigma=dict(zip(kinds, map(float, sigma))),
+        std_errors=se, correlation=corr, figures=figures, figure_std_errors=figure_se, rms=rms,
+        sigma=dict(zip(kinds, map(float, sigma))),
         polarity=pol, hysteresis_measured=hyst, null_current_measured=i_null, model=model, mid_curve=mid, ehsv=e_fit,
         fixed=fixed, spec=spec, curves=curves, cost_initial=float(cost_initial), cost_final=0.5 * float(r @ r),
         iterations=iterations, converged=converged, stopped=stopped,
         identifiability=identifiability_report(names, x, se, corr), wall_s=time.perf_counter() - t0,
-        fvd_current=float(fvd_current), unfitted=unfitted,
+        fvd_current=float(fvd_current), unfitted=unfitted, not_determined=not_determined, warnings=warnings,
+        one_sided=one_sided,
     )
 
 

@@ -20,13 +20,17 @@ def result_json(res: ValveFit) -> dict:
     """The ``valve_fit.json`` content (JSON-ready)."""
     c = res.spec.cond
     curves = {k: dict(file=cv.path, points=cv.n, x_column=cv.x_column, y_column=cv.y_column, unit=cv.y_unit,
-                      polarity=res.polarity[k], sigma_si=res.sigma[k]) for k, cv in res.curves.items()}
+                      polarity=res.polarity[k], sigma_si=res.sigma[k], one_sided=k in res.one_sided)
+              for k, cv in res.curves.items()}
+    nd = res.not_determined
     hyst = {k: dict(measured_ma=res.hysteresis_measured.get(k, 0.0) / MA,
                     fitted_ma=(float(res.estimates[res.names.index(f"hysteresis_{k}")]) / MA
                                if f"hysteresis_{k}" in res.names else None))
             for k in SWEPT if k in res.curves}
-    out = dict(res.figures)
+    out = dict(res.figures)  # None (JSON null) where not determined, the reason in not_determined
     out.update(
+        not_determined=dict(nd),
+        warnings=list(res.warnings),
         figure_std_errors=res.figure_std_errors,
         figures_depend_on_unfitted=res.unfitted,
         parameters=res.parameters(),
@@ -35,8 +39,9 @@ def result_json(res: ValveFit) -> dict:
         rms_units={k: res.curves[k].y_unit for k in res.curves},
         polarity={k: res.polarity[k] for k in res.curves},
         hysteresis=hyst,
-        null_current_ma=-float(res.ehsv.null_bias) / MA,
-        null_current_measured_ma=res.null_current_measured / MA,
+        null_current_ma=None if "null_current_ma" in nd else -float(res.ehsv.null_bias) / MA,
+        null_current_measured_ma=(None if "null_current_measured_ma" in nd or res.null_current_measured is None
+                                  else res.null_current_measured / MA),
         flow_vs_pressure_drop_current_ma=res.fvd_current / MA if FLOW_VS_DP in res.curves else None,
         conditions=dict(supply_psi=c.supply / PSI, return_psi=c.return_pressure / PSI,
                         flow_gain_dp_psi=c.flow_gain_dp / PSI, rated_current_ma=c.rated_current / MA,
