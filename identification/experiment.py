@@ -30,7 +30,7 @@ from fcsjax.physics import params as _params
 from fcsjax.physics import units
 from fcsjax.physics.components import line
 from fcsjax.scenario import (ACTIVE_ACTIVE, CLOSED_LOOP, OUTPUTS, RIG_CLOSED_LOOP, RIG_TREES, RIGS, SINGLE_ACTUATOR,
-                             line_modes, system_for)
+                             line_modes, read_signal, read_solver, system_for)
 from fcsjax.physics.signals import Constant, Sampled
 from fcsjax.solve.closed_loop import ClosedLoopInputs, RigClosedLoopInputs
 from fcsjax.physics.system import PlantInputs, RigInputs, RigParams
@@ -48,6 +48,8 @@ INPUTS = {
     CLOSED_LOOP: {"theta_cmd": "rad", "hinge_moment": "N m"},
     RIG_CLOSED_LOOP: {"theta_cmd": "rad", "external_force": "N"},
 }
+
+SIGNAL_KINDS = {"A": "current", "N": "force", "N m": "torque", "rad": "angle"}  # an input's SI unit -> signal kind
 
 _NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
 
@@ -89,6 +91,7 @@ class Setup:
     shared_keys: list = dataclasses.field(default_factory=list)
     local_keys: list = dataclasses.field(default_factory=list)
     defaults: Any = None
+    rigs: tuple = ()  # each experiment's rig kind (``rig`` joins the distinct ones with " + ")
 
     def names(self) -> list[str]:
         """Display names of all fitted parameters in the fit's order (shared, then each experiment's own
@@ -258,7 +261,7 @@ def load_rig_params(path) -> RigParams:
 
 def _csv_units(path: Path) -> dict[str, str]:
     """Column name -> unit as written in a CSV header (read_csv has already checked the header)."""
-    with open(path, newline="") as f:
+    with open(path, newline="", encoding="utf-8-sig") as f:  # a spreadsheet's byte-order mark is not a header
         header = f.readline()
     out = {}
     for cell in header.split(","):
@@ -304,7 +307,7 @@ def _experiment(r: _Reader, k: int, raw, base_dir: Path, names: set) -> tuple:
     names.add(name)
     where = f"experiment.{name}"
     r.table(where, raw, ("name", "csv", "rig", "window", "inputs", "interpolation", "fit", "parameters", "local",
-                         "line_modes"),
+                         "line_modes", "solver"),
             ("csv", "rig", "fit"))
     rig = r.string(f"{where}.rig", raw["rig"], RIGS)
     interpolation = r.string(f"{where}.interpolation", raw.get("interpolation", "cubic"), INTERPOLATIONS)
@@ -339,6 +342,9 @@ def _experiment(r: _Reader, k: int, raw, base_dir: Path, names: set) -> tuple:
     signals = {}
     for inp, col in raw_inputs.items():
         key = f"{where}.inputs.{inp}"
+        if isinstance(col, dict):  # a signal written out (a step programme, say), as in a scenario file
+            signals[inp] = read_signal(r, key, col, SIGNAL_KINDS[allowed[inp]], base_dir)
+            continue
         col = r.string(key, col)
         if col not in cols:
             raise r.error(key, f"{str(path)!r} has no column {col!r} (has: {', '.join(cols)})")
@@ -397,9 +403,43 @@ def _experiment(r: _Reader, k: int, raw, base_dir: Path, names: set) -> tuple:
     else:
         inputs = PlantInputs(current=(signals.get("current_1", Constant(0.0)), signals.get("current_2", Constant(0.0))),
                              hinge_moment=signals.get("hinge_moment", Constant(0.0)))
+    # its own tolerances and step limits (the fit always differentiates in forward mode)
+    config = read_solver(r, f"{where}.solver", raw["solver"], SOLVER_KEYS, adjoint="forward") if "solver" in raw else None
     e = Experiment(system=system, params=params, inputs=inputs, ts=jnp.asarray(ts), data=data, sigma=sigma, name=name,
-                   local=tuple(local))
+                   local=tuple(local), config=config)
     return e, rig, local_keys
+
+
+SOLVER_KEYS = ("rtol", "atol", "max_steps", "max_steps_per_sample", "dtmax")  # an experiment's [experiment.solver]
+
+
+def _family(rig: str) -> str:
+    """The parameter tree a rig kind is fitted in: the single actuator's (open or closed loop) or the plant's."""
+    return "single actuator" if rig in RIG_TREES else "active-active plant"
+
+
+def _refuse_duplicates(r: _Reader, shared, shared_keys, experiments, local_keys) -> None:
+    """A tree path fitted twice (the same path shared and local, or ``actuator.x`` with ``actuator_1.x``)
+    is refused, naming both keys."""
+    owner = {}
+    for fp, key in zip(shared, shared_keys):
+        for path in fp.paths:
+            if path in owner:
+                raise r.error(f'parameters."{key}"', f"fits {path} a second time (parameters.\"{owner[path]}\" "
+                                                     "fits it already): fit each parameter once")
+            owner[path] = key
+    for e, keys in zip(experiments, local_keys):
+        mine = {}
+        for fp, key in zip(e.local, keys):
+            for path in fp.paths:
+                where = f'experiment.{e.name}.local."{key}"'
+                if path in owner:
+                    raise r.error(where, f"fits {path}, which parameters.\"{owner[path]}\" fits for every "
+                                         "experiment: fit it shared or per experiment, not both")
+                if path in mine:
+                    raise r.error(where, f"fits {path} a second time (experiment.{e.name}.local.\"{mine[path]}\" "
+                                         "fits it already)")
+                mine[path] = key
 
 
 def _options(r: _Reader, raw) -> FitOptions:
@@ -424,22 +464,26 @@ def from_table(table: dict, source: str = "<experiments>", base_dir: str | Path 
         raise r.error("experiment", "no experiments (add an [[experiment]] table)")
     if not isinstance(raw_exps, list):
         raise r.error("experiment", "expected [[experiment]] tables (an array of tables), got a single table")
-    # The shared parameters' paths are read in the experiments' rig (all must agree).
-    experiments, local_keys, names, rig = [], [], set(), None
+    # The shared parameters' paths are read in the experiments' parameter tree: one actuator on its
+    # rig (open and closed loop records may be mixed) or the active-active plant (open and closed loop).
+    experiments, local_keys, names, rigs = [], [], set(), []
     for k, raw in enumerate(raw_exps):
         e, e_rig, keys = _experiment(r, k, raw, Path(base_dir), names)
-        if rig is not None and e_rig != rig:
-            raise r.error(f"experiment.{e.name}.rig", f"{e_rig!r} differs from the first experiment's {rig!r} "
-                                                      "(one file fits one rig)")
-        rig = e_rig
+        if rigs and _family(e_rig) != _family(rigs[0]):
+            raise r.error(f"experiment.{e.name}.rig", f"{e_rig!r} differs from the first experiment's {rigs[0]!r} in "
+                                                      f"its parameters (the {_family(e_rig)}'s, not the "
+                                                      f"{_family(rigs[0])}'s): one file fits one of them")
+        rigs.append(e_rig)
         experiments.append(e)
         local_keys.append(keys)
-    defaults = _defaults(rig)
-    shared, shared_keys = _fit_parameters(r, "parameters", table.get("parameters", {}), rig, defaults)
+    rig = " + ".join(dict.fromkeys(rigs))
+    defaults = _defaults(rigs[0])
+    shared, shared_keys = _fit_parameters(r, "parameters", table.get("parameters", {}), rigs[0], defaults)
     if not shared and not any(e.local for e in experiments):
         raise r.error("parameters", "nothing to fit: no [parameters.\"path\"] nor [experiment.local.\"path\"] tables")
+    _refuse_duplicates(r, shared, shared_keys, experiments, local_keys)
     return Setup(experiments=experiments, shared=shared, options=options, rig=rig, source=source,
-                 shared_keys=shared_keys, local_keys=local_keys, defaults=defaults)
+                 shared_keys=shared_keys, local_keys=local_keys, defaults=defaults, rigs=tuple(rigs))
 
 
 def loads(text: str, source: str = "<experiments>", base_dir: str | Path = ".") -> Setup:

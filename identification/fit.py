@@ -91,7 +91,8 @@ class Experiment(eqx.Module):
 
     ``data`` and ``sigma`` map output names (see :mod:`fcsjax.files.records`) to the measured array (SI) and its
     noise standard deviation (SI). ``local`` are this experiment's own fitted parameters (a sensor
-    offset, say), next to the shared ones of :func:`fit`.
+    offset, say), next to the shared ones of :func:`fit`; ``config`` its own solver settings (a
+    closed-loop record beside open-loop ones, say), the fit's when None.
     """
 
     system: object = eqx.field(static=True)
@@ -102,6 +103,7 @@ class Experiment(eqx.Module):
     sigma: dict
     name: str = eqx.field(static=True, default="experiment")
     local: tuple = eqx.field(static=True, default=())
+    config: object = eqx.field(static=True, default=None)  # its own SolverConfig (None: the fit's)
 
     def channels(self) -> list[str]:
         return sorted(self.data)
@@ -146,6 +148,7 @@ class _Group(eqx.Module):
     own parameters), stacked on a leading axis so that one vmapped simulation serves them all."""
 
     system: object = eqx.field(static=True)
+    config: object = eqx.field(static=True)  # the members' own SolverConfig, or None
     channels: tuple = eqx.field(static=True)
     local: tuple = eqx.field(static=True)  # the members' own FitParameters (same paths and bounds)
     members: tuple = eqx.field(static=True)  # index of each member in the experiment list
@@ -170,7 +173,7 @@ def _structure(e: Experiment):
     shapes = tuple(jnp.shape(x) for x in leaves) + (tuple(e.ts.shape),)
     shapes += tuple((c, tuple(jnp.shape(e.data[c]))) for c in e.channels())
     local = tuple((fp.paths, fp.lower, fp.upper) for fp in e.local)
-    return (type(e.system), e.system, treedef, shapes, tuple(e.channels()), local)
+    return (type(e.system), e.system, e.config, treedef, shapes, tuple(e.channels()), local)
 
 
 def _groups(experiments, n_shared: int) -> tuple:
@@ -197,7 +200,7 @@ def _groups(experiments, n_shared: int) -> tuple:
                                 *[as_arrays(get(e)) for e in es])
 
         groups.append(_Group(
-            system=es[0].system, channels=tuple(es[0].channels()), local=tuple(es[0].local), members=tuple(idx),
+            system=es[0].system, config=es[0].config, channels=tuple(es[0].channels()), local=tuple(es[0].local), members=tuple(idx),
             local_index=tuple(local_index[i] for i in idx), params=stack(lambda e: e.params),
             inputs=stack(lambda e: e.inputs), ts=stack(lambda e: e.ts), data=stack(lambda e: e.data),
             sigma=stack(lambda e: {c: e.sigma[c] for c in e.channels()})))
@@ -209,6 +212,9 @@ def _group_residuals(u, g: _Group, shared: tuple, config: SolverConfig):
     x_shared = [fp.to_x(u[j]) for j, fp in enumerate(shared)]
     x_local = jnp.stack([jnp.stack([fp.to_x(u[j]) for fp, j in zip(g.local, idx)]) if idx else jnp.zeros((0,))
                          for idx in g.local_index])
+
+    if g.config is not None:  # the experiments' own settings, differentiated as the fit's
+        config = dataclasses.replace(g.config, adjoint=config.adjoint)
 
     def one(params, inputs, ts, data, sigma, xl):
         p = with_values(params, list(shared) + list(g.local), x_shared + [xl[k] for k in range(len(g.local))])
@@ -310,7 +316,10 @@ class FitResult:
     residual_variance: float
     n_residuals: int
     stopped: str  # why the iterations ended
-    identifiability: list  # lines naming strongly correlated or poorly determined parameters
+    identifiability: list  # lines naming strongly correlated or poorly determined parameters, and model-error flags
+    fitted_outputs: list = dataclasses.field(default_factory=list)  # per experiment {channel: simulated at the estimate, SI}
+    initial_outputs: list = dataclasses.field(default_factory=list)  # per experiment {channel: simulated at the initial values}
+    diagnostics: dict = dataclasses.field(default_factory=dict)  # consistency of the experiments, whiteness per channel
 
     def parameters(self) -> dict:
         return {n: dict(estimate=float(x), std_error=float(s), initial=float(i))
@@ -330,16 +339,46 @@ def identifiability_report(names, est, se, corr, threshold=0.95, rel=0.5) -> lis
     return lines
 
 
+@dataclasses.dataclass
+class FitState:
+    """What a running fit has reached: the best point so far (``u``, with its residuals ``r``, success
+    ``ok`` and Jacobian ``jac`` in u), the residuals at the initial values and the cost history. A
+    caller that stops a fit from outside (``fcsjax fit`` on Ctrl-C) reports it with :func:`result_from_state`."""
+
+    u: object = None
+    r: object = None
+    ok: object = None
+    jac: object = None
+    r_initial: object = None
+    history: list = dataclasses.field(default_factory=list)
+    t0: float = dataclasses.field(default_factory=time.perf_counter)
+
+    def reached(self, u, r, ok, jac) -> None:
+        if self.r_initial is None:
+            self.r_initial = np.asarray(r)
+        self.u, self.r, self.ok, self.jac = u, np.asarray(r), ok, np.asarray(jac)
+
+
+def _check_stop(stop) -> None:
+    if stop is not None and stop.is_set():
+        raise KeyboardInterrupt
+
+
 def fit(experiments, shared, *, method: str = "lm", max_iterations: int = 100, rtol: float = 1e-9,
         gtol: float = 1e-8, learning_rate: float = 0.05, patience: int = 5, config: SolverConfig = SolverConfig(),
-        progress: Callable | None = None) -> FitResult:
+        progress: Callable | None = None, stop=None, state: FitState | None = None) -> FitResult:
     """Fit the ``shared`` :class:`FitParameter` list (and each experiment's ``local`` ones) to the records.
 
     Stops when the cost changes by less than ``rtol`` of itself for ``patience`` iterations, when the
     gradient's norm (in u) falls below ``gtol``, or after ``max_iterations``; Ctrl-C stops it too,
-    keeping the best parameters found so far. ``progress(iteration, cost)`` is called every iteration.
+    keeping the best parameters found so far, and so does ``stop`` (a ``threading.Event``) once set,
+    at the next evaluation. ``progress(iteration, cost)`` is called every iteration; ``state`` (a
+    :class:`FitState`) is kept up to date with the best point, for a caller in another thread.
+    The fitted and initial simulations of the result are the residuals' own (``data + sigma r``): no
+    further solve. Experiments with their own ``config`` are solved with it (forward adjoint).
     """
     experiments = list(experiments)
+    state = FitState() if state is None else state
     # Forward mode through the solver: jacfwd with one tangent per parameter.
     config = dataclasses.replace(config, adjoint="forward")
     for e in experiments:
@@ -350,7 +389,8 @@ def fit(experiments, shared, *, method: str = "lm", max_iterations: int = 100, r
 
     if method == "lm":
         return _finish(experiments, shared, everything, value_jac, *levenberg_marquardt(
-            value_jac, u0, max_iterations, rtol, gtol, progress), config=config, failed_u=u0)
+            value_jac, u0, max_iterations, rtol, gtol, progress, state=state, stop=stop), config=config,
+                       failed_u=u0, state=state)
     if method == "lbfgs":
         # optax's default line search for L-BFGS: zoom, to the strong Wolfe conditions (a backtracking
         # search, Armijo only, let the curvature pairs go bad and the iterations stall off the minimum).
@@ -375,23 +415,26 @@ def fit(experiments, shared, *, method: str = "lm", max_iterations: int = 100, r
             updates, state = opt.update(g, state, u)
         return optax.apply_updates(u, updates), state
 
-    def step(u, state):
+    def step(u, opt_state):
+        _check_stop(stop)
         r, ok, jac = _residuals_and_jacobian(u, groups, canonical, config, n_exp)
         value = jnp.where(ok, 0.5 * jnp.sum(r * r), jnp.inf)
         g = jnp.where(ok, jac.T @ r, jnp.nan)
-        u_next, state = update(u, state, groups, value, g)
-        return u_next, state, value, g
+        u_next, opt_state = update(u, opt_state, groups, value, g)
+        return u_next, opt_state, value, g, (r, ok, jac)
 
     t0 = time.perf_counter()
     # Strong types for the state's leaves: a weakly typed scalar of init's state (L-BFGS's line-search
     # info) comes back strongly typed from update, and the step would compile a second time.
-    state = jax.tree.map(lambda x: jnp.array(x, dtype=jnp.result_type(x)), opt.init(u0))
+    opt_state = jax.tree.map(lambda x: jnp.array(x, dtype=jnp.result_type(x)), opt.init(u0))
     u, best_u, best = u0, u0, math.inf
-    history, stopped, quiet = [], f"{max_iterations} iterations", 0
+    history, stopped, quiet = state.history, f"{max_iterations} iterations", 0
     try:
         for it in range(max_iterations):
-            u_next, state, value, g = step(u, state)
+            u_next, opt_state, value, g, at_u = step(u, opt_state)
             value = float(value)
+            if state.r_initial is None or value < best:
+                state.reached(u, *at_u)
             history.append(value)
             if progress is not None:
                 progress(it, value)
@@ -412,7 +455,8 @@ def fit(experiments, shared, *, method: str = "lm", max_iterations: int = 100, r
             u = u_next
     except KeyboardInterrupt:
         stopped = "interrupted (best parameters so far kept)"
-    return _finish(experiments, shared, everything, value_jac, best_u, history, stopped, t0, config=config, failed_u=u)
+    return _finish(experiments, shared, everything, value_jac, best_u, history, stopped, t0, config=config, failed_u=u,
+                   state=state)
 
 
 COST_ATOL = 1e-3
@@ -423,14 +467,17 @@ normalised residuals, and moving a parameter by one standard error changes it by
 MAX_U_STEP = 1.0  # largest Levenberg-Marquardt step in a transformed parameter (u = logit of its place in its bounds)
 
 
-def levenberg_marquardt(value_jac, u0, max_iterations, rtol, gtol, progress):
+def levenberg_marquardt(value_jac, u0, max_iterations, rtol, gtol, progress, *, state: FitState | None = None,
+                        stop=None):
     """Levenberg-Marquardt on the exact Jacobian (Marquardt's diagonal scaling; the damping halves on
     success and grows 4x on failure). Each trial point is evaluated with its Jacobian, which an
-    accepted step then reuses (one compiled function instead of two). Returns ``(u, history, stopped, t0)``."""
+    accepted step then reuses (one compiled function instead of two). Returns ``(u, history, stopped, t0)``;
+    ``state`` (a :class:`FitState`) follows the accepted points, ``stop`` (an Event) ends it as Ctrl-C does."""
     t0 = time.perf_counter()
-    u, history, lam, stopped = u0, [], 1e-3, f"{max_iterations} iterations"
+    u, history, lam, stopped = u0, [] if state is None else state.history, 1e-3, f"{max_iterations} iterations"
 
     def evaluate(v):
+        _check_stop(stop)
         r, ok, jac = value_jac(v)
         r, jac = np.asarray(r), np.asarray(jac)
         ok = bool(ok) and bool(np.all(np.isfinite(r)))
@@ -438,6 +485,8 @@ def levenberg_marquardt(value_jac, u0, max_iterations, rtol, gtol, progress):
 
     try:
         r, jac, value = evaluate(u)
+        if state is not None:
+            state.reached(u, r, math.isfinite(value), jac)
         for it in range(max_iterations):
             history.append(value)
             if progress is not None:
@@ -470,6 +519,8 @@ def levenberg_marquardt(value_jac, u0, max_iterations, rtol, gtol, progress):
                 break
             improvement = value - c
             u, r, jac, value = trial, r_t, jac_t, c
+            if state is not None:
+                state.reached(u, r, True, jac)
             if improvement < max(rtol * value, COST_ATOL):
                 history.append(value)
                 stopped = "cost changed less than rtol"
@@ -489,7 +540,8 @@ def diagnose(experiments, fit_params, values, config: SolverConfig) -> list[str]
         vals = list(values[:n_shared]) + list(values[n_shared + k:n_shared + k + len(e.local)])
         k += len(e.local)
         params = with_values(e.params, list(shared) + list(own), vals)
-        tr = simulate_experiment(e, params, config)
+        tr = simulate_experiment(e, params, config if e.config is None else
+                                 dataclasses.replace(e.config, adjoint=config.adjoint))
         finite = all(bool(np.all(np.isfinite(np.asarray(tr.outputs[c])))) for c in e.channels() if c in tr.outputs)
         if not (bool(np.all(np.asarray(tr.ok))) and finite):
             scales = getattr(e.system, "held", e.system).scales(as_arrays(params))
@@ -497,16 +549,49 @@ def diagnose(experiments, fit_params, values, config: SolverConfig) -> list[str]
     return lines
 
 
-def _finish(experiments, shared, everything, value_jac, best_u, history, stopped, t0, config=None, failed_u=None):
+def _finish(experiments, shared, everything, value_jac, best_u, history, stopped, t0, config=None, failed_u=None,
+            state: FitState | None = None):
     if stopped.startswith("the simulation failed") and config is not None:
         why = diagnose(experiments, everything, [float(fp.to_x(failed_u[j])) for j, fp in enumerate(everything)], config)
         stopped += (": " + "; ".join(why)) if why else " (every experiment solves alone: check the records' lengths)"
+    if state is not None and state.u is not None and np.array_equal(np.asarray(state.u), np.asarray(best_u)):
+        at_best = (state.r, state.ok, state.jac)
+    elif stopped.startswith("interrupted"):
+        raise KeyboardInterrupt  # stopped before the first evaluation: nothing to report
+    else:
+        at_best = value_jac(best_u)
+    r_initial = None if state is None else state.r_initial
     with np.errstate(all="ignore"):  # a failed fit's infinite cost: its statistics are NaN, said once above
-        return _statistics(experiments, shared, everything, value_jac, best_u, history, stopped, t0)
+        return _statistics(experiments, shared, everything, at_best, best_u, history, stopped, t0, r_initial)
 
 
-def _statistics(experiments, shared, everything, value_jac, best_u, history, stopped, t0):
-    r, ok, jac = (np.asarray(a) for a in value_jac(best_u))
+def result_from_state(experiments, shared, state: FitState, stopped: str = "interrupted (best parameters so far kept)"):
+    """The :class:`FitResult` of a fit stopped from outside at ``state``'s best point (numpy only, no solve);
+    None if the fit had not finished its first evaluation."""
+    if state.u is None:
+        return None
+    experiments = list(experiments)
+    everything = list(shared) + [fp for e in experiments for fp in e.local]
+    with np.errstate(all="ignore"):
+        return _statistics(experiments, shared, everything, (state.r, state.ok, state.jac), state.u,
+                           list(state.history), stopped, state.t0, state.r_initial)
+
+
+def _outputs_from_residuals(experiments, r) -> list:
+    """Per experiment ``{channel: data + sigma r}``: the simulation the residuals ``r`` came from."""
+    out, offset = [], 0
+    for e in experiments:
+        d = {}
+        for c in e.channels():
+            m = int(e.data[c].shape[0])
+            d[c] = np.asarray(e.data[c], dtype=float) + float(e.sigma[c]) * np.asarray(r[offset:offset + m])
+            offset += m
+        out.append(d)
+    return out
+
+
+def _statistics(experiments, shared, everything, at_best, best_u, history, stopped, t0, r_initial=None):
+    r, ok, jac = (np.asarray(a) for a in at_best)
     x = np.asarray([float(fp.to_x(best_u[j])) for j, fp in enumerate(everything)])
     dxdu = np.asarray([float(jax.grad(fp.to_x)(best_u[j])) for j, fp in enumerate(everything)])
     jac_x = jac / dxdu  # residuals per SI unit of each parameter
@@ -524,13 +609,56 @@ def _statistics(experiments, shared, everything, value_jac, best_u, history, sto
     names = [fp.name if j < len(shared) else f"{fp.name}@{_owner(experiments, j - len(shared))}"
              for j, fp in enumerate(everything)]
     converged = stopped.startswith(("gradient", "cost changed", "no step"))
+    diag = _diagnostics(experiments, shared, names, jac_x, r, x, s2, converged)
     return FitResult(
         names=names, estimates=x, initial=np.asarray([fp.initial for fp in everything]), std_errors=se,
         correlation=corr, cost_initial=history[0] if history else float("nan"), cost_final=0.5 * float(r @ r),
         iterations=len(history), converged=converged, wall_s=time.perf_counter() - t0, history=history,
         rms_residual=rms, residual_variance=s2, n_residuals=n, stopped=stopped,
-        identifiability=identifiability_report(names, x, se, corr),
+        identifiability=identifiability_report(names, x, se, corr) + diag.pop("notes"),
+        fitted_outputs=_outputs_from_residuals(experiments, r),
+        initial_outputs=[] if r_initial is None else _outputs_from_residuals(experiments, r_initial),
+        diagnostics=diag,
     )
+
+
+def _diagnostics(experiments, shared, names, jac_x, r, x, s2, converged) -> dict:
+    """:mod:`identification.diagnostics` of a fit: the experiments' consistency, each channel's
+    whiteness, and the notes (lines) naming what they flag."""
+    from identification import diagnostics
+
+    rows, local_columns, offset, col = [], [], 0, len(shared)
+    white, notes = {}, []
+    for e in experiments:
+        start = offset
+        dt = float(np.median(np.diff(np.asarray(e.ts)))) if e.ts.shape[0] > 1 else 1.0
+        for c in e.channels():
+            m = int(e.data[c].shape[0])
+            w = diagnostics.whiteness(r[offset:offset + m], dt)
+            white[f"{e.name}/{c}"] = w
+            if not w["white"]:
+                notes.append(f"the residual of {e.name}/{c} is not white (Ljung-Box p = {w['p_value']:.2g} over "
+                             f"{w['lags']} lags, lag-1 autocorrelation {w['lag1_autocorrelation']:+.2f}, spectrum "
+                             f"peak at {w['spectrum_peak_Hz']:.3g} Hz): the model does not follow the record there")
+            offset += m
+        rows.append(slice(start, offset))
+        local_columns.append(list(range(col, col + len(e.local))))
+        col += len(e.local)
+    if not (np.all(np.isfinite(jac_x)) and np.all(np.isfinite(r)) and s2 > 0):
+        cons = dict(applicable=False, why="the fit has no finite Jacobian")
+    else:
+        cons = diagnostics.consistency(jac_x, r, x, s2, rows, local_columns, len(shared), names,
+                                       [e.name for e in experiments], converged)
+    if cons.get("applicable") and not cons["consistent"]:
+        w = cons["worst"]
+        own = cons["experiments"][w["experiment"]][w["parameter"]]
+        joint = cons["joint"][w["parameter"]]
+        notes.append(f"the experiments disagree (chi-squared {cons['statistic']:.4g} on {cons['dof']} dof, p = "
+                     f"{cons['p_value']:.2g}): {w['experiment']} alone puts {w['parameter']} at {own['estimate']:.6g} "
+                     f"+- {own['std_error']:.3g}, the joint fit at {joint['estimate']:.6g} +- {joint['std_error']:.3g} "
+                     f"({w['z']:+.1f} standard errors); the model lacks something that differs between the records "
+                     "(entrained air, temperature, a sensor), so a shared estimate is an average of unlike values")
+    return dict(consistency=cons, whiteness=white, notes=notes)
 
 
 def covariance(jac_x, x, s2, max_condition=1e12):

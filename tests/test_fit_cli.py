@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-import types
 
 import jax.numpy as jnp
 import numpy as np
@@ -302,7 +301,7 @@ def test_bad_csv_passes_read_csv_message_through(capsys, folder, content, patter
     _assert_refused(capsys, folder, ["fit", str(toml), "--out", str(folder / "out")], pattern, folder / "out")
 
 
-def test_more_experiments_must_share_the_rig_and_have_distinct_names(capsys, folder):
+def test_more_experiments_must_share_the_parameter_tree_and_have_distinct_names(capsys, folder):
     second = GOOD[GOOD.index("[[experiment]]"):]
     toml = _write(folder, GOOD + second)
     _assert_refused(capsys, folder, ["fit", str(toml), "--out", str(folder / "o")], "'step' is used by another",
@@ -310,7 +309,67 @@ def test_more_experiments_must_share_the_rig_and_have_distinct_names(capsys, fol
     toml = _write(folder, GOOD + second.replace('"step"', '"two"').replace('"single-actuator"', '"active-active"')
                   .replace('load.stiffness = "2e6 N/m"', ""))
     _assert_refused(capsys, folder, ["fit", str(toml), "--out", str(folder / "o")],
-                    "experiment.two.rig: 'active-active' differs", folder / "o")
+                    "experiment.two.rig: 'active-active' differs from the first experiment's 'single-actuator' in its "
+                    "parameters", folder / "o")
+
+
+def test_open_and_closed_loop_records_of_one_actuator_in_one_file(folder):
+    """A rig record and a record of the same actuator under its lane share the actuator's parameters;
+    each experiment may set its own solver settings."""
+    from fcsjax.solve.closed_loop import ClosedLoop
+
+    second = GOOD[GOOD.index("[[experiment]]"):].replace('"step"', '"loop"').replace(
+        'rig = "single-actuator"', 'rig = "single-actuator-closed-loop"\nsolver = { rtol = 1e-7, max_steps = 40000 }'
+    ).replace('inputs = { current_1 = "current_1" }\n', "").replace('[experiment.local."actuator.lvdt.offset"]',
+                                                                   '[experiment.local."actuator.lvdt.gain_error"]').replace(
+        'initial = "0 mm"\nlower = "-1 mm"\nupper = "1 mm"', 'initial = 0.0\nlower = -0.1\nupper = 0.1')
+    setup = load_experiments(_write(folder, GOOD + second))
+    assert setup.rig == "single-actuator + single-actuator-closed-loop"
+    assert setup.rigs == ("single-actuator", "single-actuator-closed-loop")
+    step, loop = setup.experiments
+    assert isinstance(step.system, Rig) and isinstance(loop.system, ClosedLoop)
+    assert step.config is None and (loop.config.rtol, loop.config.max_steps) == (1e-7, 40000)
+    assert setup.names() == ["actuator.fluid.bulk_modulus", "actuator.lvdt.offset@step", "actuator.lvdt.gain_error@loop"]
+    with pytest.raises(ExperimentError, match=r"experiment\.loop\.solver\.method: unknown key \(allowed here: rtol"):
+        load_experiments(_write(folder, GOOD + second.replace("rtol = 1e-7", 'method = "rodas3"')))
+
+
+def test_an_input_written_as_a_signal(folder):
+    """An experiment's input may be a signal written out as in a scenario (a bench's step programme
+    that was not logged), instead of a CSV column; its errors name the experiment's key."""
+    from fcsjax.physics.signals import Sequence
+
+    text = GOOD.replace('inputs = { current_1 = "current_1" }',
+                        'inputs = { current_1 = { type = "sequence", steps = [{ time = "20 ms", value = "1 mA" }, '
+                        '{ time = "40 ms", value = "-0.5 mA", ramp = "5 ms" }] } }')
+    (e,) = load_experiments(_write(folder, text)).experiments
+    assert isinstance(e.inputs.current, Sequence)
+    np.testing.assert_allclose([float(e.inputs.current(t)) for t in (0.01, 0.03, 0.0425, 0.05)],
+                               [0.0, 1e-3, 0.25e-3, -0.5e-3], atol=1e-15)
+    with pytest.raises(ExperimentError, match=r"experiment\.step\.inputs\.current_1\.steps\[2\]\.time: .*not after"):
+        load_experiments(_write(folder, text.replace('"40 ms"', '"10 ms"')))
+
+
+def test_a_parameter_fitted_twice_is_refused(capsys, folder):
+    twice = GOOD.replace('[experiment.local."actuator.lvdt.offset"]', '[experiment.local."actuator.fluid.bulk_modulus"]'
+                         ).replace('initial = "0 mm"\nlower = "-1 mm"\nupper = "1 mm"',
+                                   'initial = "1 GPa"\nlower = "0.5 GPa"\nupper = "2 GPa"')
+    _assert_refused(capsys, folder, ["fit", str(_write(folder, twice)), "--out", str(folder / "o")],
+                    'experiment.step.local."actuator.fluid.bulk_modulus": fits actuator.fluid.bulk_modulus, which '
+                    'parameters."actuator.fluid.bulk_modulus" fits for every experiment', folder / "o")
+    plant = GOOD.replace('rig = "single-actuator"', 'rig = "active-active"').replace('load.stiffness = "2e6 N/m"', "")
+    plant += '[parameters."actuator_2.fluid.bulk_modulus"]\ninitial = "1 GPa"\nlower = "0.5 GPa"\nupper = "2 GPa"\n'
+    _assert_refused(capsys, folder, ["fit", str(_write(folder, plant)), "--out", str(folder / "o")],
+                    'parameters."actuator_2.fluid.bulk_modulus": fits actuator_2.fluid.bulk_modulus a second time '
+                    '\\(parameters."actuator.fluid.bulk_modulus" fits it already\\)', folder / "o")
+
+
+def test_a_csv_with_a_byte_order_mark_is_read(folder):
+    """A spreadsheet's UTF-8 byte-order mark before the header is not part of the first column's name."""
+    raw = (folder / "rec.csv").read_bytes()
+    (folder / "rec.csv").write_bytes(b"\xef\xbb\xbf" + raw)
+    setup = load_experiments(_write(folder, GOOD))
+    assert sorted(setup.experiments[0].data) == ["p_a_1", "xp_1"]
 
 
 def test_nothing_to_fit(capsys, folder):
@@ -344,6 +403,10 @@ def test_traceback_flag_raises(folder):
 # --------------------------------------------------------------------------------------------------
 
 
+def _fake_outputs(experiments, level):
+    return [{c: np.asarray(e.data[c]) + level for c in e.channels()} for e in experiments]
+
+
 def _fake_fit(experiments, shared, **kw):
     from identification.fit import FitResult
 
@@ -357,13 +420,9 @@ def _fake_fit(experiments, shared, **kw):
         correlation=np.full((n, n), np.nan), cost_initial=100.0, cost_final=1.0, iterations=3, converged=True,
         wall_s=0.1, history=[100.0, 10.0, 1.0], rms_residual={"step/xp_1": 1e-5, "step/p_a_1": 1e3},
         residual_variance=1.01, n_residuals=102, stopped="cost changed less than rtol",
-        identifiability=["actuator.lvdt.offset@step is poorly determined (standard error inf against 0.0001)"])
-
-
-def _fake_simulate(params, inputs, ts, *, system=None, config=None):
-    n = np.asarray(ts).size
-    outputs = {c: jnp.zeros(n) + 1e-3 for c in io.CHANNELS}
-    return types.SimpleNamespace(outputs=outputs, ok=jnp.asarray(True))
+        identifiability=["actuator.lvdt.offset@step is poorly determined (standard error inf against 0.0001)"],
+        fitted_outputs=_fake_outputs(experiments, 1e-6), initial_outputs=_fake_outputs(experiments, 1e-5),
+        diagnostics=dict(consistency=dict(applicable=False, why="one experiment: nothing to compare"), whiteness={}))
 
 
 @pytest.fixture
@@ -373,7 +432,8 @@ def stand_ins(monkeypatch):
     import identification.fit
 
     monkeypatch.setattr(identification.fit, "fit", _fake_fit)
-    monkeypatch.setattr(sys.modules["fcsjax.solve.simulate"], "simulate", _fake_simulate)  # the module, not the function
+    # nothing is simulated after the fit (its outputs are the residuals' own): a simulation would fail here
+    monkeypatch.setattr(sys.modules["fcsjax.solve.simulate"], "simulate_arrays", None)
     monkeypatch.setenv("FCSJAX_CACHE_DIR", "")
 
 
@@ -385,19 +445,24 @@ def test_writes_results_together(capsys, folder, stand_ins):
     assert "fcsjax: fit: iteration 1 cost 1.000e+01" in printed
     assert "actuator.fluid.bulk_modulus = 1.4e+09 +- 1e+07 Pa" in printed and "converged" in printed
     assert "identifiability: actuator.lvdt.offset@step is poorly determined" in printed
-    assert sorted(p.name for p in out.iterdir()) == ["cost.png", "fit.json", "fit_step.png", "fitted_parameters.toml"]
+    assert sorted(p.name for p in out.iterdir()) == ["cost.png", "fit.json", "fit_step.png", "fitted_parameters.toml",
+                                                     "residuals_step.png"]
     assert sorted(p.name for p in folder.iterdir()) == ["exp.toml", "rec.csv", "results"]  # no temporary left
     rep = json.loads((out / "fit.json").read_text())
     for key in ("parameters", "correlation", "cost_initial", "cost_final", "iterations", "converged", "stopped",
-                "wall_s", "rms_residual", "residual_variance", "identifiability"):
+                "wall_s", "rms_residual", "residual_variance", "identifiability", "units", "consistency", "whiteness"):
         assert key in rep
+    assert rep["units"] == {"cost_initial": "1", "cost_final": "1", "history": "1", "residual_variance": "1",
+                            "wall_s": "s"}
     bm = rep["parameters"]["actuator.fluid.bulk_modulus"]
     assert bm == {**bm, "estimate": 1.4e9, "unit": "Pa", "std_error": 1e7, "initial": 1e9}
     assert rep["parameters"]["actuator.lvdt.offset@step"]["std_error"] is None  # inf -> null
     assert rep["correlation"]["names"] == ["actuator.fluid.bulk_modulus", "actuator.lvdt.offset@step"]
     assert rep["correlation"]["matrix"] == [[None, None], [None, None]]
-    assert rep["rms_residual"]["step/xp_1"] == 1e-5
+    assert rep["rms_residual"]["step/xp_1"] == {"value": 1e-5, "unit": "m"}
+    assert rep["rms_residual"]["step/p_a_1"] == {"value": 1e3, "unit": "Pa"}
     assert (out / "fit_step.png").read_bytes()[:4] == b"\x89PNG"
+    assert (out / "residuals_step.png").read_bytes()[:4] == b"\x89PNG"
     fitted = load_rig_params(out / "fitted_parameters.toml")
     assert float(fitted.actuator.fluid.bulk_modulus) == 1.4e9
     assert float(fitted.load.stiffness) == 2e6  # the overrides all experiments agree on
@@ -419,6 +484,63 @@ def test_failure_while_writing_leaves_nothing(capsys, folder, stand_ins, monkeyp
     assert main(["fit", str(toml), "--out", str(folder / "results")]) == 2
     assert capsys.readouterr().err.strip() == "fcsjax: error: disk full"
     assert sorted(p.name for p in folder.iterdir()) == ["exp.toml", "rec.csv"]
+
+
+def test_ctrl_c_writes_the_best_point_and_exits_130_at_once(capsys, folder, monkeypatch):
+    """Ctrl-C while the fit is busy (here: a stand-in that has reached one point and then waits, as
+    a fit inside a long solve does): the command returns 130 within a second or so, with fit.json and
+    fitted_parameters.toml of the best point reached, marked interrupted."""
+    import _thread
+    import threading
+    import time
+
+    import identification.fit
+    from identification.fit import fit as real_fit  # noqa: F401 - the stand-in replaces it
+
+    reached = threading.Event()
+
+    def busy_fit(experiments, shared, **kw):
+        state, stop = kw["state"], kw["stop"]
+        everything = list(shared) + [fp for e in experiments for fp in e.local]
+        n = sum(int(e.data[c].shape[0]) for e in experiments for c in e.channels())
+        u = jnp.asarray([fp.to_u(fp.initial) for fp in everything])
+        rng = np.random.default_rng(0)
+        state.history.append(12.0)
+        kw["progress"](0, 12.0)
+        state.reached(u, rng.normal(size=n), True, rng.normal(size=(n, len(everything))))
+        reached.set()
+        t0 = time.monotonic()
+        while not stop.is_set() and time.monotonic() - t0 < 30:  # a solve that ends only when told
+            time.sleep(0.01)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(identification.fit, "fit", busy_fit)
+    monkeypatch.setenv("FCSJAX_CACHE_DIR", "")
+    threading.Thread(target=lambda: (reached.wait(30), _thread.interrupt_main()), daemon=True).start()
+    toml = _write(folder, GOOD)
+    out = folder / "results"
+    t0 = time.monotonic()
+    assert main(["fit", str(toml), "--out", str(out)]) == 130
+    assert time.monotonic() - t0 < 20
+    err = capsys.readouterr().err
+    assert "interrupted after 1 iteration(s): the best parameters so far" in err and err.endswith("interrupted\n")
+    rep = json.loads((out / "fit.json").read_text())
+    assert rep["stopped"].startswith("interrupted") and rep["converged"] is False
+    assert rep["parameters"]["actuator.fluid.bulk_modulus"]["estimate"] == pytest.approx(1e9)
+    assert (out / "fitted_parameters.toml").exists()
+
+
+def test_ctrl_c_before_the_first_evaluation_writes_nothing(capsys, folder, monkeypatch):
+    import identification.fit
+
+    def interrupted_fit(experiments, shared, **kw):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(identification.fit, "fit", interrupted_fit)
+    toml = _write(folder, GOOD)
+    assert main(["fit", str(toml), "--out", str(folder / "results")]) == 130
+    assert "nothing written" in capsys.readouterr().err
+    assert not (folder / "results").exists()
 
 
 def test_help_lists_fit(capsys):
@@ -475,7 +597,10 @@ def test_fit_recovers_a_synthetic_rig_record(tmp_path, capsys):
         assert abs(entry["estimate"] - tv) <= 0.03 * tv, (p, entry, tv)
         assert entry["unit"] == si[p] and entry["std_error"] > 0
     assert set(rep["rms_residual"]) == {"chirp/xp_1", "chirp/p_a_1", "chirp/p_b_1"}
-    assert sorted(p.name for p in out.iterdir()) == ["cost.png", "fit.json", "fit_chirp.png", "fitted_parameters.toml"]
+    assert all(rep["whiteness"][k]["white"] for k in rep["rms_residual"]), rep["whiteness"]  # noise, nothing else
+    assert rep["consistency"]["applicable"] is False
+    assert sorted(p.name for p in out.iterdir()) == ["cost.png", "fit.json", "fit_chirp.png", "fitted_parameters.toml",
+                                                     "residuals_chirp.png"]
     fitted = load_rig_params(out / "fitted_parameters.toml")
     for p in paths:
         assert float(get(fitted, p)) == pytest.approx(rep["parameters"][p]["estimate"], rel=1e-12)
@@ -615,3 +740,80 @@ load.mass = "20 kg"
     assert rep["converged"]
     assert abs(entry["estimate"] - 1.1e9) <= 0.03 * 1.1e9, entry
     assert abs(entry["estimate"] - 1.1e9) <= 3 * entry["std_error"], entry
+
+
+def _air_records(tmp_path, air: float, capsys) -> None:
+    """Two records of one actuator made by `fcsjax simulate` with noise: on the rig open loop at 2000 psi
+    (a multisine current), and under its lane at 3000 psi (a command sine), with ``air`` entrained."""
+
+    def scenario(rig, inputs, pressure):
+        return (f'[simulation]\nrig = "{rig}"\nduration = "0.2 s"\nsample_time = "1 ms"\nline_modes = 1\n{inputs}\n'
+                f'[parameters]\nactuator.fluid.air_fraction = {air!r}\nactuator.supply.pressure = "{pressure}"\n'
+                f'load.stiffness = "2e6 N/m"\n[noise]\nseed = {int(air * 1000) + 3}\nxp_1 = "0.5 %"\n'
+                'p_a_1 = "0.5 %"\np_b_1 = "0.5 %"\n')
+    (tmp_path / "open.toml").write_text(scenario(
+        "single-actuator", '[inputs.current_1]\ntype = "multisine"\namplitude = "0.6 mA"\nf0 = "5 Hz"\nf1 = "60 Hz"\n'
+                           'components = 6\n', "2000 psi"))
+    (tmp_path / "loop.toml").write_text(scenario(
+        "single-actuator-closed-loop", '[inputs.theta_cmd]\ntype = "sine"\namplitude = "3 deg"\nfrequency = "8 Hz"\n',
+        "3000 psi"))
+    for name in ("open", "loop"):
+        assert main(["simulate", str(tmp_path / f"{name}.toml"), "--csv", str(tmp_path / f"{name}.csv")]) == 0, \
+            capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_mixed_records_fit_and_the_consistency_test_flags_entrained_air(tmp_path, capsys, monkeypatch):
+    """An open-loop rig record and a closed-loop record of the same actuator fitted together (one bulk
+    modulus shared, the air left out of the fitted model). Without air the experiments agree; with 5 %
+    entrained air their own effective moduli differ (the air is softer at the lower pressure) by far
+    more than their standard errors, and fit.json and the console say so."""
+    monkeypatch.setenv("FCSJAX_CACHE_DIR", "")
+    experiment = """
+[fit]
+max_iterations = 15
+[parameters."actuator.fluid.bulk_modulus"]
+initial = "1.1 GPa"
+lower = "0.3 GPa"
+upper = "3 GPa"
+[[experiment]]
+name = "open"
+csv = "open.csv"
+rig = "single-actuator"
+line_modes = 1
+inputs = { current_1 = "current_1" }
+fit = { xp_1 = "0.5 %", p_a_1 = "0.5 %", p_b_1 = "0.5 %" }
+[experiment.parameters]
+actuator.supply.pressure = "2000 psi"
+load.stiffness = "2e6 N/m"
+[[experiment]]
+name = "loop"
+csv = "loop.csv"
+rig = "single-actuator-closed-loop"
+line_modes = 1
+inputs = { theta_cmd = "theta_cmd" }
+fit = { xp_1 = "0.5 %", p_a_1 = "0.5 %", p_b_1 = "0.5 %" }
+[experiment.parameters]
+actuator.supply.pressure = "3000 psi"
+load.stiffness = "2e6 N/m"
+"""
+    reports = {}
+    for air in (0.0, 0.05):
+        folder = tmp_path / f"air{air}"
+        folder.mkdir()
+        _air_records(folder, air, capsys)
+        (folder / "exp.toml").write_text(experiment)
+        assert main(["fit", str(folder / "exp.toml"), "--out", str(folder / "fit")]) == 0, capsys.readouterr().err
+        reports[air] = (json.loads((folder / "fit" / "fit.json").read_text()), capsys.readouterr().out)
+    clean, printed = reports[0.0]
+    assert clean["rig"] == "single-actuator + single-actuator-closed-loop" and clean["converged"]
+    bm = clean["parameters"]["actuator.fluid.bulk_modulus"]
+    assert abs(bm["estimate"] - 1.4e9) < 3 * bm["std_error"] + 1e-4 * 1.4e9
+    assert clean["consistency"]["applicable"] and clean["consistency"]["consistent"], clean["consistency"]
+    assert "the experiments disagree" not in printed
+    aerated, printed = reports[0.05]
+    cons = aerated["consistency"]
+    assert not cons["consistent"] and cons["p_value"] < 1e-6, cons
+    own = {k: v["actuator.fluid.bulk_modulus"] for k, v in cons["experiments"].items()}
+    assert own["open"]["estimate"] < own["loop"]["estimate"]  # softer at 2000 psi than at 3000
+    assert "identifiability: the experiments disagree" in printed

@@ -132,7 +132,8 @@ def _fit(monkeypatch):
                     wall_s=0.1, history=[2.0, 1.0], rms_residual={}, residual_variance=1.0, n_residuals=10,
                     stopped="test", identifiability=[])
     fitted = [{c: np.zeros(len(e.ts)) for c in e.channels()} for e in setup.experiments]
-    monkeypatch.setattr("identification.report.plot_experiment", lambda path, e, fo, title: path.write_bytes(b"png"))
+    monkeypatch.setattr("identification.report.plot_experiment", lambda path, e, fo, title, **kw: path.write_bytes(b"png"))
+    monkeypatch.setattr("identification.report.plot_residuals", lambda path, e, fo, title: path.write_bytes(b"png"))
     return lambda out: write_fit_outputs(out, setup, res, fitted), "identification.report.plot_cost"
 
 

@@ -4,11 +4,19 @@ Reads an experiment file (:mod:`identification.experiment`: bench-record CSVs, t
 with their bounds, the noise levels), fits the parameters through the simulator
 (:func:`identification.fit.fit`, printing the cost of every iteration) and writes ``DIR/fit.json``,
 ``DIR/fitted_parameters.toml`` and the plots (:mod:`identification.report`), all moved in together.
+
+Ctrl-C stops it at once: the fit runs in a worker thread, so that the key is seen even while XLA
+compiles or solves; the best parameters reached so far are written (``fit.json`` says
+``interrupted``) and the command exits with status 130. A worker still inside a solve is abandoned
+(the process ends without waiting for it).
 """
 
 from __future__ import annotations
 
 import math
+import os
+import sys
+import threading
 
 import numpy as np
 
@@ -40,10 +48,7 @@ def run(args) -> int:
     print(f"{PROG}: fit: {setup.source}: {setup.rig}, {len(setup.experiments)} experiment(s), {n_data} samples, "
           f"{len(names)} parameter(s) by {setup.options.method}", flush=True)
 
-    import jax
-
-    from fcsjax.solve.simulate import SolverConfig
-    from identification.fit import fit, simulate_experiment, with_values
+    from identification.fit import FitState, fit
     from identification.report import write_fit_outputs
 
     enable_compilation_cache()
@@ -58,22 +63,20 @@ def run(args) -> int:
               f"{it + 1}/{n}{drop}", flush=True)
 
     with cacheable_error_checks():
-        res = fit(setup.experiments, setup.shared, method=setup.options.method,
-                  max_iterations=setup.options.max_iterations, rtol=setup.options.rtol, progress=progress)
-        fitted_outputs = []
-        k = len(setup.shared)
-        for e in setup.experiments:
-            values = list(res.estimates[: len(setup.shared)]) + list(res.estimates[k:k + len(e.local)])
-            p = with_values(e.params, list(setup.shared) + list(e.local), [float(v) for v in values])
-            k += len(e.local)
-            tr = simulate_experiment(e, p, SolverConfig())
-            jax.block_until_ready(tr.outputs)
-            fitted_outputs.append({c: np.asarray(tr.outputs[c]) for c in e.channels()})
+        state, stop = FitState(), threading.Event()
+        try:
+            res = _in_worker(lambda: fit(setup.experiments, setup.shared, method=setup.options.method,
+                                         max_iterations=setup.options.max_iterations, rtol=setup.options.rtol,
+                                         progress=progress, stop=stop, state=state), stop)
+        except KeyboardInterrupt:
+            return _interrupted(out, setup, state)
     if not (np.all(np.isfinite(res.estimates)) and np.isfinite(res.cost_final)):
         raise SimulationError(f"the fit failed: {res.stopped} (final cost {res.cost_final:g}); check the initial "
                               "values, the inputs and the window")
 
-    report, written = write_fit_outputs(out, setup, res, fitted_outputs)
+    if res.stopped.startswith("interrupted"):  # Ctrl-C reached the fit itself (no worker thread)
+        return _interrupted(out, setup, state, res)
+    report, written = write_fit_outputs(out, setup, res)
     for name, unit, entry in zip(names, unit_list, report["parameters"].values()):
         se = entry["std_error"]
         se_text = f"{se:.3g}" if se is not None else "inf"
@@ -85,3 +88,56 @@ def run(args) -> int:
         print(f"{PROG}: fit: identifiability: {line}")
     print(f"{PROG}: wrote {out}/{', '.join(written)}")
     return 0
+
+
+GRACE_S = 2.0  # how long an interrupted fit's worker may take to reach its next check before it is abandoned
+
+
+def _in_worker(fn, stop: threading.Event):
+    """``fn()`` in a daemon thread, the main thread waiting so that Ctrl-C is seen at once; on Ctrl-C
+    ``stop`` is set and KeyboardInterrupt raised here (the worker stops at its next check)."""
+    box = {}
+    _in_worker.abandoned = False
+
+    def target():
+        try:
+            box["value"] = fn()
+        except BaseException as e:  # noqa: BLE001 - handed to the main thread
+            box["error"] = e
+
+    worker = threading.Thread(target=target, name="fcsjax-fit", daemon=True)
+    worker.start()
+    try:
+        while worker.is_alive():
+            worker.join(0.1)
+    except KeyboardInterrupt:
+        stop.set()
+        worker.join(GRACE_S)
+        _in_worker.abandoned = worker.is_alive()
+        raise
+    if "error" in box:
+        raise box["error"]
+    return box["value"]
+
+
+_in_worker.abandoned = False
+
+
+def _interrupted(out, setup, state, res=None) -> int:
+    """Ctrl-C: write the best point reached (if any) and exit 130 without waiting for a solve in flight."""
+    from identification.fit import result_from_state
+    from identification.report import write_fit_outputs
+
+    res = result_from_state(setup.experiments, setup.shared, state) if res is None else res
+    if res is None:
+        print(f"{PROG}: fit: interrupted before the first evaluation; nothing written", file=sys.stderr)
+    else:
+        _, written = write_fit_outputs(out, setup, res)
+        print(f"{PROG}: fit: interrupted after {res.iterations} iteration(s): the best parameters so far "
+              f"(cost {res.cost_final:.4g}) written to {out}/{', '.join(written)}", file=sys.stderr)
+    print(f"{PROG}: interrupted", file=sys.stderr)
+    if _in_worker.abandoned:  # a solve still in flight in the worker: do not wait for it at exit
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(130)
+    return 130
