@@ -191,3 +191,315 @@ def describe(pop: Population, j: int, distribution: str) -> dict:
     return dict(distribution=distribution, mean=float(mean), std=float(sd(s)), median=float(median),
                 mean_std_error=float(mean * se), std_interval=[float(sd(lo)), float(sd(hi))],
                 log_std=float(s), log_std_interval=[float(lo), float(hi)])
+
+
+# --------------------------------------------------------------------------------------------------
+# Fleet files and the fleet fit
+# --------------------------------------------------------------------------------------------------
+
+
+class FleetError(ValueError):
+    """A fleet file that is unreadable or wrong, or a fleet that cannot be estimated: one line."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Unit:
+    serial: str
+    path: str  # its experiment file
+    setup: object  # identification.experiment.Setup
+
+
+@dataclasses.dataclass(frozen=True)
+class Fleet:
+    """A read fleet file: the population ``paths`` with their ``distributions``, whether to estimate
+    their ``correlation``, and the units (each an experiment file fitting every population path)."""
+
+    source: str
+    description: str
+    paths: tuple
+    distributions: tuple
+    correlation: bool
+    units: tuple
+
+
+def load_fleet(path) -> Fleet:
+    """A fleet file (TOML): ``[fleet]`` (description, correlation), ``[population."path"]`` tables
+    (distribution normal | lognormal) and ``[[unit]]`` tables (serial, experiments: an experiment file,
+    relative to the fleet file); every unit's file is read (not fitted) too. FleetError (one line) or
+    the unit file's own ExperimentError if anything is wrong."""
+    import tomllib
+    from pathlib import Path
+
+    from fcsjax.files import toml as toml_files
+    from identification.experiment import ExperimentError, load_experiments
+
+    path = Path(path)
+    text = toml_files.read_text(path, FleetError, "a fleet file")
+    r = toml_files.Reader(str(path), FleetError)
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise FleetError(f"{path}: malformed TOML: {' '.join(str(e).split())}") from None
+    r.table("", doc, ("fleet", "population", "unit"), ("population", "unit"))
+    head = r.table("fleet", doc.get("fleet", {}), ("description", "correlation"))
+    description = r.string("fleet.description", head.get("description", ""))
+    correlation = head.get("correlation", False)
+    if not isinstance(correlation, bool):
+        raise r.error("fleet.correlation", f"expected true or false, got {toml_files.describe(correlation)}")
+    pop = doc["population"]
+    if not isinstance(pop, dict) or not pop:
+        raise r.error("population", 'expected [population."actuator.<group>.<name>"] tables, one per parameter')
+    paths, dists = [], []
+    for p, spec in pop.items():
+        key = f'population."{p}"'
+        if not isinstance(spec, dict) or "distribution" not in spec and any(isinstance(v, dict) for v in spec.values()):
+            raise r.error(key, 'expected a table with distribution (quote a dotted path: [population."actuator.x.y"])')
+        r.table(key, spec, ("distribution",), ("distribution",))
+        if not p.startswith("actuator.") or p.count(".") != 2:
+            raise r.error(key, "a population parameter is the actuator's own, 'actuator.<group>.<name>' (what "
+                               "scatters from one serial number to the next)")
+        paths.append(p)
+        dists.append(r.string(f"{key}.distribution", spec["distribution"], DISTRIBUTIONS))
+    entries = doc["unit"]
+    if not isinstance(entries, list) or not all(isinstance(e, dict) for e in entries):
+        raise r.error("unit", "expected [[unit]] tables (an array of tables)")
+    if len(entries) < 2:
+        raise r.error("unit", f"{len(entries)} unit(s): a population needs at least 2")
+    units, serials = [], set()
+    for k, e in enumerate(entries):
+        where = f"unit[{k + 1}]"
+        r.table(where, e, ("serial", "experiments"), ("serial", "experiments"))
+        serial = r.string(f"{where}.serial", e["serial"])
+        if serial in serials:
+            raise r.error(f"{where}.serial", f"{serial!r} is used by another unit")
+        serials.add(serial)
+        file = Path(r.string(f"{where}.experiments", e["experiments"]))
+        file = file if file.is_absolute() else path.parent / file
+        if not file.is_file():
+            raise r.error(f"{where}.experiments", f"no such file {str(file)!r}")
+        try:
+            setup = load_experiments(file)
+        except ExperimentError as err:
+            raise type(err)(f"unit {serial}: {err}") from None
+        for p, dist in zip(paths, dists):
+            if p not in setup.shared_keys:
+                raise r.error(f"{where}.experiments", f"{file} does not fit {p} as a shared parameter (every "
+                                                      "population parameter must be one in each unit's file)")
+            fp = setup.shared[setup.shared_keys.index(p)]
+            if dist == "lognormal" and not fp.lower > 0:
+                raise r.error(f'population."{p}".distribution', f"lognormal needs positive values, but {file} "
+                                                                 f"bounds {p} from {fp.lower:g}")
+        units.append(Unit(serial=serial, path=str(file), setup=setup))
+    return Fleet(source=str(path), description=description, paths=tuple(paths), distributions=tuple(dists),
+                 correlation=correlation, units=tuple(units))
+
+
+@dataclasses.dataclass
+class FleetResult:
+    fleet: Fleet
+    fits: list  # per unit its identification.fit.FitResult
+    used: list  # the units (indices) the population was estimated from
+    excluded: dict  # serial -> why it was left out
+    population: Population
+    zhat: np.ndarray  # (n used, p)
+    zcov: np.ndarray  # (n used, p, p)
+    wall_s: float
+
+
+def _unit_summary(fleet: Fleet, unit: Unit, res):
+    """The unit's estimates of the population parameters in z and their covariance (None, why: unusable)."""
+    names = unit.setup.names()
+    idx = [names.index(p) for p in fleet.paths]
+    x = np.asarray(res.estimates, dtype=float)[idx]
+    se = np.asarray(res.std_errors, dtype=float)[idx]
+    corr = np.asarray(res.correlation, dtype=float)[np.ix_(idx, idx)]
+    if not res.converged:
+        return None, f"its fit did not converge ({res.stopped})"
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(se)) and np.all(np.isfinite(corr))):
+        bad = [p for p, s in zip(fleet.paths, se) if not np.isfinite(s)]
+        return None, f"its records do not determine {', '.join(bad) or 'the parameters'} (no finite standard error)"
+    cov = corr * np.outer(se, se)
+    z = np.array([to_z(v, d) for v, d in zip(x, fleet.distributions)])
+    return (z, z_covariance(x, cov, fleet.distributions)), None
+
+
+def fit_fleet(fleet: Fleet, *, progress=None, unit_done=None, stop=None) -> FleetResult:
+    """Fit every unit alone (:func:`identification.fit.fit` with its file's options), then the population
+    (:func:`population`). ``progress(unit_index, iteration, cost)`` per iteration, ``unit_done(index,
+    result)`` per unit; ``stop`` (an Event) interrupts (KeyboardInterrupt, nothing kept)."""
+    import time
+
+    from identification.fit import fit
+
+    t0 = time.perf_counter()
+    fits, used, excluded, zs, cs = [], [], {}, [], []
+    for i, unit in enumerate(fleet.units):
+        s = unit.setup
+        res = fit(s.experiments, s.shared, stop=stop,
+                  progress=None if progress is None else (lambda it, c, i=i: progress(i, it, c)),
+                  **dataclasses.asdict(s.options))
+        if res.stopped.startswith("interrupted"):
+            raise KeyboardInterrupt
+        fits.append(res)
+        summary, why = _unit_summary(fleet, unit, res)
+        if summary is None:
+            excluded[unit.serial] = why
+        else:
+            used.append(i)
+            zs.append(summary[0])
+            cs.append(summary[1])
+        if unit_done is not None:
+            unit_done(i, res)
+    if len(used) < 2:
+        raise FleetError(f"{fleet.source}: {len(used)} usable unit(s), a population needs at least 2 ("
+                         + "; ".join(f"{k}: {v}" for k, v in excluded.items()) + ")")
+    zhat, zcov = np.array(zs), np.array(cs)
+    pop = population(zhat, zcov, correlation=fleet.correlation)
+    return FleetResult(fleet=fleet, fits=fits, used=used, excluded=excluded, population=pop, zhat=zhat, zcov=zcov,
+                       wall_s=time.perf_counter() - t0)
+
+
+def _unit_of(fleet: Fleet, path: str) -> str:
+    from fcsjax.physics import params as params_tree
+
+    tree = fleet.units[0].setup.defaults
+    if not hasattr(tree, "actuator"):  # the plant's tree: actuator.* ties actuator_1 and actuator_2
+        path = path.replace("actuator.", "actuator_1.", 1)
+    return params_tree.field_meta(tree, path).get("unit", "1")
+
+
+def fleet_json(res: FleetResult) -> dict:
+    """The JSON document of a fleet fit: ``population`` (per path: distribution, unit, mean, std,
+    mean_std_error, mean_interval, std_interval; for lognormal also median, log_std, log_std_interval),
+    ``correlation``, ``units`` (per serial: the file, its fit's convergence and cost, and per population
+    path its own estimate and standard error and the shrunk one), ``excluded``, ``converged``, ``wall_s``."""
+    from fcsjax.files import output
+
+    f, pop = res.fleet, res.population
+    n = len(res.used)
+    population_doc = {}
+    for j, (p, d) in enumerate(zip(f.paths, f.distributions)):
+        entry = dict(unit=_unit_of(f, p), **describe(pop, j, d))
+        lo, hi = mean_interval(pop.mean[j], pop.mean_std_error[j], n)
+        # the 95 % interval of the centre: of the mean (normal) or of the median (lognormal)
+        entry["median_interval" if d == "lognormal" else "mean_interval"] = [float(from_z(lo, d)), float(from_z(hi, d))]
+        population_doc[p] = entry
+    units_doc = {}
+    for i, (unit, fr) in enumerate(zip(f.units, res.fits)):
+        names = unit.setup.names()
+        own = {}
+        k = res.used.index(i) if i in res.used else None
+        for j, (p, d) in enumerate(zip(f.paths, f.distributions)):
+            m = names.index(p)
+            e = dict(estimate=fr.estimates[m], std_error=fr.std_errors[m], unit=_unit_of(f, p))
+            if k is not None:
+                z, v = pop.shrunk[k, j], pop.shrunk_cov[k, j, j]
+                x = float(from_z(z, d))
+                e.update(shrunk=x, shrunk_std_error=float(math.sqrt(max(v, 0.0)) * (x if d == "lognormal" else 1.0)))
+            own[p] = e
+        others = {nm: dict(estimate=fr.estimates[m], std_error=fr.std_errors[m]) for m, nm in enumerate(names)
+                  if nm not in f.paths}
+        units_doc[unit.serial] = dict(experiments=unit.path, converged=fr.converged, iterations=fr.iterations,
+                                      stopped=fr.stopped, cost_final=fr.cost_final,
+                                      residual_variance=fr.residual_variance, parameters=own, other_parameters=others,
+                                      consistency=(fr.diagnostics or {}).get("consistency"),
+                                      notes=list(fr.identifiability))
+    return output.jsonable(dict(
+        source=f.source, description=f.description, method="empirical Bayes (REML) on each unit's Laplace "
+        "approximation", n_units=len(f.units), n_used=n, population=population_doc,
+        correlation=dict(names=list(f.paths), matrix=pop.correlation, estimated=f.correlation),
+        units=units_doc, excluded=res.excluded, converged=all(fr.converged for fr in res.fits), wall_s=res.wall_s))
+
+
+POPULATION_PARAMETERS = "population_parameters.toml"
+
+
+def population_parameters(res: FleetResult):
+    """The active-active plant's parameters with both actuators at the population's centre (the mean
+    of a normal parameter, the median of a lognormal one): the nominal of the population's tolerances."""
+    from fcsjax.physics import params as params_tree
+
+    p = params_tree.Params()
+    for j, (path, d) in enumerate(zip(res.fleet.paths, res.fleet.distributions)):
+        centre = float(from_z(res.population.mean[j], d))
+        for k in (1, 2):
+            p = params_tree.replace(p, path.replace("actuator.", f"actuator_{k}.", 1), centre)
+    return p
+
+
+def population_toml(res: FleetResult) -> str:
+    """A tolerance file that ``fcsjax montecarlo`` reads: each population parameter drawn for each
+    actuator independently (two serial numbers), with the measured spread, about the nominal of
+    :data:`POPULATION_PARAMETERS`; the estimated correlations within an actuator."""
+    f, pop = res.fleet, res.population
+    lines = [f"# The population of {f.source} ({len(res.used)} units), estimated by fcsjax fit-fleet: the measured",
+             "# scatter of the actuators' parameters, as tolerances for fcsjax montecarlo. The nominal is the",
+             "# population's centre (mean; median of a lognormal parameter) in both actuators.",
+             f'parameters = "{POPULATION_PARAMETERS}"', ""]
+    for j, (path, d) in enumerate(zip(f.paths, f.distributions)):
+        unit = _unit_of(f, path)
+        lo, hi = pop.std_interval[j]
+        lines.append(f"# {path}: spread {pop.std[j]:.6g} (95 % interval {lo:.3g} to {hi:.3g})"
+                     + (" of the log" if d == "lognormal" else f" {unit}"))
+        lines += ["[[tolerance]]", f'path = "{path}"', f'distribution = "{d}"']
+        sd = float(pop.std[j])
+        lines.append(f"sigma = {sd!r}" if d == "lognormal" else f'sigma = "{sd!r} {unit}"')
+        lines.append("")
+    if f.correlation:
+        for a in range(len(f.paths)):
+            for b in range(a + 1, len(f.paths)):
+                rho = float(pop.correlation[a, b])
+                if rho == 0.0:
+                    continue
+                for k in (1, 2):
+                    pa = f.paths[a].replace("actuator.", f"actuator_{k}.", 1)
+                    pb = f.paths[b].replace("actuator.", f"actuator_{k}.", 1)
+                    lines += ["[[correlation]]", f'between = ["{pa}", "{pb}"]', f"coefficient = {float(rho)!r}", ""]
+    return "\n".join(lines)
+
+
+def plot_fleet(path, res: FleetResult) -> None:
+    """Per population parameter: each unit's own estimate with its 95 % error bar, its shrunk estimate,
+    and the population's centre with its +-1 spread band (PNG)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    f, pop = res.fleet, res.population
+    p = len(f.paths)
+    fig = Figure(figsize=(8.0, 2.4 * p + 0.6), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(p, 1, squeeze=False)[:, 0]
+    serials = [f.units[i].serial for i in res.used]
+    xs = np.arange(len(serials))
+    for j, (ax, name, d) in enumerate(zip(axes, f.paths, f.distributions)):
+        unit = _unit_of(f, name)
+        own = from_z(res.zhat[:, j], d)
+        err = 1.96 * np.sqrt(res.zcov[:, j, j]) * (own if d == "lognormal" else 1.0)
+        ax.errorbar(xs - 0.1, own, yerr=err, fmt="o", ms=4, color="0.35", capsize=2, label="unit alone (95 %)")
+        ax.plot(xs + 0.1, from_z(pop.shrunk[:, j], d), "s", ms=4, color="C0", label="shrunk to the fleet")
+        centre = float(from_z(pop.mean[j], d))
+        band = (from_z(pop.mean[j] - pop.std[j], d), from_z(pop.mean[j] + pop.std[j], d))
+        ax.axhline(centre, color="C1", lw=1.0, label="population centre")
+        ax.axhspan(*band, color="C1", alpha=0.15, lw=0, label="+-1 spread")
+        ax.set_xticks(xs, serials, fontsize="small")
+        ax.set_ylabel(f"{name.split('.', 1)[1]}\n[{unit}]", fontsize="small")
+        ax.grid(True, lw=0.3)
+    axes[0].legend(fontsize="x-small", ncols=2, loc="best")
+    fig.suptitle(f"fleet {f.source}: {len(serials)} units", fontsize="medium")
+    fig.savefig(path, format="png", dpi=100)
+
+
+def write_fleet_outputs(out, res: FleetResult) -> list[str]:
+    """``fleet.json``, ``population.toml``, ``population_parameters.toml`` and ``fleet.png``, together."""
+    from fcsjax.files import output
+    from fcsjax.files.parameters import dumps
+
+    names = ["fleet.json", "population.toml", POPULATION_PARAMETERS, "fleet.png"]
+    with output.output_folder(out) as tmp:
+        output.write_json(tmp / "fleet.json", fleet_json(res))
+        output.write_text(tmp / "population.toml", population_toml(res))
+        output.write_text(tmp / POPULATION_PARAMETERS, f"# the population centre of {res.fleet.source} in both "
+                                                       "actuators (fcsjax fit-fleet)\n"
+                                                       + dumps(population_parameters(res)))
+        plot_fleet(tmp / "fleet.png", res)
+    return names

@@ -30,6 +30,7 @@ RUN_BY = {
     "fit-valve": "test_valve_fit.py",
     "simulate": "test_cli.py",
     "scenario": "test_docs.py",  # run below
+    "fit-fleet": "test_fleet_cli.py",  # the shipped example fleet end to end (slow), stand-in fits by default
 }
 
 

@@ -91,7 +91,9 @@ def test_default_tolerances_read_and_each_is_justified():
 
 
 @pytest.mark.parametrize("edit, message", [
-    (lambda t: t.replace('distribution = "normal"', 'distribution = "lognormal"'), "tolerance[1] (actuator.ehsv.null_bias).distribution"),
+    (lambda t: t.replace('distribution = "normal"', 'distribution = "gamma"'), "tolerance[1] (actuator.ehsv.null_bias).distribution"),
+    (lambda t: t.replace('distribution = "normal"\nsigma = "0.03 mA"', 'distribution = "lognormal"\nsigma = "3 %"'),
+     "tolerance[1] (actuator.ehsv.null_bias).distribution: lognormal needs a positive nominal"),
     (lambda t: t.replace('sigma = "0.03 mA"', 'sigma = "0.03 mm"'), "tolerance[1] (actuator.ehsv.null_bias).sigma"),
     (lambda t: t.replace("actuator_1.fluid.bulk_modulus", "actuator_1.fluid.bulk_modulsu"), ".path: unknown parameter"),
     (lambda t: t.replace('path = "actuator.attachment.rigging_offset"\ndistribution = "uniform"',
@@ -149,6 +151,24 @@ def test_correlation_of_the_normal_scores():
     assert abs(np.corrcoef(x[:, i], x[:, j])[0, 1] - 0.7) < 0.04
     assert abs(np.std(x[:, i]) / 0.03e-3 - 1) < 0.05
     assert abs(spec.variables[i].sd - 0.03e-3) < 1e-15
+
+
+def test_lognormal_tolerance():
+    """A lognormal tolerance: its nominal is the median, its sigma that of the log; the draws' log has
+    that spread, the variable's sd is the lognormal's, and a zero nominal or a mode is refused."""
+    text = TEST_TOML.replace('"lhs"', '"random"') + (
+        '[[tolerance]]\npath = "actuator.cylinder.internal_leak_area"\ndistribution = "lognormal"\nsigma = "20 %"\n')
+    spec = spec_of(text)
+    j = spec.names.index("actuator_2.cylinder.internal_leak_area")
+    v = spec.variables[j]
+    x = mc.sample(spec, 4000)[:, j]
+    assert np.all(x > 0)
+    assert np.std(np.log(x)) == pytest.approx(0.2, rel=0.05)
+    assert np.median(x) == pytest.approx(v.nominal, rel=0.02)
+    assert v.sd == pytest.approx(v.nominal * np.exp(0.02) * np.sqrt(np.expm1(0.04)), rel=1e-12)
+    assert np.std(x) == pytest.approx(v.sd, rel=0.08)
+    with pytest.raises(mc.ToleranceError, match="mode: not used by a lognormal"):
+        spec_of(text + 'mode = "percent"\n')
 
 
 def test_statistics_and_src_helpers():

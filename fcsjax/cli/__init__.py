@@ -4,6 +4,7 @@
     fcsjax scenario                                                   # fcsjax.cli.scenario
     fcsjax paper --out DIR [--quick] [--parameters P.toml]            # fcsjax.cli.paper
     fcsjax fit EXPERIMENT.toml --out DIR                              # fcsjax.cli.fit
+    fcsjax fit-fleet FLEET.toml --out DIR                             # fcsjax.cli.fit_fleet
     fcsjax fit-valve [--flow-gain F.csv ...] --supply-psi P --rated-current-ma I --out DIR   # fcsjax.cli.fit_valve
     fcsjax montecarlo [TOLERANCES.toml] --n N --scenario NAME --out DIR                      # fcsjax.cli.montecarlo
 
@@ -21,10 +22,10 @@ from __future__ import annotations
 import argparse
 import sys
 
-from fcsjax.cli import fit, fit_valve, montecarlo, paper, scenario, simulate
+from fcsjax.cli import fit, fit_fleet, fit_valve, montecarlo, paper, scenario, simulate
 from fcsjax.cli.common import PROG, one_line
 
-COMMANDS = (simulate, scenario, paper, fit, fit_valve, montecarlo)
+COMMANDS = (simulate, scenario, paper, fit, fit_fleet, fit_valve, montecarlo)
 """The command modules, in the order ``fcsjax --help`` lists them; each has ``add_parser`` and ``run``."""
 
 __all__ = ["COMMANDS", "PROG", "main", "parser"]

@@ -1,10 +1,15 @@
-"""What every command shares: the program name, the solver-failure error and the one-line message."""
+"""What every command shares: the program name, the solver-failure error, the one-line message, and
+the worker thread that lets Ctrl-C stop a long computation at once."""
 
 from __future__ import annotations
 
+import os
+import sys
+import threading
+
 from fcsjax.files.cache import PROG
 
-__all__ = ["PROG", "SimulationError", "one_line"]
+__all__ = ["GRACE_S", "PROG", "SimulationError", "exit_now", "in_worker", "one_line"]
 
 
 class SimulationError(RuntimeError):
@@ -15,3 +20,46 @@ def one_line(e: BaseException) -> str:
     """The first non-empty line of an error's message (its type's name where there is none)."""
     lines = [ln.strip() for ln in str(e).strip().splitlines() if ln.strip()]
     return lines[0] if lines else type(e).__name__
+
+
+GRACE_S = 2.0  # how long an interrupted worker may take to reach its next check before it is abandoned
+
+
+def in_worker(fn, stop: threading.Event):
+    """``fn()`` in a daemon thread, the main thread waiting so that Ctrl-C is seen at once (a jitted call
+    or an XLA compile holds the main thread's signal handling until it returns); on Ctrl-C ``stop`` is
+    set, the worker gets :data:`GRACE_S` to stop at its next check, and KeyboardInterrupt is raised here
+    (``in_worker.abandoned`` says whether the worker was still busy)."""
+    box = {}
+    in_worker.abandoned = False
+
+    def target():
+        try:
+            box["value"] = fn()
+        except BaseException as e:  # noqa: BLE001 - handed to the main thread
+            box["error"] = e
+
+    worker = threading.Thread(target=target, name="fcsjax-worker", daemon=True)
+    worker.start()
+    try:
+        while worker.is_alive():
+            worker.join(0.1)
+    except KeyboardInterrupt:
+        stop.set()
+        worker.join(GRACE_S)
+        in_worker.abandoned = worker.is_alive()
+        raise
+    if "error" in box:
+        raise box["error"]
+    return box["value"]
+
+
+in_worker.abandoned = False
+
+
+def exit_now(status: int):
+    """End the process with ``status`` at once, output flushed, without waiting for a worker thread
+    still inside XLA (whose interpreter shutdown would wait for, or crash in, the solve in flight)."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(status)

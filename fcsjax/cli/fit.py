@@ -14,13 +14,12 @@ compiles or solves; the best parameters reached so far are written (``fit.json``
 from __future__ import annotations
 
 import math
-import os
 import sys
 import threading
 
 import numpy as np
 
-from fcsjax.cli.common import PROG, SimulationError
+from fcsjax.cli.common import PROG, SimulationError, exit_now, in_worker
 from fcsjax.cli.simulate import CACHE_EPILOG
 from fcsjax.files.cache import cacheable_error_checks, enable_compilation_cache
 from fcsjax.files.output import check_output_folder
@@ -65,9 +64,9 @@ def run(args) -> int:
     with cacheable_error_checks():
         state, stop = FitState(), threading.Event()
         try:
-            res = _in_worker(lambda: fit(setup.experiments, setup.shared, method=setup.options.method,
-                                         max_iterations=setup.options.max_iterations, rtol=setup.options.rtol,
-                                         progress=progress, stop=stop, state=state), stop)
+            res = in_worker(lambda: fit(setup.experiments, setup.shared, method=setup.options.method,
+                                        max_iterations=setup.options.max_iterations, rtol=setup.options.rtol,
+                                        progress=progress, stop=stop, state=state), stop)
         except KeyboardInterrupt:
             return _interrupted(out, setup, state)
     if not (np.all(np.isfinite(res.estimates)) and np.isfinite(res.cost_final)):
@@ -90,39 +89,6 @@ def run(args) -> int:
     return 0
 
 
-GRACE_S = 2.0  # how long an interrupted fit's worker may take to reach its next check before it is abandoned
-
-
-def _in_worker(fn, stop: threading.Event):
-    """``fn()`` in a daemon thread, the main thread waiting so that Ctrl-C is seen at once; on Ctrl-C
-    ``stop`` is set and KeyboardInterrupt raised here (the worker stops at its next check)."""
-    box = {}
-    _in_worker.abandoned = False
-
-    def target():
-        try:
-            box["value"] = fn()
-        except BaseException as e:  # noqa: BLE001 - handed to the main thread
-            box["error"] = e
-
-    worker = threading.Thread(target=target, name="fcsjax-fit", daemon=True)
-    worker.start()
-    try:
-        while worker.is_alive():
-            worker.join(0.1)
-    except KeyboardInterrupt:
-        stop.set()
-        worker.join(GRACE_S)
-        _in_worker.abandoned = worker.is_alive()
-        raise
-    if "error" in box:
-        raise box["error"]
-    return box["value"]
-
-
-_in_worker.abandoned = False
-
-
 def _interrupted(out, setup, state, res=None) -> int:
     """Ctrl-C: write the best point reached (if any) and exit 130 without waiting for a solve in flight."""
     from identification.fit import result_from_state
@@ -136,8 +102,4 @@ def _interrupted(out, setup, state, res=None) -> int:
         print(f"{PROG}: fit: interrupted after {res.iterations} iteration(s): the best parameters so far "
               f"(cost {res.cost_final:.4g}) written to {out}/{', '.join(written)}", file=sys.stderr)
     print(f"{PROG}: interrupted", file=sys.stderr)
-    if _in_worker.abandoned:  # a solve still in flight in the worker: do not wait for it at exit
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(130)
-    return 130
+    return exit_now(130) if in_worker.abandoned else 130  # a solve still in flight: do not wait for it

@@ -21,7 +21,7 @@ from fcsjax.files import toml as toml_files
 from fcsjax.physics import params as params_tree
 
 DEFAULT_SOURCE = "<default tolerances>"
-DISTRIBUTIONS = ("normal", "uniform", "truncnormal")
+DISTRIBUTIONS = ("normal", "uniform", "truncnormal", "lognormal")
 METHODS = ("random", "lhs", "sobol")
 SCENARIOS = ("step", "sine", "sweep")
 T_STEP = 0.1  # s, as fcsjax.paper.T_STEP
@@ -144,7 +144,7 @@ class Variable:
         from scipy import stats
 
         u = np.asarray(u, dtype=float)
-        if self.distribution == "normal":
+        if self.distribution in ("normal", "lognormal"):
             return stats.norm.ppf(u)
         if self.distribution == "truncnormal":
             return stats.truncnorm.ppf(u, -self.truncate, self.truncate)
@@ -154,7 +154,10 @@ class Variable:
         return self.spread * (abs(self.nominal) if self.relative else 1.0)
 
     def values(self, u) -> np.ndarray:
-        """SI values at uniform scores ``u`` (the inverse CDF of the distribution)."""
+        """SI values at uniform scores ``u`` (the inverse CDF of the distribution). A lognormal variable's
+        nominal is its median and its spread the standard deviation of its log."""
+        if self.distribution == "lognormal":
+            return self.nominal * np.exp(self.spread * self._standard(u))
         return self.nominal + self._scale() * self._standard(u)
 
     @property
@@ -162,6 +165,9 @@ class Variable:
         """Standard deviation (SI) of the variable: the width its gradient is scaled by."""
         from scipy import stats
 
+        if self.distribution == "lognormal":
+            s2 = self.spread**2
+            return abs(self.nominal) * math.exp(0.5 * s2) * math.sqrt(math.expm1(s2))
         if self.distribution == "normal":
             k = 1.0
         elif self.distribution == "truncnormal":
@@ -260,7 +266,10 @@ def _variables(r: _Reader, entries, nominal) -> list[Variable]:
         if other in e:
             r.fail(f"{where}.{other}", f"not used by a {dist} distribution (give {key})")
         unit = metas[0].get("unit", "1")
-        spread = r.value(e, key, where, "1" if relative else unit)
+        if dist == "lognormal" and "mode" in e:
+            r.fail(f"{where}.mode", "not used by a lognormal distribution (its sigma is that of the log: "
+                                    "a number or a percentage such as '3 %')")
+        spread = r.value(e, key, where, "1" if relative or dist == "lognormal" else unit)
         if spread < 0:
             r.fail(f"{where}.{key}", "must be >= 0")
         truncate = None
@@ -272,6 +281,8 @@ def _variables(r: _Reader, entries, nominal) -> list[Variable]:
         for group in groups:
             name = path if common else group[0]
             value = float(params_tree.get(nominal, group[0]))
+            if dist == "lognormal" and not value > 0:
+                r.fail(f"{where}.distribution", f"lognormal needs a positive nominal ({group[0]} = {value:g})")
             if relative and value == 0.0 and spread > 0:
                 r.fail(f"{where}.mode", f"percent of a zero nominal ({group[0]} = 0): give an absolute spread")
             for t in group:
