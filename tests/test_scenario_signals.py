@@ -18,6 +18,7 @@ HEAD = """\
 duration = "0.05 s"
 sample_time = "1 ms"
 rig = "single-actuator"
+line_modes = 1
 """
 T = jnp.linspace(0.0, 0.5, 501)
 

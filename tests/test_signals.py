@@ -190,8 +190,9 @@ def test_a_step_sequence_drives_the_rig_like_a_sum_of_steps():
     seq = Sequence(times=[0.02, 0.1], values=[2e-3, -1e-3])
     steps = Sum((Step(time=0.02, after=2e-3), Step(time=0.1, after=-3e-3)))
     assert float(steps(0.15)) == float(seq(0.15))
-    a = simulate(RigParams(), RigInputs(current=seq), ts, system=Rig()).check()
-    b = simulate(RigParams(), RigInputs(current=steps), ts, system=Rig()).check()
+    rig = Rig(line_modes=1)  # a short line: what is tested is the signal, at a smaller compile
+    a = simulate(RigParams(), RigInputs(current=seq), ts, system=rig).check()
+    b = simulate(RigParams(), RigInputs(current=steps), ts, system=rig).check()
     xa, xb = np.asarray(a.outputs["xp_1"]), np.asarray(b.outputs["xp_1"])
     assert np.ptp(xa) > 1e-4  # the ram moved (out and back)
     np.testing.assert_allclose(xa, xb, rtol=0, atol=1e-9 * np.ptp(xb))

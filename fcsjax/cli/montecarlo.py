@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import sys
 
-from fcsjax.files.cache import enable_compilation_cache
+from fcsjax.files.cache import cacheable_error_checks, enable_compilation_cache
 from fcsjax.files.output import check_output_folder
 from fcsjax.montecarlo import (DEFAULT_CHUNK, DEFAULT_TOLERANCES_TOML, SCENARIOS, MonteCarloError, load_tolerances,
                                run_montecarlo, write_results)
@@ -49,8 +49,12 @@ def run(args) -> int:
 
     print(f"fcsjax: montecarlo: {spec.source}: {len(spec.variables)} variables, {args.n} samples "
           f"({spec.method}, seed {spec.seed}), scenario {args.scenario}, {len(jax.devices())} device(s)", flush=True)
-    res = run_montecarlo(spec, args.n, args.scenario, out, chunk_size=args.chunk_size,
-                         gradients=not args.no_gradients, restart=args.restart)
+    # The runtime checks traced as NaN-returning conds (a tripped one flags its sample as non-finite
+    # instead of raising), so that the programs go to the compilation cache: a resumed or repeated run
+    # of the same structure starts at once instead of compiling again.
+    with cacheable_error_checks():
+        res = run_montecarlo(spec, args.n, args.scenario, out, chunk_size=args.chunk_size,
+                             gradients=not args.no_gradients, restart=args.restart)
     if jax.process_index() == 0:
         names = write_results(res, out)
     else:  # pragma: no cover
