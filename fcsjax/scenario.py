@@ -332,14 +332,11 @@ def _csv_column(r: _toml.Reader, key: str, raw, si: str, base_dir):
         path = Path(base_dir) / path
     try:
         ts, cols = _io.read_csv(path)
-        with open(path, newline="", encoding="utf-8-sig") as f:  # as read_csv: a BOM (Excel's) dropped
-            header = {p[0]: p[1] for p in map(_io.header_cell, f.readline().split(",")) if p is not None}
+        header = _io.header_units(path)
     except _io.CsvError as e:
         raise r.error(ckey, " ".join(str(e).split())) from None
     except FileNotFoundError:
         raise r.error(ckey, f"no such file {str(path)!r}") from None
-    except UnicodeDecodeError as e:
-        raise r.error(ckey, f"{str(path)!r} is not a UTF-8 text file ({e.reason} at byte {e.start})") from None
     except OSError as e:
         raise r.error(ckey, f"cannot read {str(path)!r}: {e.strerror or e}") from None
     col = r.string(_join(key, "column"), raw["column"])

@@ -259,18 +259,6 @@ def load_rig_params(path) -> RigParams:
 # --------------------------------------------------------------------------------------------------
 
 
-def _csv_units(path: Path) -> dict[str, str]:
-    """Column name -> unit as written in a CSV header (read_csv has already checked the header)."""
-    with open(path, newline="", encoding="utf-8-sig") as f:  # a spreadsheet's byte-order mark is not a header
-        header = f.readline()
-    out = {}
-    for cell in header.split(","):
-        parsed = _io.header_cell(cell)
-        if parsed is not None:
-            out[parsed[0]] = parsed[1]
-    return out
-
-
 def _read_record(r: _Reader, key: str, raw, base_dir: Path):
     name = r.string(key, raw)
     path = Path(name)
@@ -282,8 +270,6 @@ def _read_record(r: _Reader, key: str, raw, base_dir: Path):
         raise ExperimentCsvError(" ".join(str(e).split())) from None
     except FileNotFoundError:
         raise r.error(key, f"no such file {str(path)!r}") from None
-    except UnicodeDecodeError as e:
-        raise r.error(key, f"{str(path)!r} is not a UTF-8 text file ({e.reason} at byte {e.start})") from None
     except OSError as e:
         raise r.error(key, f"cannot read {str(path)!r}: {e.strerror or e}") from None
     return path, ts, cols
@@ -316,7 +302,7 @@ def _experiment(r: _Reader, k: int, raw, base_dir: Path, names: set) -> tuple:
     local, local_keys = _fit_parameters(r, f"{where}.local", raw.get("local", {}), rig, params)
 
     path, times, cols = _read_record(r, f"{where}.csv", raw["csv"], base_dir)
-    csv_units = _csv_units(path)
+    csv_units = _io.header_units(path)
 
     # window
     lo, hi = -math.inf, math.inf

@@ -175,6 +175,14 @@ def data_rows(path, lines, labels, picked=None, error=CsvError):
         yield n, row
 
 
+def header_units(path) -> dict[str, str]:
+    """Column name -> unit as written in a CSV file's header (cells of another form left out); for a
+    file that :func:`read_csv` has read, so its header is known to be good."""
+    with open(path, newline="", encoding=ENCODING) as f:
+        cells = f.readline().split(",")
+    return dict(p for p in map(header_cell, cells) if p is not None)
+
+
 def read_csv(path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """Read a bench-schema CSV file back to SI: returns ``(ts, outputs)`` like a Trajectory's.
 
