@@ -4,6 +4,9 @@ and to the servovalve's acceptance curves, with the uncertainty of each estimate
 - :mod:`~identification.experiment`: the experiment file (records, fitted parameters, noise levels).
 - :mod:`~identification.fit`: residuals through the solver, Levenberg-Marquardt and optax, covariances
   (:func:`identification.fit.fit`; the package does not re-export it, so that the module keeps its name).
+- :mod:`~identification.shooting`: the same fit by multiple shooting, for long records and poor starts.
+- :mod:`~identification.diagnostics`: model-error checks of a fit (consistency, residual whiteness).
+- :mod:`~identification.fleet`: many units' fits and the population behind them.
 - :mod:`~identification.report`: the fit's files (``fit.json``, fitted parameters, plots).
 - :mod:`~identification.valve`: the servovalve's static acceptance curves and their fit.
 """

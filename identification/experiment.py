@@ -36,6 +36,7 @@ from fcsjax.solve.closed_loop import ClosedLoopInputs, RigClosedLoopInputs
 from fcsjax.physics.system import PlantInputs, RigInputs, RigParams
 
 from identification.fit import Experiment, FitParameter
+from identification.shooting import MAX_SEGMENTS, check_segments
 
 METHODS = ("lm", "lbfgs", "adam")
 INTERPOLATIONS = ("cubic", "linear")
@@ -71,6 +72,7 @@ class FitOptions:
     method: str = "lm"
     max_iterations: int = 50
     rtol: float = 1e-9
+    shooting_segments: int = 1  # 1: single shooting; more: multiple shooting (identification.shooting)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -428,8 +430,10 @@ def _refuse_duplicates(r: _Reader, shared, shared_keys, experiments, local_keys)
                 mine[path] = key
 
 
-def _options(r: _Reader, raw) -> FitOptions:
-    r.table("fit", raw, ("method", "max_iterations", "rtol"))
+def _options(r: _Reader, raw, experiments=None) -> FitOptions:
+    """The ``[fit]`` table; ``shooting_segments`` is checked against the ``experiments`` when given
+    (open loop, enough samples in each segment)."""
+    r.table("fit", raw, ("method", "max_iterations", "rtol", "shooting_segments"))
     kw = {}
     if "method" in raw:
         kw["method"] = r.string("fit.method", raw["method"], METHODS)
@@ -437,6 +441,19 @@ def _options(r: _Reader, raw) -> FitOptions:
         kw["max_iterations"] = r.positive_integer("fit.max_iterations", raw["max_iterations"])
     if "rtol" in raw:
         kw["rtol"] = r.fraction("fit.rtol", raw["rtol"])
+    if "shooting_segments" in raw:
+        key, n = "fit.shooting_segments", r.positive_integer("fit.shooting_segments", raw["shooting_segments"])
+        if n > MAX_SEGMENTS:
+            raise r.error(key, f"{n} segments: at most {MAX_SEGMENTS}")
+        if n > 1 and kw.get("method", FitOptions.method) != "lm":
+            raise r.error(key, f"multiple shooting fits by Levenberg-Marquardt only (fit.method = \"lm\"), "
+                               f"not {kw['method']!r}")
+        if experiments is not None:
+            try:
+                check_segments(experiments, n)
+            except ValueError as e:
+                raise r.error(key, str(e)) from None
+        kw["shooting_segments"] = n
     return FitOptions(**kw)
 
 
@@ -444,7 +461,7 @@ def from_table(table: dict, source: str = "<experiments>", base_dir: str | Path 
     """A :class:`Setup` from a dict as read from TOML; CSV paths are relative to ``base_dir``."""
     r = _Reader(source)
     r.table("", table, ("fit", "parameters", "experiment"))
-    options = _options(r, table.get("fit", {}))
+    _options(r, table.get("fit", {}))  # its errors first; shooting_segments is checked on the experiments below
     raw_exps = table.get("experiment")
     if raw_exps is None or (isinstance(raw_exps, list) and not raw_exps):
         raise r.error("experiment", "no experiments (add an [[experiment]] table)")
@@ -462,6 +479,7 @@ def from_table(table: dict, source: str = "<experiments>", base_dir: str | Path 
         rigs.append(e_rig)
         experiments.append(e)
         local_keys.append(keys)
+    options = _options(r, table.get("fit", {}), experiments)
     rig = " + ".join(dict.fromkeys(rigs))
     defaults = _defaults(rigs[0])
     shared, shared_keys = _fit_parameters(r, "parameters", table.get("parameters", {}), rigs[0], defaults)

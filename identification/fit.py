@@ -160,7 +160,7 @@ class _Group(eqx.Module):
     sigma: dict
 
 
-def _canonical(fp: FitParameter) -> FitParameter:
+def canonical(fp: FitParameter) -> FitParameter:
     """``fp`` with its initial value replaced by the middle of its bounds: what the compiled
     residuals depend on (the transform), so that other starting values reuse them."""
     mid = math.sqrt(fp.lower * fp.upper) if fp.log else 0.5 * (fp.lower + fp.upper)
@@ -176,7 +176,7 @@ def _structure(e: Experiment):
     return (type(e.system), e.system, e.config, treedef, shapes, tuple(e.channels()), local)
 
 
-def _groups(experiments, n_shared: int) -> tuple:
+def experiment_groups(experiments, n_shared: int) -> tuple:
     """Stack the experiments into :class:`_Group` s (in order of first appearance)."""
     keys, members, k = [], [], n_shared
     local_index = []
@@ -284,9 +284,9 @@ def residual_function(experiments, shared, config: SolverConfig) -> Callable:
     """
     experiments = list(experiments)
     everything = list(shared) + [fp for e in experiments for fp in e.local]
-    groups = _groups([dataclasses.replace(e, local=tuple(_canonical(fp) for fp in e.local), name="")
+    groups = experiment_groups([dataclasses.replace(e, local=tuple(canonical(fp) for fp in e.local), name="")
                       for e in experiments], len(shared))
-    shared = tuple(_canonical(fp) for fp in shared)
+    shared = tuple(canonical(fp) for fp in shared)
 
     def residuals(u):
         return _residuals(u, groups, shared, config, len(experiments))
@@ -376,6 +376,7 @@ def fit(experiments, shared, *, method: str = "lm", max_iterations: int = 100, r
     :class:`FitState`) is kept up to date with the best point, for a caller in another thread.
     The fitted and initial simulations of the result are the residuals' own (``data + sigma r``): no
     further solve. Experiments with their own ``config`` are solved with it (forward adjoint).
+    :func:`identification.shooting.fit_multiple_shooting` is the same fit by multiple shooting.
     """
     experiments = list(experiments)
     state = FitState() if state is None else state
@@ -388,7 +389,7 @@ def fit(experiments, shared, *, method: str = "lm", max_iterations: int = 100, r
     u0 = jnp.asarray([fp.to_u(fp.initial) for fp in everything])
 
     if method == "lm":
-        return _finish(experiments, shared, everything, value_jac, *levenberg_marquardt(
+        return finish(experiments, shared, everything, value_jac, *levenberg_marquardt(
             value_jac, u0, max_iterations, rtol, gtol, progress, state=state, stop=stop), config=config,
                        failed_u=u0, state=state)
     if method == "lbfgs":
@@ -400,7 +401,7 @@ def fit(experiments, shared, *, method: str = "lm", max_iterations: int = 100, r
     else:
         raise ValueError(f"unknown optimiser {method!r} (choose lm, lbfgs or adam)")
 
-    groups, canonical, n_exp = residuals.data
+    groups, canon, n_exp = residuals.data
 
     # The records go in as arguments, not as constants of the jitted update: XLA would constant-fold
     # every operation on them at compile time. The cost and its gradient at u come from the residuals'
@@ -409,7 +410,7 @@ def fit(experiments, shared, *, method: str = "lm", max_iterations: int = 100, r
     @eqx.filter_jit
     def update(u, state, groups, value, g):
         if method == "lbfgs":
-            cost = _cost_function(groups, canonical, config, n_exp)
+            cost = _cost_function(groups, canon, config, n_exp)
             updates, state = opt.update(g, state, u, value=value, grad=g, value_fn=cost)
         else:
             updates, state = opt.update(g, state, u)
@@ -417,7 +418,7 @@ def fit(experiments, shared, *, method: str = "lm", max_iterations: int = 100, r
 
     def step(u, opt_state):
         _check_stop(stop)
-        r, ok, jac = _residuals_and_jacobian(u, groups, canonical, config, n_exp)
+        r, ok, jac = _residuals_and_jacobian(u, groups, canon, config, n_exp)
         value = jnp.where(ok, 0.5 * jnp.sum(r * r), jnp.inf)
         g = jnp.where(ok, jac.T @ r, jnp.nan)
         u_next, opt_state = update(u, opt_state, groups, value, g)
@@ -455,7 +456,7 @@ def fit(experiments, shared, *, method: str = "lm", max_iterations: int = 100, r
             u = u_next
     except KeyboardInterrupt:
         stopped = "interrupted (best parameters so far kept)"
-    return _finish(experiments, shared, everything, value_jac, best_u, history, stopped, t0, config=config, failed_u=u,
+    return finish(experiments, shared, everything, value_jac, best_u, history, stopped, t0, config=config, failed_u=u,
                    state=state)
 
 
@@ -549,7 +550,7 @@ def diagnose(experiments, fit_params, values, config: SolverConfig) -> list[str]
     return lines
 
 
-def _finish(experiments, shared, everything, value_jac, best_u, history, stopped, t0, config=None, failed_u=None,
+def finish(experiments, shared, everything, value_jac, best_u, history, stopped, t0, config=None, failed_u=None,
             state: FitState | None = None):
     if stopped.startswith("the simulation failed") and config is not None:
         why = diagnose(experiments, everything, [float(fp.to_x(failed_u[j])) for j, fp in enumerate(everything)], config)
@@ -562,7 +563,7 @@ def _finish(experiments, shared, everything, value_jac, best_u, history, stopped
         at_best = value_jac(best_u)
     r_initial = None if state is None else state.r_initial
     with np.errstate(all="ignore"):  # a failed fit's infinite cost: its statistics are NaN, said once above
-        return _statistics(experiments, shared, everything, at_best, best_u, history, stopped, t0, r_initial)
+        return statistics(experiments, shared, everything, at_best, best_u, history, stopped, t0, r_initial)
 
 
 def result_from_state(experiments, shared, state: FitState, stopped: str = "interrupted (best parameters so far kept)"):
@@ -573,7 +574,7 @@ def result_from_state(experiments, shared, state: FitState, stopped: str = "inte
     experiments = list(experiments)
     everything = list(shared) + [fp for e in experiments for fp in e.local]
     with np.errstate(all="ignore"):
-        return _statistics(experiments, shared, everything, (state.r, state.ok, state.jac), state.u,
+        return statistics(experiments, shared, everything, (state.r, state.ok, state.jac), state.u,
                            list(state.history), stopped, state.t0, state.r_initial)
 
 
@@ -590,7 +591,7 @@ def _outputs_from_residuals(experiments, r) -> list:
     return out
 
 
-def _statistics(experiments, shared, everything, at_best, best_u, history, stopped, t0, r_initial=None):
+def statistics(experiments, shared, everything, at_best, best_u, history, stopped, t0, r_initial=None):
     r, ok, jac = (np.asarray(a) for a in at_best)
     x = np.asarray([float(fp.to_x(best_u[j])) for j, fp in enumerate(everything)])
     dxdu = np.asarray([float(jax.grad(fp.to_x)(best_u[j])) for j, fp in enumerate(everything)])

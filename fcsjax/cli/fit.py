@@ -48,6 +48,7 @@ def run(args) -> int:
           f"{len(names)} parameter(s) by {setup.options.method}", flush=True)
 
     from identification.fit import FitState, fit
+    from identification.shooting import fit_multiple_shooting
     from identification.report import write_fit_outputs
 
     enable_compilation_cache()
@@ -64,9 +65,17 @@ def run(args) -> int:
     with cacheable_error_checks():
         state, stop = FitState(), threading.Event()
         try:
-            res = in_worker(lambda: fit(setup.experiments, setup.shared, method=setup.options.method,
-                                        max_iterations=setup.options.max_iterations, rtol=setup.options.rtol,
-                                        progress=progress, stop=stop, state=state), stop)
+            opts, segments = setup.options, setup.options.shooting_segments
+            if segments == 1:
+                def job():
+                    return fit(setup.experiments, setup.shared, method=opts.method, max_iterations=opts.max_iterations,
+                               rtol=opts.rtol, progress=progress, stop=stop, state=state)
+            else:  # the file's reader has refused any method but lm with shooting segments
+                def job():
+                    return fit_multiple_shooting(setup.experiments, setup.shared, segments,
+                                                 max_iterations=opts.max_iterations, rtol=opts.rtol,
+                                                 progress=progress, stop=stop, state=state)
+            res = in_worker(job, stop)
         except KeyboardInterrupt:
             return _interrupted(out, setup, state)
     if not (np.all(np.isfinite(res.estimates)) and np.isfinite(res.cost_final)):
