@@ -172,7 +172,7 @@ _describe = _toml.describe
 _SIGNALS = {
     "constant": (Constant, {"value": None}, ("value",)),
     "step": (Step, {"time": "time", "after": None, "before": None}, ("time", "after")),
-    "sine": (Sine, {"amplitude": None, "frequency": "frequency", "offset": None, "start": "time"},
+    "sine": (Sine, {"amplitude": None, "frequency": "frequency", "offset": None, "start": "time", "phase": "angle"},
              ("amplitude", "frequency")),
     "chirp": (Chirp, {"amplitude": None, "f0": "frequency", "f1": "frequency", "duration": "time", "start": "time",
                       "offset": None}, ("amplitude", "f0", "f1", "duration")),

@@ -53,6 +53,31 @@ start = "50 ms"
     assert (m.amplitude, m.f0, m.f1, m.start) == pytest.approx((2e-4, 2.0, 200.0, 0.05))
 
 
+def test_sine_phase_from_its_start_and_in_a_file():
+    from fcsjax.physics.signals import Sine
+
+    s = Sine(amplitude=2.0, frequency=5.0, offset=0.5, start=0.1, phase=0.3)
+    t = np.linspace(0.0, 0.5, 501)
+    expected = np.where(t >= 0.1, 0.5 + 2.0 * np.sin(2 * np.pi * 5.0 * (t - 0.1) + 0.3), 0.5)
+    np.testing.assert_allclose(np.asarray(jax.vmap(s)(jnp.asarray(t))), expected, rtol=0, atol=1e-14)
+    assert float(s(0.1)) - float(s(0.1 - 1e-12)) == pytest.approx(2.0 * np.sin(0.3))  # a step at its start
+    sc = scenario.loads("""
+[simulation]
+duration = "1 s"
+sample_time = "1 ms"
+rig = "single-actuator"
+[inputs.current_1]
+type = "sine"
+amplitude = "0.2 mA"
+frequency = "20 Hz"
+phase = "90 deg"
+""")
+    assert sc.inputs.current.phase == pytest.approx(np.pi / 2)
+    with pytest.raises(scenario.ScenarioError, match=r"inputs.current_1.phase: .*'0.2 mA'"):
+        scenario.loads('[simulation]\nduration = "1 s"\nsample_time = "1 ms"\nrig = "single-actuator"\n'
+                       '[inputs.current_1]\ntype = "sine"\namplitude = "1 mA"\nfrequency = "2 Hz"\nphase = "0.2 mA"\n')
+
+
 def test_spline_through_a_logged_sine_is_accurate_where_linear_is_not():
     """A 100 Hz sine logged at 1 kHz (non-uniformly): between samples the spline is within 0.2 % of
     the amplitude, linear interpolation about 5 % off; both pass through the samples."""

@@ -67,16 +67,19 @@ class Step(Signal):
 
 
 class Sine(Signal):
-    """``offset + amplitude sin(2 pi frequency (t - start))`` from ``start`` on, ``offset`` before."""
+    """``offset + amplitude sin(2 pi frequency (t - start) + phase)`` from ``start`` on, ``offset``
+    before (a nonzero ``phase`` starts it with a step of ``amplitude sin(phase)``)."""
 
     amplitude: float = 1.0
     frequency: float = 1.0  # Hz
     offset: float = 0.0
     start: float = 0.0
+    phase: float = 0.0  # rad
 
     def __call__(self, t):
         on = t >= self.start
-        return self.offset + jnp.where(on, self.amplitude * jnp.sin(2 * jnp.pi * self.frequency * (t - self.start)), 0.0)
+        wave = jnp.sin(2 * jnp.pi * self.frequency * (t - self.start) + self.phase)
+        return self.offset + jnp.where(on, self.amplitude * wave, 0.0)
 
     def jump_times(self):
         return jnp.atleast_1d(jnp.asarray(self.start, dtype=float))
