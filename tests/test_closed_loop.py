@@ -109,6 +109,7 @@ def test_a_quiet_period_costs_one_step(params):
     assert n - 1 <= int(tr.num_steps) <= n + 5
 
 
+@pytest.mark.slow  # 101 s in a full run on 2 cores (2026-12-20)
 def test_a_period_past_its_step_budget_fails_loudly(params):
     """With 2 steps allowed per period (set in the SolverConfig, as ``[solver] max_steps_per_sample``
     sets it), the command step's transient (about 10 per period) stops the run with max_steps_reached:

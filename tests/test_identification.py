@@ -153,6 +153,7 @@ def test_optax_lbfgs_reaches_the_same_minimum_as_lm():
         assert abs(x - get(truth, p)) <= 0.03 * get(truth, p), p
 
 
+@pytest.mark.slow  # 293 s in a full run on 2 cores (2026-12-20)
 def test_optax_lbfgs_reaches_lms_minimum_on_a_short_record():
     """The optax path in the default run: L-BFGS (zoom line search, gradients J^T r from forward mode)
     on a 0.08 s record of the rig reaches Levenberg-Marquardt's minimum, estimates to 1e-3 (measured

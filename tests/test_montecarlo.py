@@ -442,6 +442,7 @@ def test_sine_and_sweep_scenarios(tmp_path):
     assert "frequency_envelope.png" in names
 
 
+@pytest.mark.slow  # 117 s in a full run on 2 cores (2026-12-20)
 def test_the_solver_tolerance_is_converged():
     """The Monte Carlo's solver tolerance (fcsjax.montecarlo.TOLERANCE) against rtol = atol = 1e-8 on
     the built-in set's 1.5 s step, with the ADC and DAC quantisation taken out (40-bit words: with it

@@ -60,7 +60,13 @@ def test_notebook_is_clean_nbformat4(path):
     assert len(set(ids)) == len(ids), f"{path.name}: duplicate cell ids"
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+# Notebooks whose run takes minutes on 2 cores (each compiles fits or designs through the solver):
+# run with --runslow. fit_walkthrough: 226 s in a full run (2026-12-20).
+SLOW = {"fit_walkthrough", "design_walkthrough"}
+
+
+@pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.stem in SLOW else p for p in NOTEBOOKS],
+                         ids=[p.stem for p in NOTEBOOKS])
 def test_notebook_runs(path, tmp_path, monkeypatch):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
