@@ -1,7 +1,7 @@
 """Benchmarks of fcsjax against the tools a Python user would pick instead.
 
     python benchmarks/run.py --json PATH [--quick] [--closed-loop-only] [--fit-only] [--fit-valve-only]
-                             [--montecarlo-only]
+                             [--montecarlo-only] [--design-only]
 
 Main scenario, the closed loop (``closed_loop_*``): the paper's +15 deg step, 1.5 s simulated, both
 position loops sampled at 1 kHz with the plant integrated between samples
@@ -30,6 +30,11 @@ Monte Carlo (``mc_*``, :mod:`benchmarks.montecarlo`): 1000 samples of the 1.5 s 
 with the default tolerances, chunked and vmapped: ``mc1000_s``, ``mc_per_sample_s``, ``mc_single_s``,
 ``mc_batch_ratio``, ``mc_chunk_size``, ``mc_peak_memory_per_chunk_mb``. Run only with
 ``--montecarlo-only`` (a few minutes on 2 cores).
+
+Test design (``design_*``, :mod:`benchmarks.design`): ``fcsjax design-test`` on the shipped
+``identification/example/design_space.toml``: ``design_cold_s`` (compiles included), ``design_s``
+(compiled), each parameter's predicted standard error designed against the baseline
+(``design_se_ratio_*``). Run only with ``--design-only`` (minutes on 2 cores).
 
 Open-loop plant (the built-in open-loop scenario), on this machine and in one run:
 - ``compile_s``: first call of the built-in open-loop scenario (1.5 s simulated), compile included,
@@ -212,6 +217,7 @@ def main(argv=None):
     ap.add_argument("--fit-only", action="store_true", help="only the identification example")
     ap.add_argument("--fit-valve-only", action="store_true", help="only the servovalve acceptance fit")
     ap.add_argument("--montecarlo-only", action="store_true", help="only the Monte Carlo of tolerances")
+    ap.add_argument("--design-only", action="store_true", help="only fcsjax design-test on the shipped example")
     args = ap.parse_args(argv)
     repeats = 2 if args.quick else 5
     nbatch = 32 if args.quick else 256
@@ -224,6 +230,12 @@ def main(argv=None):
         return
     if args.fit_valve_only:
         fit_valve_section_into(res)
+        _finish(res, args)
+        return
+    if args.design_only:
+        from design import design_section  # benchmarks/design.py
+
+        res.update(design_section())
         _finish(res, args)
         return
     if args.montecarlo_only:

@@ -31,6 +31,7 @@ RUN_BY = {
     "simulate": "test_cli.py",
     "scenario": "test_docs.py",  # run below
     "fit-fleet": "test_fleet_cli.py",  # the shipped example fleet end to end (slow), stand-in fits by default
+    "design-test": "test_design.py",  # the shipped design space end to end (slow), refusals by default
 }
 
 

@@ -199,6 +199,7 @@ def test_each_command_has_its_own_module():
     from fcsjax import cli
 
     names = {c.__name__.rsplit(".", 1)[1] for c in cli.COMMANDS}
-    assert names == {"simulate", "scenario", "paper", "fit", "fit_fleet", "fit_valve", "montecarlo"}
+    assert names == {"simulate", "scenario", "paper", "fit", "fit_fleet", "design_test", "fit_valve",
+                     "montecarlo"}
     for c in cli.COMMANDS:
         assert callable(c.add_parser) and callable(c.run)

@@ -148,7 +148,20 @@ def _fit_valve(monkeypatch):
     return lambda out: valve_output.write_outputs(out, res), "identification.valve.output.plot_curve"
 
 
-WRITERS = {"paper": _paper, "montecarlo": _montecarlo, "fit": _fit, "fit-valve": _fit_valve}
+def _design(monkeypatch):
+    from identification import design
+
+    def figures(res, folder):
+        (folder / "input.png").write_bytes(b"png")
+        return ["input.png"]
+
+    monkeypatch.setattr(design, "design_json", lambda res: {"criterion": "D"})
+    monkeypatch.setattr(design, "scenario_toml", lambda res: "# the designed test\n")
+    monkeypatch.setattr(design, "plot_design", figures)
+    return lambda out: design.write_design_outputs(out, None), "identification.design.plot_design"
+
+
+WRITERS = {"paper": _paper, "montecarlo": _montecarlo, "fit": _fit, "fit-valve": _fit_valve, "design-test": _design}
 
 
 def _interrupt(*args, **kwargs):
@@ -192,6 +205,7 @@ ARGS = {
     "montecarlo": ["montecarlo", "--n", "4"],
     "fit": ["fit", "identification/example/experiment.toml"],
     "fit-valve": ["fit-valve", "--supply-psi", "3000", "--rated-current-ma", "10"],
+    "design-test": ["design-test", "identification/example/design_space.toml"],
 }
 
 

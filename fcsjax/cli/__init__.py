@@ -5,6 +5,7 @@
     fcsjax paper --out DIR [--quick] [--parameters P.toml]            # fcsjax.cli.paper
     fcsjax fit EXPERIMENT.toml --out DIR                              # fcsjax.cli.fit
     fcsjax fit-fleet FLEET.toml --out DIR                             # fcsjax.cli.fit_fleet
+    fcsjax design-test SPACE.toml --out DIR [--verify N]              # fcsjax.cli.design_test
     fcsjax fit-valve [--flow-gain F.csv ...] --supply-psi P --rated-current-ma I --out DIR   # fcsjax.cli.fit_valve
     fcsjax montecarlo [TOLERANCES.toml] --n N --scenario NAME --out DIR                      # fcsjax.cli.montecarlo
 
@@ -22,10 +23,10 @@ from __future__ import annotations
 import argparse
 import sys
 
-from fcsjax.cli import fit, fit_fleet, fit_valve, montecarlo, paper, scenario, simulate
+from fcsjax.cli import design_test, fit, fit_fleet, fit_valve, montecarlo, paper, scenario, simulate
 from fcsjax.cli.common import PROG, one_line
 
-COMMANDS = (simulate, scenario, paper, fit, fit_fleet, fit_valve, montecarlo)
+COMMANDS = (simulate, scenario, paper, fit, fit_fleet, design_test, fit_valve, montecarlo)
 """The command modules, in the order ``fcsjax --help`` lists them; each has ``add_parser`` and ``run``."""
 
 __all__ = ["COMMANDS", "PROG", "main", "parser"]

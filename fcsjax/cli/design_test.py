@@ -1,0 +1,83 @@
+"""``fcsjax design-test SPACE.toml --out DIR [--verify N]``: the bench test that pins the fitted
+parameters down (:mod:`identification.design`).
+
+Reads the design-space file (all errors before any compile), designs the multisine that maximises the
+chosen criterion of the fit's Fisher information within the current, stroke and pressure limits,
+evaluates it and the file's own (baseline) test through the solver as ``fcsjax fit`` would see their
+records, and writes ``DIR/design.json``, ``DIR/scenario.toml`` (the designed test, for ``fcsjax
+simulate`` and the bench) and the figures, all together. ``--verify N`` then fits N noisy records of
+each test and reports the scatter of the estimates beside the prediction. Ctrl-C stops it with status
+130 and writes nothing.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+
+from fcsjax.cli.common import PROG, exit_now, in_worker
+from fcsjax.cli.simulate import CACHE_EPILOG
+from fcsjax.files.cache import cacheable_error_checks, enable_compilation_cache
+from fcsjax.files.output import check_output_folder
+
+
+def add_parser(sub, common) -> None:
+    p = sub.add_parser(
+        "design-test", parents=[common], help="design the bench test that identifies the parameters best",
+        description="Design a multisine bench test for the single-actuator rig that maximises a criterion (D, A or "
+                    "E) of the fit's Fisher information at the nominal parameters, within the current, stroke and "
+                    "chamber-pressure limits of the design-space file; compare it with the file's own test and write "
+                    "DIR/design.json, DIR/scenario.toml and DIR/{input,record,information}.png.",
+        epilog=CACHE_EPILOG,
+    )
+    p.add_argument("space", metavar="SPACE.toml", help="design-space file")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (created; files in it replaced)")
+    p.add_argument("--verify", type=int, default=0, metavar="N",
+                   help="also fit N noisy records of each test and report the estimates' scatter (default 0: none)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from identification import design
+
+    out = check_output_folder(args.out)
+    if args.verify < 0 or args.verify == 1:
+        raise design.DesignError(f"--verify {args.verify}: give 0 (no verification) or at least 2 records")
+    space = design.load_space(args.space)  # every input error before any compile
+    print(f"{PROG}: design-test: {space.source}: {space.criterion}-optimal test for {', '.join(space.paths)}; "
+          f"{len(space.frequencies)} tones {space.frequencies[0]:g}-{space.frequencies[-1]:g} Hz, current within "
+          f"{space.limits.current * 1e3:g} mA", flush=True)
+    enable_compilation_cache()
+
+    def say(msg):
+        print(f"{PROG}: design-test: {msg}", flush=True)
+
+    stop = threading.Event()
+
+    def job():
+        res = design.design_test(space, progress=say, stop=stop)
+        ver = design.verify(res, args.verify, progress=say, stop=stop) if args.verify else None
+        return res, ver
+
+    with cacheable_error_checks():
+        try:
+            res, ver = in_worker(job, stop)
+        except KeyboardInterrupt:
+            print(f"{PROG}: design-test: interrupted; nothing written", file=sys.stderr)
+            print(f"{PROG}: interrupted", file=sys.stderr)
+            return exit_now(130) if in_worker.abandoned else 130
+    for j, p in enumerate(space.paths):
+        d, b = res.designed.relative_std_errors[j], res.baseline.relative_std_errors[j]
+        say(f"{p}: predicted std error {100 * d:.3g} % designed, {100 * b:.3g} % baseline ({d / b:.2f}x)")
+    for k, v in res.designed.limits.items():
+        say(f"limit {k}: {v['value']:.6g} {v['unit']} against {v['limit']:.6g} {v['unit']} (margin {v['margin']:.4g})")
+    if ver is not None:
+        for name, rep in (("designed", res.designed), ("baseline", res.baseline)):
+            for j, p in enumerate(space.paths):
+                s, se = ver.scatter[name][j], rep.std_errors[j]
+                say(f"verified, {name}: {p}: scatter {s:.4g} over {ver.seeds} records against predicted {se:.4g} "
+                    f"({s / se:.2f}x); {ver.converged[name]}/{ver.seeds} fits converged")
+    names = design.write_design_outputs(out, res, ver)
+    say(f"{res.wall_s:.1f} s")
+    print(f"{PROG}: wrote {out}/{', '.join(names)}")
+    return 0

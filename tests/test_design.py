@@ -1,0 +1,333 @@
+"""Optimal bench-test design (``identification.design``, ``fcsjax design-test``).
+
+The small-signal basis against scipy's solve_ivp of the same linear ODE (responses and their
+parameter sensitivities), the information it predicts against the solver's own forward-mode Jacobian
+of the same multisine record, the criteria against numpy, the tone grid, and the design-space
+file's refusals (one line naming the key, exit 2, nothing written). The command end to end on the
+rig is the slow test.
+"""
+
+from __future__ import annotations
+
+import json
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from fcsjax.physics.params import param
+from fcsjax.physics.signals import Constant, Signal, Sine, Sum
+from fcsjax.solve.simulate import SolverConfig, simulate_arrays
+from identification import design
+
+
+class OscParams(eqx.Module):
+    mass: float = param(1.0, "kg", "oscillating mass", lo=0.0)
+    stiffness: float = param((2 * np.pi * 20.0) ** 2, "N/m", "spring: 20 Hz with the mass", lo=0.0)
+    damping: float = param(12.0, "N s/m", "about 5 % of critical", lo=0.0)
+    offset: float = param(1e-3, "m", "spring's free position")
+
+
+class OscState(eqx.Module):
+    x: jax.Array
+    v: jax.Array
+
+
+class OscInputs(eqx.Module):
+    force: Signal = Constant(0.0)
+
+    def jump_times(self):
+        return self.force.jump_times()
+
+
+class Oscillator(eqx.Module):
+    """A mass on a spring (free position ``offset``) and damper, driven by a force: linear, so its
+    small-signal model is exact."""
+
+    def rates(self, t, y, p, inputs):
+        return OscState(y.v, (inputs.force(t) - p.damping * y.v - p.stiffness * (y.x - p.offset)) / p.mass)
+
+    def scales(self, p):
+        one = jnp.ones_like(p.mass)
+        return OscState(1e-3 * one, 0.1 * one)
+
+    def guess(self, t, p, inputs):
+        return OscState(jnp.asarray(0.0), jnp.asarray(0.0))
+
+    def outputs(self, t, y, p, inputs):
+        return dict(x=y.x, v=y.v)
+
+    def jump_times(self, inputs):
+        return inputs.jump_times()
+
+
+PATHS = ("stiffness", "damping", "offset")
+P0 = OscParams()
+NOMINAL = np.array([float(P0.stiffness), float(P0.damping), float(P0.offset)])
+TS = np.arange(401) * 1e-3  # 0.4 s at 1 kHz
+START = 0.05
+FREQS = np.array([5.0, 20.0, 47.5])
+
+
+def _scipy_response(k, c, freq, kind):
+    """Deviation of x from its rest position for the force sin / cos(w (t - START)) from START on."""
+    w = 2 * np.pi * freq
+
+    def f(t, y):
+        force = np.sin(w * (t - START)) if kind == "sin" else np.cos(w * (t - START))
+        return [y[1], (force - c * y[1] - k * y[0]) / float(P0.mass)]
+
+    out = np.zeros(TS.size)
+    on = TS >= START
+    sol = solve_ivp(f, (START, TS[-1]), [0.0, 0.0], t_eval=TS[on], rtol=1e-11, atol=1e-14, method="DOP853")
+    out[on] = sol.y[0]
+    return out
+
+
+@pytest.fixture(scope="module")
+def basis():
+    return design.linear_basis(Oscillator(), P0, lambda s: OscInputs(force=s), PATHS, NOMINAL, ("x",), TS, START, FREQS)
+
+
+def test_small_signal_tones_and_their_sensitivities_match_scipy(basis):
+    y, dy, y0, dy0 = basis
+    assert y.shape == (3, 2, TS.size, 1) and dy.shape == (3, 2, TS.size, 1, 3)
+    assert y0[0] == pytest.approx(float(P0.offset), rel=1e-12)
+    np.testing.assert_allclose(dy0[0], [0.0, 0.0, float(P0.offset)], atol=1e-15)  # only the offset moves the rest
+    k, c = NOMINAL[:2]
+    for i, f in enumerate(FREQS):
+        for j, kind in enumerate(("sin", "cos")):
+            ref = _scipy_response(k, c, f, kind)
+            scale = np.max(np.abs(ref))
+            np.testing.assert_allclose(y[i, j, :, 0], ref, rtol=0, atol=1e-7 * scale)
+            h = 1e-5  # relative sensitivities by central differences of scipy's solutions
+            dk = (_scipy_response(k * (1 + h), c, f, kind) - _scipy_response(k * (1 - h), c, f, kind)) / (2 * h)
+            dc = (_scipy_response(k, c * (1 + h), f, kind) - _scipy_response(k, c * (1 - h), f, kind)) / (2 * h)
+            for fd, col in ((dk, 0), (dc, 1)):
+                np.testing.assert_allclose(dy[i, j, :, 0, col], fd, rtol=0, atol=1e-5 * np.max(np.abs(fd)))
+            np.testing.assert_allclose(dy[i, j, :, 0, 2], 0.0, atol=1e-12 * scale)  # the offset: no dynamics
+
+
+def test_small_signal_information_is_the_solvers_own_on_a_linear_system(basis):
+    """For a multisine of the three tones with their own amplitudes and phases, the sensitivities the
+    basis predicts equal jacfwd through the stiff solver of the same record."""
+    y, dy, y0, dy0 = basis
+    a, ph = np.array([3.0, 1.5, 4.0]), np.array([0.3, 2.0, 5.1])
+    predicted = (np.einsum("k,knmp->nmp", a * np.cos(ph), dy[:, 0]) + np.einsum("k,knmp->nmp", a * np.sin(ph), dy[:, 1])
+                 + dy0[None])[:, 0, :]
+    signal = Sum(tuple(Sine(amplitude=a[i], frequency=FREQS[i], start=START, phase=ph[i]) for i in range(3)))
+    config = SolverConfig(rtol=1e-9, atol=1e-9, adjoint="forward")
+
+    def x_of(rel):
+        p = OscParams(stiffness=NOMINAL[0] * rel[0], damping=NOMINAL[1] * rel[1], offset=NOMINAL[2] * rel[2])
+        tr = simulate_arrays(Oscillator(), p, OscInputs(force=signal), jnp.asarray(TS), None, config)
+        return tr.outputs["x"], tr.ok
+
+    solver, ok = jax.jacfwd(x_of, has_aux=True)(jnp.ones(3))
+    assert bool(ok)
+    solver = np.asarray(solver)
+    for j in range(3):
+        np.testing.assert_allclose(predicted[:, j], solver[:, j], rtol=0, atol=1e-6 * np.max(np.abs(solver[:, j])))
+    x = np.asarray(x_of(jnp.ones(3))[0])
+    lin = y0[0] + np.einsum("k,kn->n", a * np.cos(ph), y[:, 0, :, 0]) + np.einsum("k,kn->n", a * np.sin(ph), y[:, 1, :, 0])
+    np.testing.assert_allclose(lin, x, rtol=0, atol=1e-7 * np.ptp(x))
+
+
+def test_criteria_against_numpy():
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(6, 3))
+    m = a.T @ a
+    assert float(design.criterion(jnp.asarray(m), "D")) == pytest.approx(np.log(np.linalg.det(m)), rel=1e-12)
+    assert float(design.criterion(jnp.asarray(m), "A")) == pytest.approx(-np.trace(np.linalg.inv(m)), rel=1e-12)
+    assert float(design.criterion(jnp.asarray(m), "E")) == pytest.approx(np.min(np.linalg.eigvalsh(m)), rel=1e-12)
+    # more information is better by every criterion
+    for name in design.CRITERIA:
+        assert float(design.criterion(jnp.asarray(2 * m), name)) > float(design.criterion(jnp.asarray(m), name))
+    with pytest.raises(ValueError, match="unknown criterion 'X'"):
+        design.criterion(jnp.asarray(m), "X")
+
+
+def test_tones_are_whole_periods_of_the_record():
+    f = design.tone_grid(2.0, 250.0, 32, "log", 0.9)
+    periods = f * 0.9
+    np.testing.assert_allclose(periods, np.rint(periods), atol=1e-9)
+    assert f[0] >= 2.0 - 1e-9 and f[-1] <= 250.0 + 1e-9 and np.all(np.diff(f) > 0)
+    t = np.arange(0, 0.9, 1e-4)
+    s = np.sin(2 * np.pi * np.outer(f[:5], t))
+    gram = s @ s.T / t.size
+    np.testing.assert_allclose(gram, 0.5 * np.eye(5), atol=2e-3)  # orthogonal over the record
+    lin = design.tone_grid(10.0, 100.0, 10, "linear", 1.0)
+    np.testing.assert_allclose(lin, [10, 20, 30, 40, 50, 60, 70, 80, 90, 100])
+
+
+# --------------------------------------------------------------------------------------------------
+# The design-space file
+# --------------------------------------------------------------------------------------------------
+
+SPACE = """\
+[simulation]
+rig = "single-actuator"
+line_modes = 1
+duration = "0.2 s"
+sample_time = "1 ms"
+
+[inputs.current_1]
+type = "chirp"
+amplitude = "1 mA"
+f0 = "0 Hz"
+f1 = "100 Hz"
+start = "20 ms"
+duration = "0.16 s"
+
+[parameters.load]
+stiffness = "2e6 N/m"
+
+[noise]
+xp_1 = "1 %"
+p_a_1 = "0.1 bar"
+
+[design]
+{design}
+[design.identify]
+"actuator.fluid.bulk_modulus" = "1.2 GPa"
+"actuator.ehsv.area_gradient" = "nominal"
+
+[design.input]
+f0 = "10 Hz"
+f1 = "200 Hz"
+tones = 12
+start = "20 ms"
+
+[design.limits]
+current = "1.5 mA"
+{limits}
+"""
+
+
+def _space(tmp_path, design_table="", limits='stroke = "5 mm"', text=None):
+    path = tmp_path / "space.toml"
+    path.write_text(text if text is not None else SPACE.format(design=design_table, limits=limits))
+    return path
+
+
+def test_a_space_file_is_read(tmp_path):
+    sp = design.load_space(_space(tmp_path, 'criterion = "A"\nrelative_to = "baseline"',
+                                  'stroke = "5 mm"\npressure_min = "10 bar"\npressure_max = "190 bar"'))
+    assert sp.paths == ("actuator.fluid.bulk_modulus", "actuator.ehsv.area_gradient")
+    assert sp.nominal[0] == pytest.approx(1.2e9) and sp.nominal[1] == pytest.approx(0.015)  # "nominal": the tree's
+    assert float(sp.params().actuator.fluid.bulk_modulus) == pytest.approx(1.2e9)
+    assert sp.units == ("Pa", "m") and sp.criterion == "A" and sp.relative_to == "baseline"
+    assert sp.noise == {"xp_1": (0.01, True), "p_a_1": (1e4, False)} and sp.channels == ("p_a_1", "xp_1")
+    assert sp.limits == design.Limits(current=1.5e-3, stroke=5e-3, pressure_min=1e6, pressure_max=19e6)
+    np.testing.assert_allclose(sp.frequencies * 0.18, np.rint(sp.frequencies * 0.18), atol=1e-9)
+    assert 10.0 - 1e-9 <= sp.frequencies[0] and sp.frequencies[-1] <= 200.0 + 1e-9 and sp.start == pytest.approx(0.02)
+
+
+BAD = [
+    ("", 'stroke = "-5 mm"', r"design.limits.stroke: '-5 mm': must be positive"),
+    ("", 'pressure_min = "100 bar"\npressure_max = "50 bar"', r"design.limits: pressure_min must be below pressure_max"),
+    ("", 'stroke = "5 kg"', r"design.limits.stroke: "),
+    ('criterion = "G"', "", r"design.criterion: 'G' is not one of D, A, E"),
+    ('relative_to = "truth"', "", r"design.relative_to: 'truth' is not one of nominal, baseline"),
+    ("starts = 0", "", r"design.starts: expected a positive integer"),
+    ('budget = 3', "", r"design.budget: unknown key"),
+    ("refine_iterations = -1", "", r"design.refine_iterations: expected a non-negative integer"),
+]
+
+
+@pytest.mark.parametrize("design_table, limits, match", BAD)
+def test_bad_design_tables_are_one_line_errors(tmp_path, design_table, limits, match):
+    with pytest.raises(design.DesignError, match=r"space.toml: " + match):
+        design.load_space(_space(tmp_path, design_table, limits))
+
+
+def _edit(old, new):
+    assert old in SPACE
+    return SPACE.replace(old, new).format(design="", limits="")
+
+
+BAD_FILES = [
+    (_edit('rig = "single-actuator"', 'rig = "closed-loop"'), r"simulation.rig: 'closed-loop': design-test designs"),
+    (_edit('"actuator.fluid.bulk_modulus" = "1.2 GPa"', '"actuator.fluid.bulk_modulus" = "1.2 kg"'),
+     r'design.identify."actuator.fluid.bulk_modulus": '),
+    (_edit('"actuator.fluid.bulk_modulus"', '"actuator.fluid.bulk_modulos"'), r'design.identify."actuator.fluid.bulk_modulos"'),
+    (_edit('f1 = "200 Hz"', 'f1 = "600 Hz"'), r"design.input.f1: 600 Hz is above the record's Nyquist frequency 500 Hz"),
+    (_edit('f1 = "200 Hz"', 'f1 = "5 Hz"'), r"design.input: need 0 < f0 < f1"),
+    (_edit('tones = 12', 'tones = 500'), r"design.input.tones: 500: at most 200"),
+    (_edit('start = "20 ms"\n\n[design.limits]', 'start = "2 s"\n\n[design.limits]'), r"design.input.start: 2 s is outside"),
+    (_edit('current = "1.5 mA"', ''), r"design.limits.current: missing"),
+    (_edit('p_a_1 = "0.1 bar"', 'p_a_1 = "0 bar"'), r"noise.p_a_1: a sensor's noise must be positive"),
+    (_edit('xp_1 = "1 %"\np_a_1 = "0.1 bar"', ''), r"noise: no sensors"),
+    (_edit('type = "chirp"', 'type = "chirps"'), r"inputs.current_1.type: "),
+    ("[simulation]\nduration = 1\n", r"design: missing"),
+    ("[design\n", r"malformed TOML"),
+]
+
+
+@pytest.mark.parametrize("text, match", BAD_FILES)
+def test_bad_space_files_are_one_line_errors(tmp_path, text, match):
+    with pytest.raises(design.DesignError, match=r"space.toml: " + match):
+        design.load_space(_space(tmp_path, text=text))
+
+
+def test_the_command_refuses_a_bad_file_in_one_line_and_writes_nothing(tmp_path, capsys):
+    from fcsjax.cli import main
+
+    bad = _space(tmp_path, 'criterion = "G"')
+    assert main(["design-test", str(bad), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("fcsjax: error: ") and "design.criterion" in err[0]
+    assert not (tmp_path / "out").exists()
+    good = _space(tmp_path)
+    assert main(["design-test", str(good), "--out", str(tmp_path / "out"), "--verify", "1"]) == 2
+    assert "--verify 1" in capsys.readouterr().err and not (tmp_path / "out").exists()
+    assert main(["design-test", str(tmp_path / "none.toml"), "--out", str(tmp_path / "out")]) == 2
+    assert "no such file" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_the_command_designs_a_test_within_its_limits(tmp_path, capsys):
+    """End to end on a short rig record: design.json's figures, a scenario.toml that fcsjax simulate
+    runs to the designed current, every limit kept on the simulated record, and a designed test that
+    beats the baseline on the criterion it maximised."""
+    from fcsjax import scenario
+    from fcsjax.cli import main
+
+    space = _space(tmp_path, "starts = 2\nrefine_tones = 4\nrefine_iterations = 2",
+                   'stroke = "5 mm"\npressure_min = "20 bar"\npressure_max = "190 bar"')
+    out = tmp_path / "out"
+    assert main(["design-test", str(space), "--out", str(out)]) == 0
+    doc = json.loads((out / "design.json").read_text())
+    assert set(doc["designed"]["predicted_std_error"]) == {"actuator.fluid.bulk_modulus", "actuator.ehsv.area_gradient"}
+    assert doc["designed"]["criterion_value"] > doc["baseline"]["criterion_value"]
+    assert all(v["margin"] >= 0 for v in doc["limits"].values())
+    for name in ("input.png", "record.png", "information.png"):
+        assert (out / name).stat().st_size > 1000
+    sc = scenario.load_scenario(out / "scenario.toml")
+    tr = sc.simulate()
+    current = np.asarray(tr.outputs["current_1"])
+    assert np.max(np.abs(current)) <= 1.5e-3 * (1 + 1e-9)
+    t = np.asarray(sc.ts)
+    expected = sum(tone["amplitude_A"] * np.sin(2 * np.pi * tone["frequency_Hz"] * (t - doc["start_s"]) + tone["phase_rad"])
+                   for tone in doc["tones"]) * (t >= doc["start_s"])
+    np.testing.assert_allclose(current, expected, atol=1e-9)
+    assert "designed" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_the_shipped_example_design_halves_every_standard_error(tmp_path):
+    """The README's command on the shipped design space: the designed test's predicted standard errors
+    each at most half the baseline sweep's, within the bench's limits."""
+    from pathlib import Path
+
+    from fcsjax.cli import main
+
+    space = Path(__file__).resolve().parents[1] / "identification" / "example" / "design_space.toml"
+    assert main(["design-test", str(space), "--out", str(tmp_path / "out")]) == 0
+    doc = json.loads((tmp_path / "out" / "design.json").read_text())
+    assert all(v["margin"] >= 0 for v in doc["limits"].values())
+    for path, ratio in doc["std_error_ratio"].items():
+        assert ratio <= 0.5, (path, ratio)
