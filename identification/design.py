@@ -683,17 +683,21 @@ def design_test(space: Space, progress=None, stop=None) -> DesignResult:
     peak = float(np.max(np.abs(np.asarray(_wave(jnp.asarray(a), jnp.asarray(ph), jnp.asarray(freqs), jnp.asarray(grid),
                                                  space.start)))))
     a = a * min(1.0, space.limits.current / peak)
-    factor = 1.0
-    while True:
+    factor, designed, why = 1.0, None, ""
+    while factor >= 0.05:
         inputs = space.inputs(_multisine(jnp.asarray(a * factor), jnp.asarray(ph), jnp.asarray(freqs), space.start))
-        designed = evaluate(space, inputs, sigma, weights)
-        if _within(designed.limits) or factor < 0.05:
+        try:
+            designed = evaluate(space, inputs, sigma, weights)
+        except RuntimeError as e:  # the solver failed on the designed record: treated as leaving a limit
+            designed, why = None, str(e)
+        if designed is not None and _within(designed.limits):
             break
         factor *= 0.9
-        say(f"the designed record leaves a limit; amplitudes scaled to {factor:.3g}")
-    if not _within(designed.limits):
+        say(f"the designed record {'leaves a limit' if designed is not None else 'fails to solve'}; amplitudes "
+            f"scaled to {factor:.3g}")
+    if designed is None or not _within(designed.limits):
         raise RuntimeError("no designed test within the limits (even at 5 % of its amplitude): check the limits "
-                           "against the rig's equilibrium")
+                           f"against the rig's equilibrium{': ' + why if designed is None else ''}")
     return DesignResult(space=space, sigma=sigma, amplitudes=a * factor, phases=ph, frequencies=freqs, designed=designed,
                         baseline=baseline, small_signal_value=lin_value, small_signal_values=lin_values,
                         refinement=history, scaled_down=factor, wall_s=time.perf_counter() - t0)
