@@ -199,8 +199,7 @@ def space_from_table(table: dict, source: str = "<design space>", base_dir=None)
 
     # the input family
     inp = r.table("design.input", d.get("input", {}), _INPUT_KEYS)
-    typ = r.string("design.input.type", inp.get("type", "multisine"), ("multisine",))
-    del typ
+    r.string("design.input.type", inp.get("type", "multisine"), ("multisine",))  # the only family so far
     f0 = r.quantity("design.input.f0", inp.get("f0", "1 Hz"), "Hz")
     dt = float(sc.ts[1] - sc.ts[0])
     f1 = r.quantity("design.input.f1", inp["f1"], "Hz") if "f1" in inp else 0.4 / dt
