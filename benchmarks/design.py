@@ -2,8 +2,10 @@
 
 ``design_section(verify=0)`` designs the test of ``identification/example/design_space.toml`` twice in
 one process: ``design_cold_s`` (compiles included: the baseline's Jacobian, the small-signal basis,
-the refinement's nested forward pass, the designed record's Jacobian) and ``design_s`` (the same
-design once compiled), and reports each parameter's predicted standard error for the designed and the
+the refinement's nested forward pass, the designed record's Jacobian) and ``design_s`` (a second
+design in the same process: the solver's programs are reused, but the small-signal basis, its search
+and the refinement are jitted closures over the space and compile again), and reports each
+parameter's predicted standard error for the designed and the
 baseline test and their ratio (``design_se_ratio_*``). With ``verify`` > 0 it also fits that many
 noisy records of each test and reports the scatter of the estimates against the prediction
 (``design_verify_*``). Run alone: ``python benchmarks/design.py [--verify N] [--json PATH]``.
@@ -50,7 +52,8 @@ def design_section(verify: int = 0, space_path: Path = SPACE) -> dict:
             out[f"design_verify_{name}_converged"] = v.converged[name]
             for j, p in enumerate(space.paths):
                 short = p.rsplit(".", 1)[-1]
-                out[f"design_verify_{name}_scatter_over_predicted_{short}"] = float(v.scatter[name][j] / rep.std_errors[j])
+                ratio = float(v.scatter[name][j] / rep.std_errors[j])
+                out[f"design_verify_{name}_scatter_over_predicted_{short}"] = ratio
                 out[f"design_verify_{name}_scatter_rel_{short}"] = float(v.scatter[name][j] / space.nominal[j])
     return out
 

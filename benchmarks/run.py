@@ -33,7 +33,7 @@ with the default tolerances, chunked and vmapped: ``mc1000_s``, ``mc_per_sample_
 
 Test design (``design_*``, :mod:`benchmarks.design`): ``fcsjax design-test`` on the shipped
 ``identification/example/design_space.toml``: ``design_cold_s`` (compiles included), ``design_s``
-(compiled), each parameter's predicted standard error designed against the baseline
+(a second design in the process; the design's own jitted closures compile again), each parameter's predicted standard error designed against the baseline
 (``design_se_ratio_*``). Run only with ``--design-only`` (minutes on 2 cores).
 
 Open-loop plant (the built-in open-loop scenario), on this machine and in one run:

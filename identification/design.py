@@ -22,7 +22,7 @@ whole current), and the stroke and chamber-pressure limits are penalties on the 
    optimised on the nonlinear record. ``J`` comes from a forward-mode pass through the solver (one
    tangent per parameter) and the criterion's gradient in the amplitudes from a second forward-mode
    pass over that one: the servovalve's square-root flow law and the check valves make the plant
-   nonlinear at test amplitudes (a 1 mA tone's record is 10 % off the small-signal one), and the
+   nonlinear at test amplitudes (a 1.5 mA multisine's record is 52 % rms off the small-signal one), and the
    criterion the fit will see is the nonlinear one.
 
 The designed and the baseline test (the SPACE file's own scenario input) are then evaluated alike, by
@@ -575,14 +575,12 @@ def _information(space: Space, inputs, sigma: dict, outputs: dict):
     return np.asarray(jac) / dxdu  # residuals per SI unit of each parameter
 
 
-def evaluate(space: Space, inputs, sigma: dict, weights=None) -> TestReport:
-    """A test (the rig's ``inputs``) through the solver: its record, the predicted standard errors
-    and correlations of the fit of that record, its criterion and its limits' margins."""
-    e = Experiment(space.scenario.system, space.params(), inputs, jnp.asarray(space.scenario.ts), {}, {})
-    tr = simulate_experiment(e, space.params(), _config(space))
-    if not bool(tr.ok):
-        raise RuntimeError(f"the solver failed on the test's record: {tr.message}")
-    outputs = {k: np.asarray(v) for k, v in tr.outputs.items()}
+def evaluate(space: Space, inputs, sigma: dict, weights=None, outputs=None) -> TestReport:
+    """A test (the rig's ``inputs``) through the solver: its record (``outputs`` where the caller has
+    simulated it already), the predicted standard errors and correlations of the fit of that record,
+    its criterion and its limits' margins."""
+    if outputs is None:
+        outputs = _record(space, inputs)
     jac_x = _information(space, inputs, sigma, outputs)
     x = space.nominal
     cov, se, corr = covariance(jac_x, x, 1.0)
@@ -600,6 +598,15 @@ def evaluate(space: Space, inputs, sigma: dict, weights=None) -> TestReport:
     return TestReport(inputs=inputs, outputs=outputs, std_errors=se, relative_std_errors=se / x, correlation=corr,
                       information=rel.T @ rel, criterion_value=value, information_over_time=over_time,
                       limits=limit_margins(space.limits, outputs))
+
+
+def _record(space: Space, inputs) -> dict:
+    """The noise-free record of a test (name -> array, SI); RuntimeError where the solver fails."""
+    e = Experiment(space.scenario.system, space.params(), inputs, jnp.asarray(space.scenario.ts), {}, {})
+    tr = simulate_experiment(e, space.params(), _config(space))
+    if not bool(tr.ok):
+        raise RuntimeError(f"the solver failed on the test's record: {tr.message}")
+    return {k: np.asarray(v) for k, v in tr.outputs.items()}
 
 
 def limit_margins(limits: Limits, outputs: dict) -> dict:
@@ -660,14 +667,10 @@ def design_test(space: Space, progress=None, stop=None) -> DesignResult:
     the designed and the baseline test evaluated alike (:func:`evaluate`)."""
     t0 = time.perf_counter()
     say = progress or (lambda msg: None)
-    config = _config(space)
-    e = Experiment(space.scenario.system, space.params(), space.scenario.inputs, jnp.asarray(space.scenario.ts), {}, {})
-    tr = simulate_experiment(e, space.params(), config)
-    if not bool(tr.ok):
-        raise RuntimeError(f"the solver failed on the baseline test: {tr.message}")
-    sigma = noise_sigmas(space, {k: np.asarray(v) for k, v in tr.outputs.items()})
+    record = _record(space, space.scenario.inputs)
+    sigma = noise_sigmas(space, record)
     say("the baseline test through the solver")
-    baseline = evaluate(space, space.scenario.inputs, sigma)
+    baseline = evaluate(space, space.scenario.inputs, sigma, outputs=record)
     weights = baseline.relative_std_errors if space.relative_to == "baseline" else np.ones(len(space.paths))
     if not np.all(np.isfinite(weights)):
         raise RuntimeError("the baseline test does not determine every parameter (infinite standard error): "
@@ -697,7 +700,8 @@ def design_test(space: Space, progress=None, stop=None) -> DesignResult:
     if designed is None or not _within(designed.limits):
         raise RuntimeError("no designed test within the limits (even at 5 % of its amplitude): check the limits "
                            f"against the rig's equilibrium{': ' + why if designed is None else ''}")
-    return DesignResult(space=space, sigma=sigma, amplitudes=a * factor, phases=ph, frequencies=freqs, designed=designed,
+    return DesignResult(space=space, sigma=sigma, amplitudes=a * factor, phases=ph, frequencies=freqs,
+                        designed=designed,
                         baseline=baseline, small_signal_value=lin_value, small_signal_values=lin_values,
                         refinement=history, scaled_down=factor, wall_s=time.perf_counter() - t0)
 
