@@ -749,33 +749,6 @@ def design_json(res: DesignResult) -> dict:
     }
 
 
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, list):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{" + ", ".join(f"{_toml.quote(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
-    raise TypeError(f"cannot write {type(v).__name__} to TOML")
-
-
-def _toml_tables(table: dict, prefix: str = "") -> list[str]:
-    lines, subs = [], []
-    for k, v in table.items():
-        if isinstance(v, dict):
-            subs.append((k, v))
-        else:
-            lines.append(f"{_toml.quote(k)} = {_toml_value(v)}")
-    out = ([f"[{prefix}]"] if prefix and lines else []) + lines + ([""] if lines else [])
-    for k, v in subs:
-        out += _toml_tables(v, _toml.join(prefix, _toml.quote(k)))
-    return out
-
-
 def scenario_toml(res: DesignResult) -> str:
     """The designed test as a scenario ``fcsjax simulate`` runs: the SPACE's bench, the designed
     current, and the sensors' noise as absolute values."""
@@ -803,7 +776,7 @@ def scenario_toml(res: DesignResult) -> str:
             "# Predicted relative standard errors (designed / baseline): "
             + ", ".join(f"{p.rsplit('.', 1)[-1]} {100 * d:.3g} % / {100 * b:.3g} %" for p, d, b in
                         zip(sp.paths, res.designed.relative_std_errors, res.baseline.relative_std_errors)), ""]
-    return "\n".join(head + _toml_tables(raw)) + "\n"
+    return "\n".join(head) + "\n" + _toml.dumps(raw)
 
 
 def plot_design(res: DesignResult, folder: Path) -> list[str]:

@@ -4,6 +4,7 @@ readers. Every error names the file and the dotted key (``"file.toml: inputs.cur
 
 from __future__ import annotations
 
+import json
 import math
 import re
 from pathlib import Path
@@ -21,6 +22,47 @@ def join(prefix: str, key: str) -> str:
 def quote(k: str) -> str:
     """A TOML key as written in a path: quoted where it holds dots or other characters."""
     return k if re.match(r"^[A-Za-z0-9_-]+$", k) else f'"{k}"'
+
+
+def value(v) -> str:
+    """A TOML value written inline: a boolean, number, string, array or inline table."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{quote(k)} = {value(x)}" for k, x in v.items()) + "}"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def dumps(table: dict, prefix: str = "") -> str:
+    """A TOML document of ``table``: its plain keys first, then a ``[section]`` per sub-table, and an
+    array of tables (a list of dicts) as ``[[name]]`` entries. ``tomllib.loads(dumps(t)) == t``."""
+    lines, subs, arrays = [], [], []
+    for k, v in table.items():
+        if isinstance(v, dict):
+            subs.append((k, v))
+        elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+            arrays.append((k, v))
+        else:
+            lines.append(f"{quote(k)} = {value(v)}")
+    out = ([f"[{prefix}]"] if prefix and lines else []) + lines + ([""] if lines else [])
+    text = "\n".join(out) + ("\n" if out else "")
+    for k, v in subs:
+        text += dumps(v, join(prefix, quote(k)))
+    for k, entries in arrays:
+        name = join(prefix, quote(k))
+        for e in entries:
+            plain = {a: b for a, b in e.items() if not isinstance(b, dict)}
+            text += f"[[{name}]]\n" + "".join(f"{quote(a)} = {value(b)}\n" for a, b in plain.items()) + "\n"
+            for a, b in e.items():
+                if isinstance(b, dict):
+                    text += dumps(b, join(name, quote(a)))
+    return text
 
 
 def read_text(path: Path, error_class: type[ValueError], what: str = "file") -> str:
