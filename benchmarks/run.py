@@ -1,7 +1,7 @@
 """Benchmarks of fcsjax against the tools a Python user would pick instead.
 
     python benchmarks/run.py --json PATH [--quick] [--closed-loop-only] [--fit-only] [--fit-valve-only]
-                             [--montecarlo-only] [--design-only]
+                             [--montecarlo-only] [--design-only] [--allocation-only]
 
 Main scenario, the closed loop (``closed_loop_*``): the paper's +15 deg step, 1.5 s simulated, both
 position loops sampled at 1 kHz with the plant integrated between samples
@@ -35,6 +35,12 @@ Test design (``design_*``, :mod:`benchmarks.design`): ``fcsjax design-test`` on 
 ``identification/example/design_space.toml``: ``design_cold_s`` (compiles included), ``design_s``
 (a second design in the process; the design's own jitted closures compile again), each parameter's predicted standard error designed against the baseline
 (``design_se_ratio_*``). Run only with ``--design-only`` (minutes on 2 cores).
+
+Tolerance allocation (``alloc_*``, ``cobyla_*``, :mod:`benchmarks.allocation`): ``fcsjax allocate``'s
+search (common factor, then SLSQP with the smooth quantile's gradient through the solver) against
+scipy's derivative-free COBYLA on the same reparameterised samples of the built-in tolerances (a
+0.3 s step, 128 samples, p99 of the force-fight peak limited to 0.7x its value): wall time,
+evaluations and the cost each reaches. Run only with ``--allocation-only`` (tens of minutes on 2 cores).
 
 Open-loop plant (the built-in open-loop scenario), on this machine and in one run:
 - ``compile_s``: first call of the built-in open-loop scenario (1.5 s simulated), compile included,
@@ -218,6 +224,7 @@ def main(argv=None):
     ap.add_argument("--fit-valve-only", action="store_true", help="only the servovalve acceptance fit")
     ap.add_argument("--montecarlo-only", action="store_true", help="only the Monte Carlo of tolerances")
     ap.add_argument("--design-only", action="store_true", help="only fcsjax design-test on the shipped example")
+    ap.add_argument("--allocation-only", action="store_true", help="only fcsjax allocate against COBYLA")
     args = ap.parse_args(argv)
     repeats = 2 if args.quick else 5
     nbatch = 32 if args.quick else 256
@@ -236,6 +243,12 @@ def main(argv=None):
         from design import design_section  # benchmarks/design.py
 
         res.update(design_section())
+        _finish(res, args)
+        return
+    if args.allocation_only:
+        from allocation import allocation_section  # benchmarks/allocation.py
+
+        res.update(allocation_section())
         _finish(res, args)
         return
     if args.montecarlo_only:

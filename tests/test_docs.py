@@ -32,6 +32,7 @@ RUN_BY = {
     "scenario": "test_docs.py",  # run below
     "fit-fleet": "test_fleet_cli.py",  # the shipped example fleet end to end (slow), stand-in fits by default
     "design-test": "test_design.py",  # the shipped design space end to end (slow), refusals by default
+    "allocate": "test_allocation.py",  # a short step end to end (slow), analytic figures and refusals by default
 }
 
 

@@ -62,7 +62,7 @@ def test_notebook_is_clean_nbformat4(path):
 
 # Notebooks whose run takes minutes on 2 cores (each compiles fits or designs through the solver):
 # run with --runslow. fit_walkthrough: 226 s in a full run (2026-12-20).
-SLOW = {"fit_walkthrough", "design_walkthrough"}
+SLOW = {"fit_walkthrough", "design_walkthrough", "allocation_walkthrough"}
 
 
 @pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.stem in SLOW else p for p in NOTEBOOKS],

@@ -161,7 +161,21 @@ def _design(monkeypatch):
     return lambda out: design.write_design_outputs(out, None), "identification.design.plot_design"
 
 
-WRITERS = {"paper": _paper, "montecarlo": _montecarlo, "fit": _fit, "fit-valve": _fit_valve, "design-test": _design}
+def _allocate(monkeypatch):
+    from fcsjax.montecarlo import allocation
+
+    def figures(a, folder, verified=None, verified_common=None):
+        (folder / "allocation.png").write_bytes(b"png")
+        return ["allocation.png"]
+
+    monkeypatch.setattr(allocation, "allocation_json", lambda a, v=None, c=None: {"limit": {}})
+    monkeypatch.setattr(allocation, "allocated_text", lambda a, v=None: "# allocated\n")
+    monkeypatch.setattr(allocation, "plot_allocation", figures)
+    return lambda out: allocation.write_allocation(out, None), "fcsjax.montecarlo.allocation.plot_allocation"
+
+
+WRITERS = {"paper": _paper, "montecarlo": _montecarlo, "fit": _fit, "fit-valve": _fit_valve, "design-test": _design,
+           "allocate": _allocate}
 
 
 def _interrupt(*args, **kwargs):
@@ -206,6 +220,7 @@ ARGS = {
     "fit": ["fit", "identification/example/experiment.toml"],
     "fit-valve": ["fit-valve", "--supply-psi", "3000", "--rated-current-ma", "10"],
     "design-test": ["design-test", "identification/example/design_space.toml"],
+    "allocate": ["allocate", "--limit", "force_fight_peak_N p99 <= 15 kN"],
 }
 
 

@@ -163,17 +163,58 @@ def _grad_local(loop, batch, nominal, inputs, t0):
     return jax.vmap(one)(batch)
 
 
+def figure_value(m: dict, figure: tuple[str, bool]):
+    """The figure ``(metric, absolute)`` of one sample's metrics (traceable)."""
+    import jax.numpy as jnp
+
+    name, absolute = figure
+    return jnp.abs(m[name]) if absolute else m[name]
+
+
+def _jacobian_local(loop, x, nominal, inputs, n, config, targets, figure):
+    """One device's share: a figure of the closed-loop run and its gradient with respect to the sampled
+    variables (rows of ``x``; variable ``j`` sets the paths ``targets[j]``), by forward mode (``jacfwd``
+    through the stepping loop). A sample out of its bounds runs the nominal values and is flagged."""
+    import jax
+    import jax.numpy as jnp
+
+    def set_values(xi):
+        p = nominal
+        for j, paths in enumerate(targets):
+            for t in paths:
+                p = params_tree.replace(p, t, xi[j])
+        return p
+
+    def value(xi):
+        p = set_values(xi)
+        good = params_tree.valid(p)
+        p = jax.tree.map(lambda a, b: jnp.where(good, a, b), p, nominal)
+        _, _, out, result, steps, trim_ok = loop.run(p, inputs, n, config)
+        m, solver_ok, trim_ok, steps = metrics(out, result, trim_ok, steps)
+        f = figure_value(m, figure)
+        return f, (f, good & solver_ok & trim_ok)
+
+    def one(xi):
+        g, (f, ok) = jax.jacfwd(value, has_aux=True)(xi)
+        return f, g, ok & jnp.all(jnp.isfinite(g)) & jnp.isfinite(f)
+
+    return jax.vmap(one)(x)
+
+
 _PROGRAMS: dict = {}
 
 
-def program(name: str, loop, n=None, config=None, kind=None, duration=None):
-    """The jitted per-device program ``name`` ("chunk" or "gradients"), kept per key."""
+def program(name: str, loop, n=None, config=None, kind=None, duration=None, targets=None, figure=None):
+    """The jitted per-device program ``name`` ("chunk", "gradients" or "jacobian"), kept per key."""
     jax = _jax()
-    key = (name, loop, n, config, kind, duration)
+    key = (name, loop, n, config, kind, duration, targets, figure)
     if key not in _PROGRAMS:
         if name == "chunk":
             def local(batch, nominal, inputs):
                 return _chunk_local(loop, batch, nominal, inputs, n, config, kind, duration)
+        elif name == "jacobian":
+            def local(x, nominal, inputs):
+                return _jacobian_local(loop, x, nominal, inputs, n, config, targets, figure)
         else:
             def local(batch, nominal, inputs, t0):
                 return _grad_local(loop, batch, nominal, inputs, t0)
@@ -260,6 +301,25 @@ def default_chunk_size(scenario: Scenario, n_devices: int | None = None) -> int:
     nd = len(devices()) if n_devices is None else n_devices
     per = max(1, DEFAULT_CHUNK // max(1, len(scenario.frequencies) if scenario.name == "sweep" else 1))
     return per * nd
+
+
+def figure_jacobian(spec: Spec, scenario: Scenario, values: np.ndarray, figure: tuple[str, bool]) -> dict:
+    """A figure (``(metric, absolute)``, e.g. ``("force_fight_peak_N", False)``) of the scenario run on
+    each row of ``values`` (a multiple of the device count; the step or sine scenario) and its gradient
+    with respect to the spec's variables: ``{"figure": (m,), "gradient": (m, k), "ok": (m,)}``."""
+    from fcsjax.solve.closed_loop import ClosedLoop, samples
+
+    if scenario.name == "sweep":
+        raise ValueError("figure gradients are for the step and sine scenarios (not the sweep)")
+    loop = ClosedLoop()
+    nominal = params_tree.as_arrays(spec.nominal)
+    inputs = params_tree.as_arrays(scenario_inputs(scenario, spec.nominal))
+    n = samples(loop, scenario.duration)
+    targets = tuple(v.targets for v in spec.variables)
+    jac = program("jacobian", loop, n, solver_config(), scenario.name, scenario.duration, targets, figure)
+    x = _shard(np.asarray(values, dtype=float))
+    f, g, ok = _on_every_device(jac, x, nominal, inputs)
+    return {"figure": _gather(f), "gradient": _gather(g), "ok": _gather(ok)}
 
 
 def simulate_chunk(spec: Spec, scenario: Scenario, values: np.ndarray, *, gradients: bool = True) -> dict:

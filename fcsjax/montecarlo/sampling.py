@@ -31,15 +31,29 @@ def unit_samples(method: str, n: int, d: int, seed: int) -> np.ndarray:
     return np.clip(u, eps, 1 - eps)
 
 
-def sample(spec: Spec, n: int) -> np.ndarray:
-    """``(n, k)`` SI values of the spec's ``k`` variables: the same seed and ``n`` give the same values."""
+def uniforms(spec: Spec, n: int, seed: int | None = None) -> np.ndarray:
+    """``(n, k)`` uniform scores of the spec's ``k`` variables, correlated as the spec says (``seed``:
+    the spec's own by default)."""
     from scipy import stats
 
     if n < 1:
         raise MonteCarloError(f"n = {n}: at least one sample")
     k = len(spec.variables)
-    u = unit_samples(spec.method, n, k, spec.seed)
+    u = unit_samples(spec.method, n, k, spec.seed if seed is None else seed)
     if not np.allclose(spec.correlation, np.eye(k)):
         z = stats.norm.ppf(u) @ np.linalg.cholesky(spec.correlation).T
         u = np.clip(stats.norm.cdf(z), 1e-12, 1 - 1e-12)
+    return u
+
+
+def scores(spec: Spec, n: int, seed: int | None = None) -> np.ndarray:
+    """``(n, k)`` standard scores of the variables (:meth:`Variable.standard` of :func:`uniforms`): the
+    fixed draws that tolerance allocation scales by the widths."""
+    u = uniforms(spec, n, seed)
+    return np.stack([v.standard(u[:, j]) for j, v in enumerate(spec.variables)], axis=1)
+
+
+def sample(spec: Spec, n: int) -> np.ndarray:
+    """``(n, k)`` SI values of the spec's ``k`` variables: the same seed and ``n`` give the same values."""
+    u = uniforms(spec, n)
     return np.stack([v.values(u[:, j]) for j, v in enumerate(spec.variables)], axis=1)

@@ -69,13 +69,15 @@ distribution = "uniform"
 mode = "percent"
 half_width = "50 %"
 
-# Effective bulk modulus: 10 % (entrained air, hose compliance and temperature of each system).
+# Effective bulk modulus: 10 % (entrained air, hose compliance and temperature of each system). Not a
+# part's tolerance that a drawing can tighten: fcsjax allocate holds it.
 [[tolerance]]
 path = "actuator.fluid.bulk_modulus"
 distribution = "truncnormal"
 mode = "percent"
 sigma = "10 %"
 truncate = 3
+allocate = false
 
 # Lug and backup-structure stiffness: 5 % (machining, bearing fit, structure), 3 sigma.
 [[tolerance]]
@@ -140,7 +142,9 @@ class Variable:
     nominal: float
     unit: str
 
-    def _standard(self, u):
+    def standard(self, u):
+        """Standard scores at uniform scores ``u``: normal (of the log for lognormal), truncated normal, or
+        uniform on [-1, 1]."""
         from scipy import stats
 
         u = np.asarray(u, dtype=float)
@@ -157,8 +161,26 @@ class Variable:
         """SI values at uniform scores ``u`` (the inverse CDF of the distribution). A lognormal variable's
         nominal is its median and its spread the standard deviation of its log."""
         if self.distribution == "lognormal":
-            return self.nominal * np.exp(self.spread * self._standard(u))
-        return self.nominal + self._scale() * self._standard(u)
+            return self.nominal * np.exp(self.spread * self.standard(u))
+        return self.nominal + self._scale() * self.standard(u)
+
+    def scaled(self, z, ratio):
+        """Values at standard scores ``z`` with the spread multiplied by ``ratio`` (the reparameterised
+        draw of tolerance allocation: ``ratio = 1`` gives :meth:`values`)."""
+        if self.distribution == "lognormal":
+            return self.nominal * np.exp(ratio * self.spread * np.asarray(z, dtype=float))
+        return self.nominal + ratio * self._scale() * np.asarray(z, dtype=float)
+
+    def d_scaled(self, z, ratio):
+        """d :meth:`scaled` / d ``ratio``."""
+        z = np.asarray(z, dtype=float)
+        if self.distribution == "lognormal":
+            return self.scaled(z, ratio) * self.spread * z
+        return self._scale() * z
+
+    def score_bound(self) -> float | None:
+        """The largest standard score the distribution draws (None where unbounded)."""
+        return {"uniform": 1.0, "truncnormal": self.truncate}.get(self.distribution)
 
     @property
     def sd(self) -> float:
@@ -175,6 +197,27 @@ class Variable:
         else:
             k = 1.0 / math.sqrt(3.0)
         return self._scale() * k
+
+
+@dataclasses.dataclass(frozen=True)
+class Tolerance:
+    """One ``[[tolerance]]`` entry as :func:`fcsjax.montecarlo.allocation.allocate` sees it: the
+    variables it draws (indices into ``Spec.variables``: one per actuator, or one common draw), its
+    width as read (``key`` sigma or half_width, in the unit it was written in), and its cost model:
+    holding it at width ``w`` costs ``cost_fixed + cost * width / w`` (``cost`` is the cost at the file's
+    width, 1 where not given); ``width_min`` and ``width_max`` bound the width the allocation may give
+    it, as ratios of the file's width; ``allocate = false`` holds it at the file's width."""
+
+    path: str
+    variables: tuple[int, ...]
+    key: str
+    width: float  # as written, in `unit_written`
+    unit_written: str
+    cost: float
+    cost_fixed: float
+    ratio_min: float
+    ratio_max: float
+    allocate: bool
 
 
 @dataclasses.dataclass(frozen=True)
@@ -200,6 +243,9 @@ class Spec:
     curve: fatigue.SNCurve | None
     occurrences: float
     nominal: Any  # fcsjax.params.Params
+    tolerances: tuple[Tolerance, ...] = ()
+    document: dict = dataclasses.field(default_factory=dict)  # the file's tables as read (for allocated.toml)
+    base_dir: Path | None = None
 
     @property
     def names(self) -> list[str]:
@@ -229,14 +275,53 @@ class _Reader(toml_files.Reader):
         return self.number(f"{where}.{key}", self.get(table, key, where, default), **kw)
 
 
-def _variables(r: _Reader, entries, nominal) -> list[Variable]:
+def _ratio(r: _Reader, e: dict, key: str, where: str, width_si: float, si_unit: str, default: float) -> float:
+    """``width_min`` / ``width_max`` of a tolerance, in the spread's own unit, as a ratio of its width."""
+    if key not in e:
+        return default
+    v = r.value(e, key, where, si_unit)
+    if not (v > 0 and width_si > 0):
+        r.fail(f"{where}.{key}", "must be positive, as must the width itself")
+    return v / width_si
+
+
+def _cost_model(r: _Reader, e: dict, where: str, key: str, spread: float, si_unit: str):
+    """The allocation keys of one tolerance: (cost, cost_fixed, ratio_min, ratio_max, allocate)."""
+    allocate = e.get("allocate", True)
+    if not isinstance(allocate, bool):
+        r.fail(f"{where}.allocate", f"expected true or false, got {toml_files.describe(allocate)}")
+    cost = float(r.count(e, "cost", where, 1.0))
+    fixed = float(r.count(e, "cost_fixed", where, 0.0))
+    if not (math.isfinite(cost) and cost > 0):
+        r.fail(f"{where}.cost", f"{cost!r}: the cost of holding the file's width must be positive")
+    if not (math.isfinite(fixed) and fixed >= 0):
+        r.fail(f"{where}.cost_fixed", f"{fixed!r}: must be >= 0")
+    lo = _ratio(r, e, "width_min", where, spread, si_unit, 0.1)
+    hi = _ratio(r, e, "width_max", where, spread, si_unit, 2.0)
+    if not lo <= 1.0 <= hi:
+        r.fail(f"{where}.width_min", f"the range [{lo:g}, {hi:g}] x the file's width must hold the file's width "
+                                     f"({key} as given)")
+    return cost, fixed, lo, hi, allocate
+
+
+def _written(raw) -> tuple[float, str]:
+    """A spread as written: ``"0.1 mm"`` -> ``(0.1, "mm")``, a bare number -> ``(x, "")``."""
+    if isinstance(raw, str):
+        from fcsjax.physics import units
+
+        return units.parse_quantity(raw)
+    return float(raw), ""
+
+
+def _variables(r: _Reader, entries, nominal, tolerances: list | None = None) -> list[Variable]:
     if not isinstance(entries, list) or not all(isinstance(e, dict) for e in entries):
         r.fail("tolerance", "expected an array of tables ([[tolerance]])")
     out: list[Variable] = []
     seen: dict[str, str] = {}
     for k, e in enumerate(entries):
         where = f"tolerance[{k}]"
-        r.table(where, e, ("path", "distribution", "sigma", "half_width", "truncate", "mode", "common"))
+        r.table(where, e, ("path", "distribution", "sigma", "half_width", "truncate", "mode", "common", "cost",
+                           "cost_fixed", "width_min", "width_max", "allocate"))
         path = e.get("path")
         if not isinstance(path, str) or not path:
             r.fail(f"{where}.path", "missing (a parameter path such as 'actuator.lvdt.offset')")
@@ -277,7 +362,10 @@ def _variables(r: _Reader, entries, nominal) -> list[Variable]:
             truncate = float(r.count(e, "truncate", where, positive=True))
         elif "truncate" in e:
             r.fail(f"{where}.truncate", f"only for a truncnormal distribution, not {dist}")
+        si = "1" if relative or dist == "lognormal" else unit
+        model = _cost_model(r, e, where, key, spread, si)
         groups = [targets] if common else [[t] for t in targets]
+        first = len(out)
         for group in groups:
             name = path if common else group[0]
             value = float(params_tree.get(nominal, group[0]))
@@ -291,6 +379,11 @@ def _variables(r: _Reader, entries, nominal) -> list[Variable]:
                 seen[t] = f"tolerance[{k}]"
             out.append(Variable(name=name, targets=tuple(group), distribution=dist, spread=float(spread),
                                 relative=relative, truncate=truncate, nominal=value, unit=unit))
+        if tolerances is not None:
+            w, wu = _written(e[key])
+            tolerances.append(Tolerance(path=path, variables=tuple(range(first, len(out))), key=key, width=w,
+                                        unit_written=wu, cost=model[0], cost_fixed=model[1], ratio_min=model[2],
+                                        ratio_max=model[3], allocate=model[4]))
     if not out:
         r.fail("tolerance", "no tolerances given")
     return out
@@ -381,7 +474,8 @@ def loads(text: str, source: str = DEFAULT_SOURCE, base_dir: Path | None = None)
     seed = int(r.count(s, "seed", "sampling", 0, integer=True))
     if seed < 0:
         r.fail("sampling.seed", "must be >= 0")
-    variables = _variables(r, doc.get("tolerance", []), nominal)
+    tolerances: list[Tolerance] = []
+    variables = _variables(r, doc.get("tolerance", []), nominal, tolerances)
     corr = _correlation(r, doc.get("correlation"), [v.name for v in variables])
     scen = _scenarios(r, r.section(doc, "scenario", SCENARIOS))
     f = r.section(doc, "fatigue", ("reference_range", "reference_cycles", "exponent", "endurance_range", "occurrences"))
@@ -396,7 +490,8 @@ def loads(text: str, source: str = DEFAULT_SOURCE, base_dir: Path | None = None)
             r.fail("fatigue.reference_range", "the ranges must be positive")
         curve = fatigue.SNCurve.from_reference(ref, cycles, m, endurance)
     return Spec(source=source, variables=tuple(variables), correlation=corr, method=method, seed=seed,
-                scenarios=scen, curve=curve, occurrences=occurrences, nominal=nominal)
+                scenarios=scen, curve=curve, occurrences=occurrences, nominal=nominal, tolerances=tuple(tolerances),
+                document=doc, base_dir=base_dir)
 
 
 def load_tolerances(path: str | Path | None = None) -> Spec:
