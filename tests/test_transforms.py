@@ -214,38 +214,43 @@ def loss_of(theta, inputs):
     return jnp.mean((tr.outputs["xp_1"] * 1e3) ** 2)
 
 
-@pytest.fixture(scope="module")
-def gradients():
-    """AD and central-difference gradients of the loss for both input cases (one compilation of grad)."""
-    theta = jnp.array([1.4, 0.0])
-    grad = jax.jit(jax.grad(loss_of))
-    loss = jax.jit(loss_of)
-    out = {}
-    for case, inputs in GRAD_CASES.items():
-        ad = np.asarray(grad(theta, inputs))
+_GRADIENTS: dict = {}
+
+
+def gradients_of(case):
+    """AD and central-difference gradients of the loss for one input case (one compilation of grad per
+    input structure, kept for the module)."""
+    if case not in _GRADIENTS:
+        theta = jnp.array([1.4, 0.0])
+        inputs = GRAD_CASES[case]
+        ad = np.asarray(jax.jit(jax.grad(loss_of))(theta, inputs))
+        loss = jax.jit(loss_of)
         fd = np.array([(float(loss(theta.at[i].add(h), inputs)) - float(loss(theta.at[i].add(-h), inputs))) / (2 * h)
                        for i, h in enumerate(FD_STEPS)])
         print(f"{case}: grad of mean xp_1^2 (mm^2) w.r.t. (bulk modulus GPa, null bias uA): AD {ad}, FD {fd}, "
               f"relative difference {ad / fd - 1}")
-        out[case] = ad, fd
-    return out
+        _GRADIENTS[case] = ad, fd
+    return _GRADIENTS[case]
 
 
-@pytest.mark.parametrize("case", list(GRAD_CASES))
-def test_trajectory_gradient_null_bias(gradients, case):
-    ad, fd = gradients[case]
+# The step case runs by default (reverse mode through the stiff solver, both parameters); the sine
+# with a hinge moment compiles its own gradient (another input structure): slow.
+def test_trajectory_gradient_null_bias_step():
+    ad, fd = gradients_of("step")
     assert np.all(np.isfinite(ad))
     np.testing.assert_allclose(ad[1], fd[1], rtol=2e-3)
 
 
-def test_trajectory_gradient_bulk_modulus_sine_hinge(gradients):
-    ad, fd = gradients["sine+hinge"]
+def test_trajectory_gradient_bulk_modulus_step():
+    ad, fd = gradients_of("step")
     np.testing.assert_allclose(ad[0], fd[0], rtol=2e-3)
 
 
-def test_trajectory_gradient_bulk_modulus_step(gradients):
-    ad, fd = gradients["step"]
-    np.testing.assert_allclose(ad[0], fd[0], rtol=2e-3)
+@pytest.mark.slow
+def test_trajectory_gradient_sine_hinge():
+    ad, fd = gradients_of("sine+hinge")
+    assert np.all(np.isfinite(ad))
+    np.testing.assert_allclose(ad, fd, rtol=2e-3)
 
 
 # --------------------------------------------------------------------------------------------------
