@@ -381,12 +381,13 @@ duration = "0.3 s"
 
 @pytest.mark.slow
 def test_the_closed_loop_figure_gradient_matches_differences_through_the_monte_carlo(tmp_path):
-    """dQ/dr from the figure's forward-mode Jacobian through the closed loop against central
-    differences of the Monte Carlo's own forward runs. The converters' quantisers pass the gradient
-    straight through (fcsjax.physics.fcc.quantise): with 16-bit words a reading one LSB off moves the
-    peak by ~2e-3, so the differences are taken with 32-bit words, where the figure is smooth to the
-    solver's tolerance (5e-5), and with a step of 2e-2 in the ratio (noise ~ 5e-5 x 6 kN / 2e-2 = 15 N
-    per unit ratio against gradients of kN)."""
+    """dQ/dr, and each sample's d figure / dr, from the figure's forward-mode Jacobian through the
+    closed loop against central differences of the Monte Carlo's own forward runs. The converters'
+    quantisers pass the gradient straight through (fcsjax.physics.fcc.quantise): with 16-bit words a
+    reading one LSB off moves the peak by ~2e-3, so the differences are taken with 32-bit words, where
+    the figure is smooth to the solver's tolerance. A step of 5e-3 in the ratio: measured, the quantile's
+    gradient agreed to 1e-6 and every sample's within 1.7 %; at 2e-2 samples swap ranks and peaks move
+    between instants inside the step (the quantile's difference then 3.7 % off on the LVDT offset)."""
     words = "".join(f"[actuator_{k}.controller]\nadc_bits = 32\ndac_bits = 32\n" for k in (1, 2))
     (tmp_path / "p.toml").write_text(words)
     (tmp_path / "tol.toml").write_text('parameters = "p.toml"\n' + SHORT)
@@ -397,11 +398,22 @@ def test_the_closed_loop_figure_gradient_matches_differences_through_the_monte_c
     r = np.array([0.7, 1.2, 0.5])
     e = al.evaluate(spec, z, r, fig, lim)  # also checks the two programs agree on the figure to 1e-4
     assert e.failed == 0
+    x = al.sample_values(spec, z, r)
+    f, g, ok = fig.jacobian(x)
+    assert ok.all()
+    h = 5e-3
     for t in range(3):
-        h = np.zeros(3)
-        h[t] = 2e-2
-        fd = (al.evaluate(spec, z, r + h, fig, lim).quantile - al.evaluate(spec, z, r - h, fig, lim).quantile) / 4e-2
-        assert e.gradient[t] == pytest.approx(fd, rel=3e-2, abs=1e-3 * abs(e.quantile)), t
+        d = np.zeros(3)
+        d[t] = h
+        fp, fm = fig.values(al.sample_values(spec, z, r + d))[0], fig.values(al.sample_values(spec, z, r - d))[0]
+        dx = np.zeros_like(x)
+        for j in spec.tolerances[t].variables:
+            dx[:, j] = spec.variables[j].d_scaled(z[:, j], r[t])
+        per_sample = np.sum(g * dx, axis=1)
+        fd = (fp - fm) / (2 * h)
+        np.testing.assert_allclose(per_sample, fd, rtol=3e-2, atol=1e-3 * np.max(np.abs(f)), err_msg=f"tolerance {t}")
+        qd = (al.evaluate(spec, z, r + d, fig, lim).quantile - al.evaluate(spec, z, r - d, fig, lim).quantile) / (2 * h)
+        assert e.gradient[t] == pytest.approx(qd, rel=1e-3, abs=1e-3 * abs(e.quantile)), t
 
 
 @pytest.mark.slow
