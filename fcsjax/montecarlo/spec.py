@@ -160,9 +160,7 @@ class Variable:
     def values(self, u) -> np.ndarray:
         """SI values at uniform scores ``u`` (the inverse CDF of the distribution). A lognormal variable's
         nominal is its median and its spread the standard deviation of its log."""
-        if self.distribution == "lognormal":
-            return self.nominal * np.exp(self.spread * self.standard(u))
-        return self.nominal + self._scale() * self.standard(u)
+        return self.scaled(self.standard(u), 1.0)
 
     def scaled(self, z, ratio):
         """Values at standard scores ``z`` with the spread multiplied by ``ratio`` (the reparameterised
@@ -205,8 +203,8 @@ class Tolerance:
     variables it draws (indices into ``Spec.variables``: one per actuator, or one common draw), its
     width as read (``key`` sigma or half_width, in the unit it was written in), and its cost model:
     holding it at width ``w`` costs ``cost_fixed + cost * width / w`` (``cost`` is the cost at the file's
-    width, 1 where not given); ``width_min`` and ``width_max`` bound the width the allocation may give
-    it, as ratios of the file's width; ``allocate = false`` holds it at the file's width."""
+    width, 1 where not given); ``ratio_min`` and ``ratio_max`` are the file's ``width_min`` and
+    ``width_max`` (default 0.1x and 2x) as ratios of its width; ``allocate = false`` holds it there."""
 
     path: str
     variables: tuple[int, ...]
