@@ -1,27 +1,34 @@
-"""Optimal input design for a bench test (``fcsjax design-test``): the multisine that pins the fitted
-parameters down, within the bench's current, stroke and pressure limits.
+"""Optimal input design for a bench test (``fcsjax design-test``): the valve current (a multisine, a
+step sequence or their sum) that pins the fitted parameters down, within the bench's current, stroke
+and pressure limits.
 
 What is maximised is a criterion of the Fisher information ``M = J^T S^-1 J`` of the record at the
 nominal parameters, ``J`` the sensitivity of the sensed channels to the parameters and ``S`` the
 sensors' noise: ``D`` (log det M, the default), ``A`` (minus the sum of the parameters' relative
-variances, the trace of ``M^-1``) or ``E`` (the smallest eigenvalue of M), always on parameters
-relative to their nominal values (so the criterion does not depend on the units).
+variances, the trace of ``M^-1``), ``E`` (the smallest eigenvalue of M) or ``MV`` (minimax variance:
+minus the largest standard error), always on parameters relative to their nominal values (so the
+criterion does not depend on the units) or, with ``relative_to = "baseline"``, in units of the
+baseline test's standard errors (MV then minimises the worst ratio of an error to the baseline's).
 
 The input is a sum of sines at ``tones`` frequencies spread over the band, each with its own
-amplitude and phase, from ``start`` on; the current's peak is held at the limit by scaling every
-amplitude by one factor (the information grows with the amplitudes, so the best test uses the
-whole current), and the stroke and chamber-pressure limits are penalties on the record. Two stages:
+amplitude and phase, from ``start`` on, and/or a step sequence: ``steps`` levels, each held from its
+onset (spread evenly from ``start`` on the record's samples) to the next; the current's peak is held
+at the limit by scaling every amplitude and level by one factor (the information grows with the
+amplitudes, so the best test uses the whole current), and the stroke and chamber-pressure limits are
+penalties on the record. Two stages:
 
-1. **Small-signal search** over every tone's amplitude and phase, from ``starts`` random starts, on
-   the exact linearisation of the rig about its equilibrium (``jax.jacfwd`` of the solver's own
-   vector field): the response of each tone, transient included, is ``X e^{j w tau} - e^{A tau} X``
-   with ``X = (j w I - A)^-1 B``, sampled at the record's instants, and ``jax.jacfwd`` in the
-   parameters gives its sensitivities. The information is then a quadratic form in the amplitudes,
+1. **Small-signal search** over every tone's amplitude and phase and every level, from ``starts``
+   random starts, on the exact linearisation of the rig about its equilibrium (``jax.jacfwd`` of the
+   solver's own vector field): the response of each tone, transient included, is
+   ``X e^{j w tau} - e^{A tau} X`` with ``X = (j w I - A)^-1 B``, that of a unit step
+   ``C A^-1 (e^{A tau} - I) B + D``, sampled at the record's instants, and ``jax.jacfwd`` in the
+   parameters gives their sensitivities. The information is then a quadratic form in the amplitudes,
    and the search (L-BFGS, gradients by ``jax.grad``) costs milliseconds per evaluation.
 2. **Refinement through the stiff solver**: the strongest tones of the best start, their amplitudes
-   optimised on the nonlinear record. ``J`` comes from a forward-mode pass through the solver (one
-   tangent per parameter) and the criterion's gradient in the amplitudes from a second forward-mode
-   pass over that one: the servovalve's square-root flow law and the check valves make the plant
+   and phases, and every step's level, optimised on the nonlinear record by L-BFGS-B (scipy's, the
+   best point it evaluated kept). ``J`` comes from a forward-mode pass through the solver (one
+   tangent per parameter) and the criterion's gradient in the input's variables from a second
+   forward-mode pass over that one: the servovalve's square-root flow law and the check valves make the plant
    nonlinear at test amplitudes (a 1.5 mA multisine's record is 52 % rms off the small-signal one), and the
    criterion the fit will see is the nonlinear one.
 
@@ -52,17 +59,23 @@ from fcsjax.files import records as _io
 from fcsjax.files import toml as _toml
 from fcsjax.physics import params as _params
 from fcsjax.physics import units
-from fcsjax.physics.signals import Constant, Sine, Sum
+from fcsjax.physics.signals import Constant, Sequence, Sine, Sum
 from fcsjax.physics.system import RigInputs
 from fcsjax.solve.simulate import SolverConfig, equilibrium, prepared, scaled_field, simulate_arrays
 
 from identification.fit import Experiment, FitParameter, covariance, residual_function, simulate_experiment
 
-__all__ = ["CRITERIA", "DesignError", "DesignResult", "Limits", "Space", "TestReport", "criterion",
-           "design_json", "design_test", "evaluate", "linear_basis", "load_space", "scenario_toml",
-           "small_signal_search", "verification_json", "verify", "write_design_outputs"]
+__all__ = ["CRITERIA", "CRITERION_DEFINITIONS", "INPUT_TYPES", "DesignError", "DesignResult", "Limits", "Space",
+           "TestReport", "criterion", "design_json", "design_test", "evaluate", "linear_basis", "load_space",
+           "scenario_toml",
+           "small_signal_search", "step_basis", "step_grid", "tone_grid", "verification_json", "verify",
+           "write_design_outputs"]
 
-CRITERIA = ("D", "A", "E")
+CRITERIA = ("D", "A", "E", "MV")
+INPUT_TYPES = ("multisine", "steps", "both")
+DEFAULT_STEPS = 16
+MAX_STEPS = 200
+SHARPNESS = 50.0  # of the smooth maximum the MV criterion is optimised with (within log(p) / 50 of the maximum)
 MAX_TONES = 200
 DEFAULT_TONES = 32
 PEAK_POINTS = 16  # points per sample interval at which the current's peak is found
@@ -101,14 +114,16 @@ class Space:
     nominal: np.ndarray  # SI
     units: tuple  # SI unit of each
     noise: dict  # sensed channel -> (sigma, relative to the baseline record's peak-to-peak)
-    frequencies: np.ndarray  # Hz, the tones the design may use
+    frequencies: np.ndarray  # Hz, the tones the design may use (none for a step sequence alone)
     start: float  # s, the designed input's onset
     limits: Limits
+    step_times: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))  # s, the levels' onsets
     criterion: str = "D"
     starts: int = 8
     seed: int = 0
     refine_tones: int = 8
     refine_iterations: int = 8
+    input_type: str = "multisine"  # the family: "multisine", "steps" or "both"
     relative_to: str = "nominal"  # the criterion's parameter scaling: "nominal" values or the "baseline" test's errors
     raw: dict = dataclasses.field(default_factory=dict)  # the scenario's tables as read (for scenario.toml)
 
@@ -128,7 +143,7 @@ class Space:
 _DESIGN_KEYS = ("identify", "criterion", "relative_to", "starts", "seed", "input", "limits", "refine_tones",
                 "refine_iterations")
 RELATIVE_TO = ("nominal", "baseline")
-_INPUT_KEYS = ("type", "f0", "f1", "tones", "spacing", "start")
+_INPUT_KEYS = ("type", "f0", "f1", "tones", "spacing", "start", "steps")
 _LIMIT_KEYS = ("current", "stroke", "pressure_min", "pressure_max")
 
 
@@ -199,7 +214,9 @@ def space_from_table(table: dict, source: str = "<design space>", base_dir=None)
 
     # the input family
     inp = r.table("design.input", d.get("input", {}), _INPUT_KEYS)
-    r.string("design.input.type", inp.get("type", "multisine"), ("multisine",))  # the only family so far
+    family = r.string("design.input.type", inp.get("type", "multisine"), INPUT_TYPES)
+    if family == "multisine" and "steps" in inp:
+        raise r.error("design.input.steps", 'a multisine has no steps (type = "steps" or "both" for a step sequence)')
     f0 = r.quantity("design.input.f0", inp.get("f0", "1 Hz"), "Hz")
     dt = float(sc.ts[1] - sc.ts[0])
     f1 = r.quantity("design.input.f1", inp["f1"], "Hz") if "f1" in inp else 0.4 / dt
@@ -214,8 +231,15 @@ def space_from_table(table: dict, source: str = "<design space>", base_dir=None)
     start = r.quantity("design.input.start", inp.get("start", "0 s"), "s")
     if not sc.ts[0] <= start < sc.ts[-1]:
         raise r.error("design.input.start", f"{start:g} s is outside the record (0 to {sc.ts[-1]:g} s)")
-    freqs = tone_grid(f0, f1, tones, spacing, float(sc.ts[-1]) - start)
-    if freqs.size == 0:
+    freqs = tone_grid(f0, f1, tones, spacing, float(sc.ts[-1]) - start) if family != "steps" else np.zeros(0)
+    step_times = np.zeros(0)
+    if family != "multisine":
+        steps = r.positive_integer("design.input.steps", inp.get("steps", DEFAULT_STEPS))
+        step_times = step_grid(start, float(sc.ts[-1]), steps, dt)
+        if steps > MAX_STEPS or step_times.size < steps:
+            raise r.error("design.input.steps", f"{steps}: at most {min(MAX_STEPS, step_times.size)} levels fit the "
+                                                f"record after the start, one sample interval apart or more")
+    if family != "steps" and freqs.size == 0:
         raise r.error("design.input", f"no whole number of periods in the {float(sc.ts[-1]) - start:g} s after the "
                                       f"start lies between f0 = {f0:g} Hz and f1 = {f1:g} Hz")
 
@@ -246,9 +270,17 @@ def space_from_table(table: dict, source: str = "<design space>", base_dir=None)
         raise r.error("design.refine_iterations", f"expected a non-negative integer, got "
                                                   f"{_toml.describe(refine_iterations)}")
     return Space(source=source, scenario=sc, paths=tuple(paths), nominal=np.asarray(nominal), units=tuple(unit_list),
-                 noise=noise, frequencies=freqs, start=start, limits=limits, criterion=criterion_name, starts=starts,
+                 noise=noise, frequencies=freqs, start=start, limits=limits, step_times=step_times, input_type=family,
+                 criterion=criterion_name, starts=starts,
                  seed=seed, refine_tones=min(refine_tones, freqs.size), refine_iterations=refine_iterations,
                  relative_to=relative_to, raw=raw)
+
+
+def step_grid(start: float, end: float, steps: int, dt: float) -> np.ndarray:
+    """``steps`` onsets spread evenly from ``start`` over the record to ``end``, each on a sample instant
+    (so that a level holds over whole samples; duplicates dropped)."""
+    times = start + (end - start) * np.arange(steps) / steps
+    return np.unique(np.rint(times / dt)) * dt
 
 
 def tone_grid(f0: float, f1: float, tones: int, spacing: str, length: float) -> np.ndarray:
@@ -266,9 +298,17 @@ def tone_grid(f0: float, f1: float, tones: int, spacing: str, length: float) -> 
 # --------------------------------------------------------------------------------------------------
 
 
-def criterion(info, name: str):
+def criterion(info, name: str, smooth: bool = False):
     """The criterion ``name`` of a Fisher information on relative parameters, larger is better:
-    D ``log det M``, A ``-trace M^-1``, E ``lambda_min(M)``."""
+    D ``log det M``, A ``-trace M^-1``, E ``lambda_min(M)``, MV (minimax variance) minus the largest
+    standard error ``-max_i sqrt((M^-1)_ii)``: with ``relative_to = "baseline"`` the worst ratio of a
+    parameter's error to the baseline test's. ``smooth``: MV's maximum as a log-sum-exp of the log
+    errors (an upper bound within ``log(p) / SHARPNESS``, relative), for the optimisers' gradients."""
+    if name == "MV":
+        log_se = 0.5 * jnp.log(jnp.diag(jnp.linalg.inv(info)))
+        if smooth:
+            return -jnp.exp(jax.nn.logsumexp(SHARPNESS * log_se) / SHARPNESS)
+        return -jnp.exp(jnp.max(log_se))
     if name == "D":
         return jnp.linalg.slogdet(info)[1]
     if name == "A":
@@ -278,9 +318,49 @@ def criterion(info, name: str):
     raise ValueError(f"unknown criterion {name!r} (one of {', '.join(CRITERIA)})")
 
 
+CRITERION_DEFINITIONS = {"D": "log det M", "A": "-trace M^-1", "E": "smallest eigenvalue of M",
+                         "MV": "-max_i sqrt((M^-1)_ii), the largest standard error, negated"}
+
+
 # --------------------------------------------------------------------------------------------------
 # Stage 1: the small-signal information of each tone
 # --------------------------------------------------------------------------------------------------
+
+
+def _linearised(system, params, make_inputs, paths, nominal, channels, t0):
+    """``rel -> (A, B, C, D, y0)``: the rig's exact linearisation about its equilibrium at zero input
+    (in the solver's scaled states), with the parameters ``paths`` at ``nominal * rel``."""
+
+    def model(rel):
+        p = params
+        for path, v, x in zip(paths, nominal, rel):
+            p = _params.replace(p, path, v * x)
+        u0 = jnp.asarray(0.0)
+        y_eq, _ = equilibrium(system, p, make_inputs(Constant(u0)), t0)
+        sysp = prepared(system, p)
+        scale = sysp.scales(p)
+        z0, unravel = ravel_pytree(jax.tree.map(jnp.divide, y_eq, scale))
+        field = scaled_field(sysp)
+
+        def f(z, u):
+            return ravel_pytree(field(t0, unravel(z), (p, make_inputs(Constant(u)), scale)))[0]
+
+        def out(z, u):
+            y = jax.tree.map(jnp.multiply, unravel(z), scale)
+            o = sysp.outputs(t0, y, p, make_inputs(Constant(u)))
+            return jnp.stack([o[c] for c in channels])
+
+        return (jax.jacfwd(f, 0)(z0, u0), jax.jacfwd(f, 1)(z0, u0), jax.jacfwd(out, 0)(z0, u0),
+                jax.jacfwd(out, 1)(z0, u0), out(z0, u0))
+
+    return model
+
+
+def _even_samples(ts) -> float:
+    dt = float(ts[1] - ts[0])
+    if not np.allclose(np.diff(np.asarray(ts)), dt, rtol=1e-9, atol=0):
+        raise ValueError("the small-signal basis needs evenly spaced samples")
+    return dt
 
 
 def linear_basis(system, params, make_inputs, paths, nominal, channels, ts, start, frequencies):
@@ -294,37 +374,14 @@ def linear_basis(system, params, make_inputs, paths, nominal, channels, ts, star
     """
     ts = jnp.asarray(ts, dtype=float)
     freqs = jnp.asarray(frequencies, dtype=float)
-    nominal = jnp.asarray(nominal, dtype=float)
     on = np.asarray(ts) >= start
     n_first = int(np.argmax(on))
     tau = ts[n_first:] - start
-    dt = float(ts[1] - ts[0])
-    if not np.allclose(np.diff(np.asarray(ts)), dt, rtol=1e-9, atol=0):
-        raise ValueError("the small-signal basis needs evenly spaced samples")
+    dt = _even_samples(ts)
+    model = _linearised(system, params, make_inputs, paths, jnp.asarray(nominal, dtype=float), channels, ts[0])
 
     def responses(rel):
-        p = params
-        for path, v, x in zip(paths, nominal, rel):
-            p = _params.replace(p, path, v * x)
-        u0 = jnp.asarray(0.0)
-        y_eq, _ = equilibrium(system, p, make_inputs(Constant(u0)), ts[0])
-        sysp = prepared(system, p)
-        scale = sysp.scales(p)
-        z0, unravel = ravel_pytree(jax.tree.map(jnp.divide, y_eq, scale))
-        field = scaled_field(sysp)
-
-        def f(z, u):
-            return ravel_pytree(field(ts[0], unravel(z), (p, make_inputs(Constant(u)), scale)))[0]
-
-        def out(z, u):
-            y = jax.tree.map(jnp.multiply, unravel(z), scale)
-            o = sysp.outputs(ts[0], y, p, make_inputs(Constant(u)))
-            return jnp.stack([o[c] for c in channels])
-
-        a = jax.jacfwd(f, 0)(z0, u0)
-        b = jax.jacfwd(f, 1)(z0, u0)
-        c = jax.jacfwd(out, 0)(z0, u0)
-        d = jax.jacfwd(out, 1)(z0, u0)
+        a, b, c, d, y0 = model(rel)
         phi = expm(a * dt)
         first = expm(a * tau[0])
         n = a.shape[0]
@@ -342,11 +399,49 @@ def linear_basis(system, params, make_inputs, paths, nominal, channels, ts, star
             y = jnp.concatenate([jnp.zeros((n_first, y.shape[1]), complex), y])
             return jnp.stack([y.imag, y.real])  # sin, cos
 
-        return jax.vmap(tone)(freqs), out(z0, u0)
+        return jax.vmap(tone)(freqs), y0
 
     ones = jnp.ones(len(paths))
     (y, y0), (dy, dy0) = jax.jit(lambda x: (responses(x), jax.jacfwd(responses)(x)))(ones)
     return np.asarray(y), np.asarray(dy), np.asarray(y0), np.asarray(dy0)
+
+
+def step_basis(system, params, make_inputs, paths, nominal, channels, ts, step_times):
+    """Each unit step's small-signal response on ``channels`` and its sensitivity to the parameters.
+
+    Returns ``(Y, dY)``: ``Y[i]`` the deviation of the outputs from their equilibrium at ``ts`` for
+    the input ``H(t - step_times[i])`` (SI per unit input; each onset on a sample instant), shape
+    ``(S, N, m)``, from ``C A^-1 (e^{A tau} - I) B + D``; ``dY`` its derivative in the relative
+    parameters, ``(S, N, m, p)``. A step sequence's levels ``v`` then give ``sum_i v_i (Y[i] - Y[i+1])``
+    (``Y[S] = 0``: the last level holds to the end)."""
+    ts = jnp.asarray(ts, dtype=float)
+    dt = _even_samples(ts)
+    onset = np.rint((np.asarray(step_times, dtype=float) - float(ts[0])) / dt).astype(int)
+    if np.any(np.abs(float(ts[0]) + onset * dt - np.asarray(step_times)) > 1e-9 * max(dt, 1.0)):
+        raise ValueError("the small-signal step basis needs each step on a sample instant")
+    model = _linearised(system, params, make_inputs, paths, jnp.asarray(nominal, dtype=float), channels, ts[0])
+    n_samples = ts.shape[0]
+
+    def responses(rel):
+        a, b, c, d, _ = model(rel)
+        phi = expm(a * dt)
+        x_inf = -jnp.linalg.solve(a, b)  # the step's final state deviation: e^{A tau} X - X with X = A^-1 B
+
+        def step(v, _):
+            return phi @ v, v
+
+        _, decay = jax.lax.scan(step, -x_inf, None, length=n_samples)  # e^{A n dt} A^-1 B
+        unit = (decay + x_inf[None, :]) @ c.T + d[None, :]  # (N, m), the response n samples after the onset
+        n = jnp.arange(n_samples)
+
+        def shifted(k):
+            return jnp.where((n >= k)[:, None], unit[jnp.clip(n - k, 0, n_samples - 1)], 0.0)
+
+        return jax.vmap(shifted)(jnp.asarray(onset))
+
+    ones = jnp.ones(len(paths))
+    y, dy = jax.jit(lambda x: (responses(x), jax.jacfwd(responses)(x)))(ones)
+    return np.asarray(y), np.asarray(dy)
 
 
 def _peak_grid(space_ts, start):
@@ -399,39 +494,74 @@ def _limit_channels(limits: Limits) -> tuple:
     return tuple(out)
 
 
+def _levels_wave(levels, step_times, t):
+    """A step sequence's value at ``t``: 0 before the first onset, then ``levels[i]`` from ``step_times[i]``."""
+    if len(step_times) == 0:
+        return jnp.zeros_like(t)
+    return Sequence(jnp.asarray(step_times), levels)(t)
+
+
+def _input_wave(a, ph, freqs, levels, step_times, t, start):
+    """The designed current at ``t``: the tones plus the step sequence."""
+    return _wave(a, ph, freqs, t, start) + _levels_wave(levels, step_times, t)
+
+
+def _split(w, K: int):
+    """A design vector's parts: ``K`` tone amplitudes' variables, ``K`` phases, then the levels."""
+    return w[:K], w[K:2 * K], w[2 * K:]
+
+
 def small_signal_search(space: Space, sigma: dict, weights=None, progress=None):
-    """Stage 1: the best amplitudes and phases of every tone on the small-signal information, from
-    ``space.starts`` random starts; the relative parameters scaled by ``weights`` (default 1) in the
-    criterion. Returns ``(amplitudes, phases, value, values_per_start)``."""
+    """Stage 1: the best amplitudes and phases of every tone and the best level of every step on the
+    small-signal information, from ``space.starts`` random starts; the relative parameters scaled by
+    ``weights`` (default 1) in the criterion. Returns ``(amplitudes, phases, levels, value,
+    values_per_start)``."""
     weights = jnp.ones(len(space.paths)) if weights is None else jnp.asarray(weights)
     channels = space.channels
     lim_names = _limit_channels(space.limits)
     names = tuple(dict.fromkeys(channels + lim_names))
-    y, dy, y0, dy0 = linear_basis(space.scenario.system, space.params(), space.inputs, space.paths, space.nominal,
-                                  names, space.scenario.ts, space.start, space.frequencies)
+    args = (space.scenario.system, space.params(), space.inputs, space.paths, space.nominal, names, space.scenario.ts)
+    K, S = len(space.frequencies), len(space.step_times)
     fit_idx = [names.index(c) for c in channels]
     lim_idx = [names.index(c) for c in lim_names]
     s = np.asarray([sigma[c] for c in channels])
+    n, m, p = len(space.scenario.ts), len(channels), len(space.paths)
+    if K:
+        y, dy, y0, dy0 = linear_basis(*args, space.start, space.frequencies)
+    else:  # no tones: only the equilibrium from the tones' basis
+        y, dy, y0, dy0 = (np.zeros((0, 2, n, len(names))), np.zeros((0, 2, n, len(names), p)),
+                          *linear_basis(*args, space.start, np.ones(1))[2:])
+    if S:
+        ys, dys_ = step_basis(*args, space.step_times)
+        pulse = ys - np.concatenate([ys[1:], np.zeros_like(ys[:1])])  # a unit level held from t_i to t_{i+1}
+        dpulse = dys_ - np.concatenate([dys_[1:], np.zeros_like(dys_[:1])])
+    else:
+        pulse, dpulse = np.zeros((0, n, len(names))), np.zeros((0, n, len(names), p))
     dys = jnp.asarray(dy[:, :, :, fit_idx, :] / s[None, None, None, :, None]) * weights  # (K, 2, N, m, p)
+    dls = jnp.asarray(dpulse[:, :, fit_idx, :] / s[None, None, :, None]) * weights  # (S, N, m, p)
     j0 = jnp.asarray(dy0[fit_idx, :] / s[:, None]) * weights
-    ylim = jnp.asarray(y[:, :, :, lim_idx])
+    ylim, llim = jnp.asarray(y[:, :, :, lim_idx]), jnp.asarray(pulse[:, :, lim_idx])
     ylim0 = jnp.asarray(y0[lim_idx])
     freqs = jnp.asarray(space.frequencies)
     grid = _peak_grid(space.scenario.ts, space.start)
-    K = len(space.frequencies)
     current = space.limits.current
+    step_times = space.step_times
 
     def amplitudes(w):
-        a, ph = jax.nn.softplus(w[:K]), w[K:]
-        return current * a / _soft_peak(_wave(a, ph, freqs, grid, space.start)), ph
+        wa, ph, lv = _split(w, K)
+        a = jax.nn.softplus(wa)
+        c = current / _soft_peak(_input_wave(a, ph, freqs, lv, step_times, grid, space.start))
+        return c * a, ph, c * lv
 
     def objective(w):
-        a, ph = amplitudes(w)
+        a, ph, lv = amplitudes(w)
         cs, cc = a * jnp.cos(ph), a * jnp.sin(ph)
-        jac = jnp.einsum("k,knmp->nmp", cs, dys[:, 0]) + jnp.einsum("k,knmp->nmp", cc, dys[:, 1]) + j0[None]
+        jac = (jnp.einsum("k,knmp->nmp", cs, dys[:, 0]) + jnp.einsum("k,knmp->nmp", cc, dys[:, 1])
+               + jnp.einsum("i,inmp->nmp", lv, dls) + j0[None])
         jac = jac.reshape(-1, jac.shape[-1])
-        value = criterion(jac.T @ jac, space.criterion)
-        rec = ylim0 + jnp.einsum("k,knm->nm", cs, ylim[:, 0]) + jnp.einsum("k,knm->nm", cc, ylim[:, 1])
+        value = criterion(jac.T @ jac, space.criterion, smooth=True)
+        rec = (ylim0 + jnp.einsum("k,knm->nm", cs, ylim[:, 0]) + jnp.einsum("k,knm->nm", cc, ylim[:, 1])
+               + jnp.einsum("i,inm->nm", lv, llim))
         return -(value - PENALTY * _limit_excess(rec, lim_names, space.limits)), value
 
     opt = optax.lbfgs()
@@ -451,7 +581,8 @@ def small_signal_search(space: Space, sigma: dict, weights=None, progress=None):
     rng = np.random.default_rng(space.seed)
     best, values = None, []
     for i in range(space.starts):
-        w0 = jnp.concatenate([jnp.asarray(rng.normal(size=K) - 1.0), jnp.asarray(rng.uniform(0, 2 * np.pi, K))])
+        w0 = jnp.concatenate([jnp.asarray(rng.normal(size=K) - 1.0), jnp.asarray(rng.uniform(0, 2 * np.pi, K)),
+                              jnp.asarray(rng.normal(size=S))])
         w, (obj, value) = run(w0)
         values.append(float(value))
         if progress is not None:
@@ -460,8 +591,8 @@ def small_signal_search(space: Space, sigma: dict, weights=None, progress=None):
             best = (float(obj), w, float(value))
     if best is None:
         raise RuntimeError("every small-signal start failed (non-finite criterion)")
-    a, ph = amplitudes(best[1])
-    return np.asarray(a), np.mod(np.asarray(ph), 2 * np.pi), best[2], values
+    a, ph, lv = amplitudes(best[1])
+    return np.asarray(a), np.mod(np.asarray(ph), 2 * np.pi), np.asarray(lv), best[2], values
 
 
 # --------------------------------------------------------------------------------------------------
@@ -469,25 +600,32 @@ def small_signal_search(space: Space, sigma: dict, weights=None, progress=None):
 # --------------------------------------------------------------------------------------------------
 
 
-def _multisine(a, ph, freqs, start):
-    return Sum(tuple(Sine(amplitude=a[i], frequency=freqs[i], start=start, phase=ph[i]) for i in range(len(freqs))))
-
-
 def _config(space: Space) -> SolverConfig:
     return dataclasses.replace(space.scenario.config, adjoint="forward")
 
 
-def refine(space: Space, sigma: dict, a, ph, weights=None, progress=None, stop=None):
-    """Stage 2: the amplitudes of the ``space.refine_tones`` strongest tones of ``(a, ph)`` optimised
-    on the nonlinear record, the criterion's gradient by forward mode over the solver's forward-mode
-    Jacobian; the current's peak held at the limit. Returns ``(a, ph, freqs, history)`` of the kept tones."""
-    keep = np.sort(np.argsort(-np.asarray(a))[: space.refine_tones])
-    keep = keep[np.asarray(a)[keep] > 1e-3 * np.max(a)]
+def _design_signal(a, ph, freqs, levels, step_times, start):
+    """The designed current as a signal: the tones, plus the step sequence where there is one."""
+    terms = tuple(Sine(amplitude=a[i], frequency=freqs[i], start=start, phase=ph[i]) for i in range(len(freqs)))
+    if len(step_times):
+        terms += (Sequence(jnp.asarray(step_times), levels),)
+    return Sum(terms)
+
+
+def refine(space: Space, sigma: dict, a, ph, levels, weights=None, progress=None, stop=None):
+    """Stage 2: the amplitudes and phases of the ``space.refine_tones`` strongest tones of ``(a, ph)``
+    and every step's level optimised on the nonlinear record, the criterion's gradient by forward mode
+    over the solver's forward-mode Jacobian; the current's peak held at the limit. Returns
+    ``(a, ph, freqs, levels, history)`` of the kept tones."""
+    a, levels = np.asarray(a), np.asarray(levels)
+    keep = np.sort(np.argsort(-a)[: space.refine_tones])
+    keep = keep[a[keep] > 1e-3 * max(np.max(a, initial=0.0), np.max(np.abs(levels), initial=0.0))]
     freqs = jnp.asarray(space.frequencies[keep])
-    ph = jnp.asarray(np.asarray(ph)[keep])
-    a = np.asarray(a)[keep]
+    ph = np.asarray(ph)[keep]
+    a = a[keep]
     if space.refine_iterations == 0:
-        return a, np.asarray(ph), np.asarray(freqs), []
+        return a, ph, np.asarray(freqs), levels, []
+    K = len(keep)
     channels, lim_names = space.channels, _limit_channels(space.limits)
     s = jnp.asarray([sigma[c] for c in channels])
     weights = jnp.ones(len(space.paths)) if weights is None else jnp.asarray(weights)
@@ -495,55 +633,65 @@ def refine(space: Space, sigma: dict, a, ph, weights=None, progress=None, stop=N
     grid = _peak_grid(space.scenario.ts, space.start)
     nominal = jnp.asarray(space.nominal)
     current = space.limits.current
-    system = space.scenario.system
+    system, step_times = space.scenario.system, space.step_times
 
-    def record(rel, amps):
+    def design(x):  # log amplitudes, phases, levels in units of the current limit -> the signal's own
+        la, phases, lv = _split(x, K)
+        amps, lv = jnp.exp(la), current * lv
+        c = current / _soft_peak(_input_wave(amps, phases, freqs, lv, step_times, grid, space.start))
+        return c * amps, phases, c * lv
+
+    def record(rel, x):
         p = params
-        for path, v, x in zip(space.paths, nominal, rel):
-            p = _params.replace(p, path, v * x)
-        tr = simulate_arrays(system, p, _params.as_arrays(space.inputs(_multisine(amps, ph, freqs, space.start))),
-                             ts, None, config)
+        for path, v, r in zip(space.paths, nominal, rel):
+            p = _params.replace(p, path, v * r)
+        amps, phases, lv = design(x)
+        signal = _design_signal(amps, phases, freqs, lv, step_times, space.start)
+        tr = simulate_arrays(system, p, _params.as_arrays(space.inputs(signal)), ts, None, config)
         fitted = jnp.stack([tr.outputs[c] for c in channels], axis=1) / s
         lim = jnp.stack([tr.outputs[c] for c in lim_names], axis=1) if lim_names else jnp.zeros((ts.shape[0], 0))
         return fitted, (lim, tr.ok)
 
-    def objective(log_a):
-        amps = jnp.exp(log_a)
-        amps = current * amps / _soft_peak(_wave(amps, ph, freqs, grid, space.start))
-        jac, (lim, ok) = jax.jacfwd(record, has_aux=True)(jnp.ones(len(space.paths)), amps)
+    def objective(x):
+        jac, (lim, ok) = jax.jacfwd(record, has_aux=True)(jnp.ones(len(space.paths)), x)
         jac = jac.reshape(-1, jac.shape[-1]) * weights
-        value = criterion(jac.T @ jac, space.criterion)
+        value = criterion(jac.T @ jac, space.criterion, smooth=True)
         obj = value - PENALTY * _limit_excess(lim, lim_names, space.limits)
         obj = jnp.where(ok, obj, -jnp.inf)
         return obj, (obj, value)
 
     grad_fn = jax.jit(jax.jacfwd(objective, has_aux=True))
-    log_a = jnp.log(jnp.asarray(a))
-    g, (obj, value) = grad_fn(log_a)
-    history = [float(value)]
-    if progress is not None:
-        progress(f"refinement through the solver of {len(keep)} tones: criterion {float(value):.6g} at the start")
-    step = 0.5
-    for it in range(space.refine_iterations):
+    x0 = np.concatenate([np.log(a), ph, levels / current])
+    history, best = [], {"obj": -np.inf, "x": x0}
+
+    class _Stopped(Exception):
+        pass
+
+    def fun(x):  # scipy minimises: minus the penalised criterion, and its gradient
         if stop is not None and stop.is_set():
-            break
-        direction = g / (jnp.max(jnp.abs(g)) + 1e-300)
-        trial = log_a + step * direction
-        g_t, (obj_t, value_t) = grad_fn(trial)
-        if bool(jnp.isfinite(obj_t)) and float(obj_t) > float(obj):
-            log_a, g, obj, value = trial, g_t, obj_t, value_t
-            step = min(2.0 * step, 2.0)
-        else:
-            step *= 0.25
+            raise _Stopped
+        g, (obj, value) = grad_fn(jnp.asarray(x))
+        obj, g = float(obj), np.asarray(g, dtype=float)
         history.append(float(value))
         if progress is not None:
-            progress(f"refinement through the solver, iteration {it + 1}/{space.refine_iterations}: criterion "
-                     f"{float(value):.6g} (step {step:.3g})")
-        if step < 1e-3:
-            break
-    amps = jnp.exp(log_a)
-    amps = current * amps / _soft_peak(_wave(amps, ph, freqs, grid, space.start))
-    return np.asarray(amps), np.asarray(ph), np.asarray(freqs), history
+            progress(f"refinement through the solver of {K} tones and {len(step_times)} levels, evaluation "
+                     f"{len(history)}: criterion {float(value):.6g}"
+                     + ("" if np.isfinite(obj) else " (the solver failed)"))
+        if not (np.isfinite(obj) and np.all(np.isfinite(g))):
+            return 1e30, np.zeros_like(x)  # the line search backs off
+        if obj > best["obj"]:
+            best.update(obj=obj, x=np.array(x))
+        return -obj, -g
+
+    from scipy.optimize import minimize
+
+    try:
+        minimize(fun, x0, jac=True, method="L-BFGS-B",
+                 options={"maxiter": space.refine_iterations, "maxfun": 2 * space.refine_iterations + 1})
+    except _Stopped:
+        pass
+    amps, phases, lv = design(jnp.asarray(best["x"]))
+    return np.asarray(amps), np.mod(np.asarray(phases), 2 * np.pi), np.asarray(freqs), np.asarray(lv), history
 
 
 @dataclasses.dataclass
@@ -636,6 +784,7 @@ class DesignResult:
     amplitudes: np.ndarray  # A
     phases: np.ndarray  # rad
     frequencies: np.ndarray  # Hz
+    levels: np.ndarray  # A, the step sequence's level from each of ``space.step_times`` (none: a multisine)
     designed: TestReport
     baseline: TestReport
     small_signal_value: float
@@ -646,8 +795,8 @@ class DesignResult:
 
     @property
     def signal(self):
-        return _multisine(jnp.asarray(self.amplitudes), jnp.asarray(self.phases), jnp.asarray(self.frequencies),
-                          self.space.start)
+        return _design_signal(jnp.asarray(self.amplitudes), jnp.asarray(self.phases), jnp.asarray(self.frequencies),
+                              jnp.asarray(self.levels), self.space.step_times, self.space.start)
 
 
 def noise_sigmas(space: Space, baseline_outputs: dict) -> dict:
@@ -677,17 +826,19 @@ def design_test(space: Space, progress=None, stop=None) -> DesignResult:
                            "relative_to = \"baseline\" needs one that does")
     wm = baseline.information * np.outer(weights, weights)
     baseline.criterion_value = float(criterion(jnp.asarray(wm), space.criterion))
-    say(f"small-signal search over {len(space.frequencies)} tones, {space.starts} starts")
-    a, ph, lin_value, lin_values = small_signal_search(space, sigma, weights, progress=say)
-    a, ph, freqs, history = refine(space, sigma, a, ph, weights, progress=say, stop=stop)
+    say(f"small-signal search over {len(space.frequencies)} tones and {len(space.step_times)} levels, "
+        f"{space.starts} starts")
+    a, ph, lv, lin_value, lin_values = small_signal_search(space, sigma, weights, progress=say)
+    a, ph, freqs, lv, history = refine(space, sigma, a, ph, lv, weights, progress=say, stop=stop)
     # the limits on the simulated record: the peak current exactly, then the rest by scaling down
-    grid = np.asarray(_peak_grid(space.scenario.ts, space.start))
-    peak = float(np.max(np.abs(np.asarray(_wave(jnp.asarray(a), jnp.asarray(ph), jnp.asarray(freqs), jnp.asarray(grid),
-                                                 space.start)))))
-    a = a * min(1.0, space.limits.current / peak)
+    grid = _peak_grid(space.scenario.ts, space.start)
+    peak = float(jnp.max(jnp.abs(_input_wave(jnp.asarray(a), jnp.asarray(ph), jnp.asarray(freqs), jnp.asarray(lv),
+                                             space.step_times, grid, space.start))))
+    a, lv = a * min(1.0, space.limits.current / peak), lv * min(1.0, space.limits.current / peak)
     factor, designed, why = 1.0, None, ""
     while factor >= 0.05:
-        inputs = space.inputs(_multisine(jnp.asarray(a * factor), jnp.asarray(ph), jnp.asarray(freqs), space.start))
+        inputs = space.inputs(_design_signal(jnp.asarray(a * factor), jnp.asarray(ph), jnp.asarray(freqs),
+                                             jnp.asarray(lv * factor), space.step_times, space.start))
         try:
             designed = evaluate(space, inputs, sigma, weights)
         except RuntimeError as e:  # the solver failed on the designed record: treated as leaving a limit
@@ -701,7 +852,7 @@ def design_test(space: Space, progress=None, stop=None) -> DesignResult:
         raise RuntimeError("no designed test within the limits (even at 5 % of its amplitude): check the limits "
                            f"against the rig's equilibrium{': ' + why if designed is None else ''}")
     return DesignResult(space=space, sigma=sigma, amplitudes=a * factor, phases=ph, frequencies=freqs,
-                        designed=designed,
+                        levels=lv * factor, designed=designed,
                         baseline=baseline, small_signal_value=lin_value, small_signal_values=lin_values,
                         refinement=history, scaled_down=factor, wall_s=time.perf_counter() - t0)
 
@@ -730,7 +881,7 @@ def design_json(res: DesignResult) -> dict:
         "source": sp.source,
         "criterion": sp.criterion,
         "relative_to": sp.relative_to,
-        "criterion_definition": {"D": "log det M", "A": "-trace M^-1", "E": "smallest eigenvalue of M"}[sp.criterion]
+        "criterion_definition": CRITERION_DEFINITIONS[sp.criterion]
         + (" (M: the Fisher information on parameters relative to their nominal values)" if sp.relative_to == "nominal"
            else " (M: the Fisher information on parameters in units of the baseline test's standard errors)"),
         "parameters": {p: {"nominal": float(v), "unit": u} for p, v, u in zip(sp.paths, sp.nominal, sp.units)},
@@ -739,8 +890,10 @@ def design_json(res: DesignResult) -> dict:
         "baseline": _report_json(sp, res.baseline),
         "std_error_ratio": {p: float(r) for p, r in zip(sp.paths, ratio)},
         "limits": res.designed.limits,
+        "input_type": sp.input_type,
         "tones": [{"frequency_Hz": float(f), "amplitude_A": float(a), "phase_rad": float(p)}
                   for f, a, p in zip(res.frequencies, res.amplitudes, res.phases)],
+        "steps": [{"time_s": float(t), "level_A": float(v)} for t, v in zip(sp.step_times, res.levels)],
         "start_s": sp.start,
         "small_signal": {"criterion_value": res.small_signal_value, "per_start": res.small_signal_values},
         "refinement": res.refinement,
@@ -756,12 +909,16 @@ def scenario_toml(res: DesignResult) -> str:
     raw = json.loads(json.dumps(sp.raw))  # a copy
     raw.setdefault("simulation", {})["description"] = f"test designed by fcsjax design-test ({sp.criterion}-optimal)"
     inputs = raw.setdefault("inputs", {})
-    inputs["current_1"] = {"type": "sum", "terms": [
-        {"type": "sine", "amplitude": f"{a * 1e3!r} mA", "frequency": f"{f!r} Hz", "phase": f"{p!r} rad",
-         "start": f"{sp.start!r} s"} for a, f, p in zip(res.amplitudes, res.frequencies, res.phases)]}
+    terms = [{"type": "sine", "amplitude": f"{float(a) * 1e3!r} mA", "frequency": f"{float(f)!r} Hz",
+              "phase": f"{float(p)!r} rad", "start": f"{float(sp.start)!r} s"}
+             for a, f, p in zip(res.amplitudes, res.frequencies, res.phases)]
+    if len(sp.step_times):
+        terms.append({"type": "sequence", "steps": [{"time": f"{float(t)!r} s", "value": f"{float(v) * 1e3!r} mA"}
+                                                    for t, v in zip(sp.step_times, res.levels)]})
+    inputs["current_1"] = {"type": "sum", "terms": terms}
     noise = {"seed": sp.scenario.noise.seed}
     for c in sp.channels:
-        noise[c] = f"{res.sigma[c]!r} {_io.CHANNELS[c].si_unit}"
+        noise[c] = f"{float(res.sigma[c])!r} {_io.CHANNELS[c].si_unit}"
     raw["noise"] = noise
     # parameters: the nominal values the design was made at
     params = raw.setdefault("parameters", {})

@@ -10,6 +10,7 @@ rig is the slow test.
 from __future__ import annotations
 
 import json
+from types import SimpleNamespace
 
 import equinox as eqx
 import jax
@@ -136,6 +137,60 @@ def test_small_signal_information_is_the_solvers_own_on_a_linear_system(basis):
     np.testing.assert_allclose(lin, x, rtol=0, atol=1e-7 * np.ptp(x))
 
 
+STEPS = np.array([0.05, 0.12, 0.25])  # s, on the record's samples
+
+
+def _scipy_step_response(k, c, onset):
+    """Deviation of x from its rest position for a unit force step at ``onset``."""
+
+    def f(t, y):
+        return [y[1], (1.0 - c * y[1] - k * y[0]) / float(P0.mass)]
+
+    out = np.zeros(TS.size)
+    on = TS >= onset - 1e-12
+    sol = solve_ivp(f, (onset, TS[-1]), [0.0, 0.0], t_eval=TS[on], rtol=1e-11, atol=1e-14, method="DOP853")
+    out[on] = sol.y[0]
+    return out
+
+
+def test_small_signal_steps_and_their_sensitivities_match_scipy_and_the_solver():
+    """Each unit step's response and its relative sensitivities against scipy's solve_ivp and its
+    differences; then a sequence of levels, whose sensitivities the pulse basis predicts, against
+    jacfwd through the stiff solver of the same record."""
+    from fcsjax.physics.signals import Sequence
+
+    ys, dys = design.step_basis(Oscillator(), P0, lambda s: OscInputs(force=s), PATHS, NOMINAL, ("x",), TS, STEPS)
+    assert ys.shape == (3, TS.size, 1) and dys.shape == (3, TS.size, 1, 3)
+    k, c = NOMINAL[:2]
+    h = 1e-5
+    for i, onset in enumerate(STEPS):
+        ref = _scipy_step_response(k, c, onset)
+        np.testing.assert_allclose(ys[i, :, 0], ref, rtol=0, atol=1e-8 * np.max(np.abs(ref)))
+        dk = (_scipy_step_response(k * (1 + h), c, onset) - _scipy_step_response(k * (1 - h), c, onset)) / (2 * h)
+        dc = (_scipy_step_response(k, c * (1 + h), onset) - _scipy_step_response(k, c * (1 - h), onset)) / (2 * h)
+        for fd, col in ((dk, 0), (dc, 1)):
+            np.testing.assert_allclose(dys[i, :, 0, col], fd, rtol=0, atol=1e-5 * np.max(np.abs(fd)))
+        np.testing.assert_allclose(dys[i, :, 0, 2], 0.0, atol=1e-12)
+    with pytest.raises(ValueError, match="on a sample instant"):
+        design.step_basis(Oscillator(), P0, lambda s: OscInputs(force=s), PATHS, NOMINAL, ("x",), TS, [0.0505])
+    # a sequence of levels: the pulse basis against the solver
+    levels = np.array([2.0, -3.0, 1.5])
+    pulse = dys - np.concatenate([dys[1:], np.zeros_like(dys[:1])])
+    predicted = np.einsum("i,inmp->nmp", levels, pulse)[:, 0, :]
+    config = SolverConfig(rtol=1e-9, atol=1e-9, adjoint="forward")
+
+    def x_of(rel):
+        p = OscParams(stiffness=NOMINAL[0] * rel[0], damping=NOMINAL[1] * rel[1], offset=NOMINAL[2] * rel[2])
+        tr = simulate_arrays(Oscillator(), p, OscInputs(force=Sequence(STEPS, levels)), jnp.asarray(TS), None, config)
+        return tr.outputs["x"], tr.ok
+
+    solver, ok = jax.jacfwd(x_of, has_aux=True)(jnp.ones(3))
+    assert bool(ok)
+    solver = np.asarray(solver)
+    np.testing.assert_allclose(predicted[:, :2], solver[:, :2], rtol=0, atol=1e-6 * np.max(np.abs(solver[:, :2])))
+    np.testing.assert_allclose(solver[:, 2], float(P0.offset), rtol=1e-6)  # the offset moves the rest only
+
+
 def test_criteria_against_numpy():
     rng = np.random.default_rng(0)
     a = rng.normal(size=(6, 3))
@@ -143,6 +198,12 @@ def test_criteria_against_numpy():
     assert float(design.criterion(jnp.asarray(m), "D")) == pytest.approx(np.log(np.linalg.det(m)), rel=1e-12)
     assert float(design.criterion(jnp.asarray(m), "A")) == pytest.approx(-np.trace(np.linalg.inv(m)), rel=1e-12)
     assert float(design.criterion(jnp.asarray(m), "E")) == pytest.approx(np.min(np.linalg.eigvalsh(m)), rel=1e-12)
+    worst = np.max(np.sqrt(np.diag(np.linalg.inv(m))))
+    assert float(design.criterion(jnp.asarray(m), "MV")) == pytest.approx(-worst, rel=1e-12)
+    smooth = -float(design.criterion(jnp.asarray(m), "MV", smooth=True))  # an upper bound, within log(p) / 50
+    assert worst <= smooth <= worst * 3 ** (1 / design.SHARPNESS)
+    g = jax.grad(lambda x: design.criterion(x, "MV", smooth=True))(jnp.asarray(m))
+    assert np.all(np.isfinite(np.asarray(g)))
     # more information is better by every criterion
     for name in design.CRITERIA:
         assert float(design.criterion(jnp.asarray(2 * m), name)) > float(design.criterion(jnp.asarray(m), name))
@@ -226,6 +287,43 @@ def test_a_space_file_is_read(tmp_path):
     assert 10.0 - 1e-9 <= sp.frequencies[0] and sp.frequencies[-1] <= 200.0 + 1e-9 and sp.start == pytest.approx(0.02)
 
 
+def test_a_step_sequence_space_and_its_scenario_file(tmp_path):
+    """``type = "both"``: the levels' onsets on the record's samples, spread from the start; the
+    scenario.toml written for a design (numpy scalars and all) reads back to the same current."""
+    from fcsjax import scenario
+
+    text = SPACE.format(design='criterion = "MV"\nrelative_to = "baseline"', limits="").replace(
+        "tones = 12", 'tones = 12\ntype = "both"\nsteps = 7')
+    sp = design.load_space(_space(tmp_path, text=text))
+    assert sp.input_type == "both" and sp.criterion == "MV" and sp.step_times.size == 7
+    np.testing.assert_allclose(sp.step_times * 1e3, np.rint(sp.step_times * 1e3), atol=1e-9)
+    assert sp.step_times[0] == pytest.approx(0.02) and np.all(np.diff(sp.step_times) > 0) and sp.step_times[-1] < 0.2
+    steps_only = design.load_space(_space(tmp_path, text=text.replace('type = "both"', 'type = "steps"')))
+    assert steps_only.frequencies.size == 0 and steps_only.step_times.size == 7
+    rng = np.random.default_rng(1)
+    k = 3
+    fake = SimpleNamespace(relative_std_errors=np.ones(2))
+    res = design.DesignResult(space=sp, sigma={c: np.float64(1e-3) for c in sp.channels},
+                              amplitudes=rng.uniform(1e-4, 3e-4, k), phases=rng.uniform(0, 6, k),
+                              frequencies=sp.frequencies[:k], levels=rng.uniform(-5e-4, 5e-4, 7), designed=fake,
+                              baseline=fake, small_signal_value=0.0, small_signal_values=[], refinement=[],
+                              scaled_down=1.0, wall_s=0.0)
+    path = tmp_path / "scenario.toml"
+    path.write_text(design.scenario_toml(res))
+    sc = scenario.load_scenario(path)
+    t = jnp.asarray(sc.ts)
+    np.testing.assert_allclose(np.asarray(jax.vmap(sc.inputs.current)(t)), np.asarray(jax.vmap(res.signal)(t)),
+                               rtol=0, atol=1e-15)
+    assert float(np.max(np.abs(np.asarray(jax.vmap(res.signal)(t))))) > 1e-4  # not trivially zero
+    doc = design.design_json(SimpleNamespace(**{**res.__dict__, "designed": _report(), "baseline": _report()}))
+    assert [s["time_s"] for s in doc["steps"]] == pytest.approx(list(sp.step_times)) and doc["input_type"] == "both"
+
+
+def _report():
+    return SimpleNamespace(std_errors=np.ones(2), relative_std_errors=np.ones(2), criterion_value=0.0,
+                           correlation=np.eye(2), limits={})
+
+
 BAD = [
     ("", 'stroke = "-5 mm"', r"design.limits.stroke: '-5 mm': must be positive"),
     ("", 'pressure_min = "100 bar"\npressure_max = "50 bar"', r"design.limits: pressure_min must be below pressure_max"),
@@ -235,6 +333,7 @@ BAD = [
     ("starts = 0", "", r"design.starts: expected a positive integer"),
     ('budget = 3', "", r"design.budget: unknown key"),
     ("refine_iterations = -1", "", r"design.refine_iterations: expected a non-negative integer"),
+    ('criterion = "MVV"', "", r"design.criterion: 'MVV' is not one of D, A, E, MV"),
 ]
 
 
@@ -263,6 +362,10 @@ BAD_FILES = [
     (_edit('xp_1 = "1 %"\np_a_1 = "0.1 bar"', ''), r"noise: no sensors"),
     (_edit('type = "chirp"', 'type = "chirps"'), r"inputs.current_1.type: "),
     ("[simulation]\nduration = 1\n", r"design: missing"),
+    (_edit('tones = 12', 'tones = 12\nsteps = 4'), r"design.input.steps: a multisine has no steps"),
+    (_edit('tones = 12', 'type = "stairs"'), r"design.input.type: 'stairs' is not one of multisine, steps, both"),
+    (_edit('tones = 12', 'type = "steps"\nsteps = 0'), r"design.input.steps: expected a positive integer"),
+    (_edit('tones = 12', 'type = "steps"\nsteps = 190'), r"design.input.steps: 190: at most 180 levels fit"),
     ("[design\n", r"malformed TOML"),
 ]
 
@@ -290,14 +393,15 @@ def test_the_command_refuses_a_bad_file_in_one_line_and_writes_nothing(tmp_path,
 
 @pytest.mark.slow
 def test_the_command_designs_a_test_within_its_limits(tmp_path, capsys):
-    """End to end on a short rig record: design.json's figures, a scenario.toml that fcsjax simulate
-    runs to the designed current, every limit kept on the simulated record, and a designed test that
-    beats the baseline on the criterion it maximised."""
+    """End to end on a short rig record, tones and levels: design.json's figures, a scenario.toml that
+    fcsjax simulate runs to the designed current, every limit kept on the simulated record, and a
+    designed test that beats the baseline on the criterion it maximised."""
     from fcsjax import scenario
     from fcsjax.cli import main
 
-    space = _space(tmp_path, "starts = 2\nrefine_tones = 4\nrefine_iterations = 2",
-                   'stroke = "5 mm"\npressure_min = "20 bar"\npressure_max = "190 bar"')
+    text = SPACE.format(design="starts = 2\nrefine_tones = 4\nrefine_iterations = 2",
+                        limits='stroke = "5 mm"\npressure_min = "20 bar"\npressure_max = "190 bar"')
+    space = _space(tmp_path, text=text.replace("tones = 12", 'tones = 12\ntype = "both"\nsteps = 4'))
     out = tmp_path / "out"
     assert main(["design-test", str(space), "--out", str(out)]) == 0
     doc = json.loads((out / "design.json").read_text())
@@ -313,6 +417,10 @@ def test_the_command_designs_a_test_within_its_limits(tmp_path, capsys):
     t = np.asarray(sc.ts)
     expected = sum(tone["amplitude_A"] * np.sin(2 * np.pi * tone["frequency_Hz"] * (t - doc["start_s"]) + tone["phase_rad"])
                    for tone in doc["tones"]) * (t >= doc["start_s"])
+    assert len(doc["steps"]) == 4
+    for i, step in enumerate(doc["steps"]):
+        end = doc["steps"][i + 1]["time_s"] if i + 1 < len(doc["steps"]) else np.inf
+        expected = expected + step["level_A"] * ((t >= step["time_s"] - 1e-12) & (t < end - 1e-12))
     np.testing.assert_allclose(current, expected, atol=1e-9)
     assert "designed" in capsys.readouterr().out
 

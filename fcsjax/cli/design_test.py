@@ -1,13 +1,13 @@
 """``fcsjax design-test SPACE.toml --out DIR [--verify N]``: the bench test that pins the fitted
 parameters down (:mod:`identification.design`).
 
-Reads the design-space file (all errors before any compile), designs the multisine that maximises the
-chosen criterion of the fit's Fisher information within the current, stroke and pressure limits,
-evaluates it and the file's own (baseline) test through the solver as ``fcsjax fit`` would see their
-records, and writes ``DIR/design.json``, ``DIR/scenario.toml`` (the designed test, for ``fcsjax
-simulate`` and the bench) and the figures, all together. ``--verify N`` then fits N noisy records of
-each test and reports the scatter of the estimates beside the prediction. Ctrl-C stops it with status
-130 and writes nothing.
+Reads the design-space file (all errors before any compile), designs the input (a multisine, a step
+sequence or their sum) that maximises the chosen criterion of the fit's Fisher information within
+the current, stroke and pressure limits, evaluates it and the file's own (baseline) test through the
+solver as ``fcsjax fit`` would see their records, and writes ``DIR/design.json``,
+``DIR/scenario.toml`` (the designed test, for ``fcsjax simulate`` and the bench) and the figures,
+all together. ``--verify N`` then fits N noisy records of each test and reports the scatter of the
+estimates beside the prediction. Ctrl-C stops it with status 130 and writes nothing.
 """
 
 from __future__ import annotations
@@ -24,10 +24,11 @@ from fcsjax.files.output import check_output_folder
 def add_parser(sub, common) -> None:
     p = sub.add_parser(
         "design-test", parents=[common], help="design the bench test that identifies the parameters best",
-        description="Design a multisine bench test for the single-actuator rig that maximises a criterion (D, A or "
-                    "E) of the fit's Fisher information at the nominal parameters, within the current, stroke and "
-                    "chamber-pressure limits of the design-space file; compare it with the file's own test and write "
-                    "DIR/design.json, DIR/scenario.toml and DIR/{input,record,information}.png.",
+        description="Design a bench test (a multisine, a step sequence or both) for the single-actuator rig that "
+                    "maximises a criterion (D, A, E or MV) of the fit's Fisher information at the nominal parameters, "
+                    "within the current, stroke and chamber-pressure limits of the design-space file; compare it "
+                    "with the file's own test and write DIR/design.json, DIR/scenario.toml and "
+                    "DIR/{input,record,information}.png.",
         epilog=CACHE_EPILOG,
     )
     p.add_argument("space", metavar="SPACE.toml", help="design-space file")
@@ -44,9 +45,13 @@ def run(args) -> int:
     if args.verify < 0 or args.verify == 1:
         raise design.DesignError(f"--verify {args.verify}: give 0 (no verification) or at least 2 records")
     space = design.load_space(args.space)  # every input error before any compile
+    family = []
+    if space.frequencies.size:
+        family.append(f"{len(space.frequencies)} tones {space.frequencies[0]:g}-{space.frequencies[-1]:g} Hz")
+    if space.step_times.size:
+        family.append(f"{len(space.step_times)} levels from {space.step_times[0]:g} s")
     print(f"{PROG}: design-test: {space.source}: {space.criterion}-optimal test for {', '.join(space.paths)}; "
-          f"{len(space.frequencies)} tones {space.frequencies[0]:g}-{space.frequencies[-1]:g} Hz, current within "
-          f"{space.limits.current * 1e3:g} mA", flush=True)
+          f"{' and '.join(family)}, current within {space.limits.current * 1e3:g} mA", flush=True)
     enable_compilation_cache()
 
     def say(msg):
