@@ -32,9 +32,11 @@ with the default tolerances, chunked and vmapped: ``mc1000_s``, ``mc_per_sample_
 ``--montecarlo-only`` (a few minutes on 2 cores).
 
 Test design (``design_*``, :mod:`benchmarks.design`): ``fcsjax design-test`` on the shipped
-``identification/example/design_space.toml``: ``design_cold_s`` (compiles included), ``design_s``
-(a second design in the process; the design's own jitted closures compile again), each parameter's predicted standard error designed against the baseline
-(``design_se_ratio_*``). Run only with ``--design-only`` (minutes on 2 cores).
+``identification/example/design_space.toml``: ``design_cold_s`` (compiles included), each parameter's
+predicted standard error designed against the baseline (``design_se_ratio_*``), and the same for a
+random binary sequence and a Schroeder multisine at the same current limit
+(``design_se_ratio_prbs_*``, ``design_se_ratio_schroeder_*``). Run only with ``--design-only`` (half
+an hour on 2 cores).
 
 Tolerance allocation (``alloc_*``, ``cobyla_*``, :mod:`benchmarks.allocation`): ``fcsjax allocate``'s
 search (common factor, then SLSQP with the smooth quantile's gradient through the solver) against
