@@ -904,7 +904,7 @@ def design_json(res: DesignResult) -> dict:
 
 def scenario_toml(res: DesignResult) -> str:
     """The designed test as a scenario ``fcsjax simulate`` runs: the SPACE's bench, the designed
-    current, and the sensors' noise as absolute values."""
+    current, the solver method the design evaluated it with, and the sensors' noise as absolute values."""
     sp = res.space
     raw = json.loads(json.dumps(sp.raw))  # a copy
     raw.setdefault("simulation", {})["description"] = f"test designed by fcsjax design-test ({sp.criterion}-optimal)"
@@ -916,6 +916,8 @@ def scenario_toml(res: DesignResult) -> str:
         terms.append({"type": "sequence", "steps": [{"time": f"{float(t)!r} s", "value": f"{float(v) * 1e3!r} mA"}
                                                     for t, v in zip(sp.step_times, res.levels)]})
     inputs["current_1"] = {"type": "sum", "terms": terms}
+    # the solver the design evaluated the record with ("auto" picks another one for a plain simulation)
+    raw.setdefault("solver", {})["method"] = _config(sp).method
     noise = {"seed": sp.scenario.noise.seed}
     for c in sp.channels:
         noise[c] = f"{float(res.sigma[c])!r} {_io.CHANNELS[c].si_unit}"

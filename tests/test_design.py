@@ -289,7 +289,8 @@ def test_a_space_file_is_read(tmp_path):
 
 def test_a_step_sequence_space_and_its_scenario_file(tmp_path):
     """``type = "both"``: the levels' onsets on the record's samples, spread from the start; the
-    scenario.toml written for a design (numpy scalars and all) reads back to the same current."""
+    scenario.toml written for a design (numpy scalars and all) reads back to the same current and names
+    the solver the design evaluated the record with."""
     from fcsjax import scenario
 
     text = SPACE.format(design='criterion = "MV"\nrelative_to = "baseline"', limits="").replace(
@@ -311,6 +312,7 @@ def test_a_step_sequence_space_and_its_scenario_file(tmp_path):
     path = tmp_path / "scenario.toml"
     path.write_text(design.scenario_toml(res))
     sc = scenario.load_scenario(path)
+    assert sc.config.method == design._config(sp).method == "ros34pw2"  # the solver the design evaluated with
     t = jnp.asarray(sc.ts)
     np.testing.assert_allclose(np.asarray(jax.vmap(sc.inputs.current)(t)), np.asarray(jax.vmap(res.signal)(t)),
                                rtol=0, atol=1e-15)
@@ -426,10 +428,10 @@ def test_the_command_designs_a_test_within_its_limits(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_the_shipped_example_design_beats_its_baseline_on_every_parameter(tmp_path):
+def test_the_shipped_example_design_halves_the_baseline_errors_on_every_parameter(tmp_path):
     """The README's command on the shipped design space: the designed test's predicted standard errors
-    each below the baseline sweep's, within the bench's limits. (Measured 2026-12-20: ratios 0.63,
-    0.59 and 0.35; issue 15 asks for at most 0.5 each, not reached yet.)"""
+    each at most half the baseline sweep's (issue 15's target), within the bench's limits. (Measured
+    2026-12-20: ratios 0.49, 0.48 and 0.29.)"""
     from pathlib import Path
 
     from fcsjax.cli import main
@@ -439,4 +441,4 @@ def test_the_shipped_example_design_beats_its_baseline_on_every_parameter(tmp_pa
     doc = json.loads((tmp_path / "out" / "design.json").read_text())
     assert all(v["margin"] >= 0 for v in doc["limits"].values())
     for path, ratio in doc["std_error_ratio"].items():
-        assert ratio < 1.0, (path, ratio)
+        assert ratio <= 0.5, (path, ratio)

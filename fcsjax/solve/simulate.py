@@ -52,12 +52,17 @@ class SolverConfig(eqx.Module):
     # (jvp, jacfwd), cheaper for a few parameters, and no reverse mode.
     adjoint: str = eqx.field(static=True, default="checkpoint")
 
+    @property
+    def method(self) -> str:
+        """The solver's name, "auto" resolved: what a scenario's ``[solver] method`` names to get the same."""
+        if self.solver == "auto":
+            return "ros34pw2" if self.adjoint == "forward" else "rodas3"
+        return self.solver
+
     def make_solver(self):
         solvers = {"rodas3": Rodas3, "ros34pw2": Ros34pw2, "kvaerno5": diffrax.Kvaerno5, "kvaerno4": diffrax.Kvaerno4, "kvaerno3": diffrax.Kvaerno3,
                    "tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5}
-        name = self.solver
-        if name == "auto":
-            name = "ros34pw2" if self.adjoint == "forward" else "rodas3"
+        name = self.method
         if name not in solvers:
             raise ValueError(f"unknown solver {self.solver!r} (choose from auto, {', '.join(solvers)})")
         return solvers[name]()
