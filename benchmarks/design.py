@@ -38,7 +38,7 @@ def classical_inputs(space) -> dict:
     from fcsjax.physics.signals import Multisine, Sequence
 
     current, start, end = space.limits.current, space.start, float(space.scenario.ts[-1])
-    times = np.arange(start, end, 0.01)
+    times = start + 0.01 * np.arange(int(round((end - start) / 0.01)))  # the last level held to the end
     prbs = Sequence(times, current * np.random.default_rng(0).choice([-1.0, 1.0], times.size))
     band = space.frequencies if space.frequencies.size else np.array([1.0, 0.4 / float(space.scenario.ts[1])])
     unit = Multisine(amplitude=1.0, f0=float(band[0]), f1=float(band[-1]), components=max(int(band.size), 2),
@@ -54,13 +54,16 @@ def _ratios(out: dict, prefix: str, space, rep, baseline) -> None:
         out[f"{prefix}_{p.rsplit('.', 1)[-1]}"] = float(rep.std_errors[j] / baseline.std_errors[j])
 
 
-def design_section(verify: int = 0, space_path: Path = SPACE, warm: bool = False) -> dict:
+def design_section(verify: int = 0, space_path: Path = SPACE, warm: bool = False, progress=None) -> dict:
     from identification import design
 
+    say = progress or (lambda msg: None)
     space = design.load_space(space_path)
     t0 = time.perf_counter()
     res = design.design_test(space)
     out = {"design_cold_s": time.perf_counter() - t0}
+    say(f"designed in {out['design_cold_s']:.1f} s: ratios "
+        + ", ".join(f"{d / b:.3f}" for d, b in zip(res.designed.std_errors, res.baseline.std_errors)))
     if warm:
         t0 = time.perf_counter()
         res = design.design_test(space)
@@ -75,9 +78,15 @@ def design_section(verify: int = 0, space_path: Path = SPACE, warm: bool = False
     _ratios(out, "design_se_ratio", space, res.designed, res.baseline)
     out["design_limits_kept"] = all(v["margin"] >= 0 for v in res.designed.limits.values())
     for name, signal in classical_inputs(space).items():
-        rep = design.evaluate(space, space.inputs(signal), res.sigma)
+        try:
+            rep = design.evaluate(space, space.inputs(signal), res.sigma)
+        except RuntimeError as e:  # the solver failed on that record: say so, keep the rest
+            out[f"design_{name}_failed"] = str(e)
+            say(f"{name}: {e}")
+            continue
         _ratios(out, f"design_se_ratio_{name}", space, rep, res.baseline)
         out[f"design_{name}_limits_kept"] = all(v["margin"] >= 0 for v in rep.limits.values())
+        say(f"{name}: ratios " + ", ".join(f"{d / b:.3f}" for d, b in zip(rep.std_errors, res.baseline.std_errors)))
     if verify:
         t0 = time.perf_counter()
         v = design.verify(res, verify, progress=print)
@@ -100,7 +109,7 @@ if __name__ == "__main__":
     ap.add_argument("--space", default=str(SPACE), help="design-space file (default: the shipped example)")
     ap.add_argument("--warm", action="store_true", help="design a second time in the same process (design_s)")
     args = ap.parse_args()
-    res = design_section(args.verify, Path(args.space), args.warm)
+    res = design_section(args.verify, Path(args.space), args.warm, progress=lambda msg: print(msg, flush=True))
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2) + "\n")
     print(json.dumps(res, indent=1))
