@@ -834,7 +834,8 @@ def design_test(space: Space, progress=None, stop=None) -> DesignResult:
     grid = _peak_grid(space.scenario.ts, space.start)
     peak = float(jnp.max(jnp.abs(_input_wave(jnp.asarray(a), jnp.asarray(ph), jnp.asarray(freqs), jnp.asarray(lv),
                                              space.step_times, grid, space.start))))
-    a, lv = a * min(1.0, space.limits.current / peak), lv * min(1.0, space.limits.current / peak)
+    to_limit = min(1.0, space.limits.current / peak)
+    a, lv = a * to_limit, lv * to_limit
     factor, designed, why = 1.0, None, ""
     while factor >= 0.05:
         inputs = space.inputs(_design_signal(jnp.asarray(a * factor), jnp.asarray(ph), jnp.asarray(freqs),
