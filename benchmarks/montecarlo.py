@@ -1,6 +1,6 @@
 """Benchmark of the Monte Carlo of actuator tolerances (:mod:`fcsjax.montecarlo`).
 
-    python benchmarks/montecarlo.py [--n 1000] [--chunk-size K] [--json PATH]
+    python benchmarks/montecarlo.py [--n 1000] [--chunk-size K] [--json PATH] [--host-devices 1,2]
 
 ``montecarlo_section()`` runs ``n`` samples (default 1000) of the 1.5 s closed-loop +15 deg step with the
 built-in tolerances (no output folder, no gradients: the force-fight statistics only) and returns:
@@ -17,6 +17,12 @@ built-in tolerances (no output folder, no gradients: the force-fight statistics 
   needs whatever ``n`` is; ``mc_rss_growth_mb``: the growth of the process's peak RSS
   (``resource.getrusage``) over the timed run, which stays near zero once the first chunk has run if
   memory is bounded per chunk (100,000 samples then need the same memory as 1000).
+
+``--host-devices 1,2`` runs the same section once per count in a fresh process with that many CPU host
+devices (``XLA_FLAGS=--xla_force_host_platform_device_count=K``, the default chunk of 64 samples per
+device, so one SPMD program runs every device's 64 at once) and writes ``mc1000_s_host_devices_K``
+and ``mc_compile_s_host_devices_K`` for each, and ``mc_host_devices_ratio``: the last count's
+``mc1000_s`` over the first's (the issue asks two host devices for at most 0.65x one).
 """
 
 from __future__ import annotations
@@ -95,13 +101,46 @@ def montecarlo_section(n: int = 1000, chunk_size: int | None = None, progress=No
     )
 
 
+def host_devices_section(counts, n: int = 1000) -> dict:
+    """:func:`montecarlo_section` once per host-device count, each in a fresh process."""
+    import os
+    import subprocess
+    import sys
+    import tempfile
+
+    out: dict = {}
+    for k in counts:
+        env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={k}", "JAX_PLATFORMS": "cpu"}
+        with tempfile.TemporaryDirectory() as d:
+            path = os.path.join(d, "mc.json")
+            subprocess.run([sys.executable, os.path.abspath(__file__), "--n", str(n), "--json", path], env=env,
+                           check=True)
+            with open(path) as fh:
+                res = json.load(fh)
+        if res["mc_devices"] != k:
+            raise RuntimeError(f"asked for {k} host devices, the run saw {res['mc_devices']}")
+        out[f"mc1000_s_host_devices_{k}"] = res["mc1000_s"]
+        out[f"mc_compile_s_host_devices_{k}"] = res["mc_compile_s"]
+        out[f"mc_per_sample_s_host_devices_{k}"] = res["mc_per_sample_s"]
+        out[f"mc_force_fight_peak_p99_N_host_devices_{k}"] = res["mc_force_fight_peak_p99_N"]
+    first, last = out[f"mc1000_s_host_devices_{counts[0]}"], out[f"mc1000_s_host_devices_{counts[-1]}"]
+    out["mc_host_devices_ratio"] = last / first
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=1000)
     ap.add_argument("--chunk-size", type=int, default=None)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--host-devices", default=None, metavar="K,K",
+                    help="run once per count of CPU host devices, each in a fresh process (e.g. 1,2)")
     args = ap.parse_args()
-    out = montecarlo_section(args.n, args.chunk_size, progress=__import__("fcsjax.montecarlo").montecarlo.progress_bar)
+    if args.host_devices:
+        out = host_devices_section([int(k) for k in args.host_devices.split(",")], args.n)
+    else:
+        out = montecarlo_section(args.n, args.chunk_size,
+                                 progress=__import__("fcsjax.montecarlo").montecarlo.progress_bar)
     text = json.dumps(out, indent=2)
     print(text)
     if args.json:

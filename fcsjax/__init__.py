@@ -15,7 +15,45 @@ The rooms, each importing only from those above it in this list:
 This module re-exports the names a user touches first.
 """
 
-import jax as _jax
+import os as _os
+import re as _re
+
+
+def _host_device_threads(environ=_os.environ) -> None:
+    """Give XLA's CPU thread pool more threads than host devices, where several are asked for.
+
+    With ``--xla_force_host_platform_device_count=N`` (or ``JAX_NUM_CPU_DEVICES=N``) an SPMD program
+    runs each device's share on a thread of XLA's intra-op pool, whose size is the core count unless
+    ``NPROC`` says otherwise. jaxlib's batched LAPACK kernels (the trim's SVD) split their batch over
+    the same pool and block until it is done: with N devices on N cores every thread blocks and the
+    program hangs (jax 0.10.2, 2 host devices on 2 cores). ``NPROC`` = cores + N leaves threads free;
+    the extra threads mostly wait. It takes effect only if set before JAX starts its CPU backend
+    (importing fcsjax first does that), and a value the user set is kept.
+    """
+    m = _re.search(r"--xla_force_host_platform_device_count=(\d+)", environ.get("XLA_FLAGS", ""))
+    n = int(m.group(1)) if m else int(environ.get("JAX_NUM_CPU_DEVICES", "1") or 1)
+    if n > 1 and "NPROC" not in environ and not _backend_started():
+        environ["NPROC"] = str((_os.cpu_count() or 1) + n)
+
+
+def _backend_started() -> bool:
+    """Whether JAX has already started a backend in this process (then ``NPROC`` would come too late,
+    and the Monte Carlo refuses to run several host devices rather than hang)."""
+    import sys
+
+    if "jax" not in sys.modules:
+        return False
+    try:
+        from jax._src import xla_bridge
+
+        return bool(xla_bridge._backends)
+    except (ImportError, AttributeError):
+        return False
+
+
+_host_device_threads()
+
+import jax as _jax  # noqa: E402
 
 _jax.config.update("jax_enable_x64", True)
 

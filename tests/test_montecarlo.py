@@ -394,6 +394,7 @@ def test_cli_writes_summary_table_and_plots(tmp_path, capsys):
 _SHARDED = r"""
 import json, sys
 import numpy as np
+import fcsjax  # first: it gives XLA's thread pool more threads than host devices before JAX starts
 import jax
 assert len(jax.devices()) == 2, jax.devices()
 from fcsjax import montecarlo as mc
@@ -407,8 +408,10 @@ print(res["summary"]["devices"])
 """
 
 
-@pytest.mark.slow  # ~2-3 min: the subprocess compiles the batched loop and gradient once per host device
+@pytest.mark.slow  # ~2-3 min: the subprocess compiles the batched loop and gradient
 def test_sharded_over_two_host_devices_equals_unsharded(tmp_path):
+    """One SPMD program over two CPU host devices (both at once: this hung before fcsjax gave XLA's
+    thread pool more threads than devices) gives one device's results."""
     out = tmp_path / "sharded.npz"
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
     code = _SHARDED.format(tests=str(Path(__file__).parent), out=str(out))
@@ -420,6 +423,61 @@ def test_sharded_over_two_host_devices_equals_unsharded(tmp_path):
     for k in list(mc.METRICS) + ["lug_damage", "force_fight_static_trim_N"]:
         np.testing.assert_allclose(sharded[k], ref["table"][k], rtol=1e-9, atol=1e-6, err_msg=k)
     np.testing.assert_allclose(sharded["grad"], ref["merged"]["grad"], rtol=1e-8, atol=1e-3)
+
+
+_DISTRIBUTED = r"""
+import sys
+import numpy as np
+import fcsjax
+import jax
+jax.config.update("jax_cpu_collectives_implementation", "gloo")
+jax.distributed.initialize(coordinator_address="127.0.0.1:{port}", num_processes=2, process_id={pid})
+assert len(jax.devices()) == 2 and len(jax.local_devices()) == 1, (jax.devices(), jax.local_devices())
+from fcsjax import montecarlo as mc
+sys.path.insert(0, {tests!r})
+from test_montecarlo import TEST_TOML
+spec = mc.loads(TEST_TOML, "<test>")
+res = mc.run_montecarlo(spec, 6, "step", chunk_size=4, progress=None)
+if jax.process_index() == 0:
+    np.savez({out!r}, **{{k: np.asarray(v, dtype=float) for k, v in res["table"].items() if k != "failure"}},
+             grad=res["merged"]["grad"])
+print(res["summary"]["devices"])
+"""
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow  # ~3 min: two processes compile the batched loop and gradient
+def test_two_distributed_processes_equal_one(tmp_path):
+    """The multi-host path for real: two ``jax.distributed`` processes on this machine (coordinator on
+    localhost, one CPU device each, gloo collectives) run one Monte Carlo as one SPMD program over
+    their two devices; process 0's table and gradients equal one process's run."""
+    out = tmp_path / "distributed.npz"
+    port = _free_port()
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    env.pop("XLA_FLAGS", None)
+    codes = [_DISTRIBUTED.format(port=port, pid=i, tests=str(Path(__file__).parent), out=str(out)) for i in range(2)]
+    procs = [subprocess.Popen([sys.executable, "-c", c], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True) for c in codes]
+    try:
+        results = [p.communicate(timeout=900) for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+    for p, (so, se) in zip(procs, results):
+        assert p.returncode == 0, se[-3000:]
+        assert so.strip().splitlines()[-1] == "2"
+    dist = np.load(out)
+    ref = run(spec_of(), 6)
+    for k in list(mc.METRICS) + ["lug_damage", "force_fight_static_trim_N"]:
+        np.testing.assert_allclose(dist[k], ref["table"][k], rtol=1e-9, atol=1e-6, err_msg=k)
+    np.testing.assert_allclose(dist["grad"], ref["merged"]["grad"], rtol=1e-8, atol=1e-3)
 
 
 @pytest.mark.slow

@@ -26,17 +26,15 @@ def cache_dir() -> str | None:
 def enable_compilation_cache() -> str | None:
     """Turn on JAX's persistent compilation cache (call before the first compile); returns its folder.
 
-    Not with more than one local device: there (seen with jax 0.10.2 on the CPU's host devices, and
-    not known to be CPU-only) a program compiled once per device, as :mod:`fcsjax.montecarlo` does,
-    comes back from a warm cache for every device and the run hangs at its first result.
+    With several local devices too: the hang once seen here with a warm cache on two CPU host devices
+    was XLA's thread pool deadlocking (see :mod:`fcsjax.montecarlo.programs`), which importing fcsjax
+    now avoids: a small 2-device Monte Carlo ran from a warm cache in 38 s against 85 s cold (2026-12-21,
+    beside a test run).
     """
     import jax
 
     d = cache_dir()
     if d is None:
-        return None
-    if len(jax.local_devices()) > 1:
-        print(f"{PROG}: note: compilation cache off with {len(jax.local_devices())} devices", file=sys.stderr)
         return None
     try:
         Path(d).mkdir(parents=True, exist_ok=True)

@@ -27,11 +27,12 @@ Beyond one machine: start the same command on every host with JAX's multi-host r
 first (``jax.distributed.initialize(coordinator_address="host0:1234", num_processes=P, process_id=i)``,
 or without arguments under SLURM / Cloud TPU, where JAX finds them itself), e.g. ``python -c "import
 jax; jax.distributed.initialize(); from fcsjax.cli import main; main()" montecarlo ...`` on each host.
-``jax.devices()`` then lists every device of every host, the mesh spans them all, each chunk's
-sample axis is spread over all of them (every process draws the same samples from the seed, and
-each device gets its rows), results are gathered with
-``multihost_utils.process_allgather`` and only process 0 writes files (``DIR`` on a shared file
-system). This path is written for JAX's runtime but has been tested on one host only (2 host devices).
+On CPUs, set ``jax.config.update("jax_cpu_collectives_implementation", "gloo")`` first.
+``jax.devices()`` then lists every device of every host, and each chunk is one SPMD program over
+all of them (every process draws the same samples from the seed, and each device gets its rows);
+results are gathered with ``multihost_utils.process_allgather`` and only process 0 writes files
+(``DIR`` on a shared file system). Tested with two ``jax.distributed`` processes on one machine
+(``tests/test_montecarlo.py``, slow) and with two CPU host devices in one process.
 
 The room: :mod:`~fcsjax.montecarlo.spec` (the tolerance file), :mod:`~fcsjax.montecarlo.sampling`,
 :mod:`~fcsjax.montecarlo.programs` (the vmapped, sharded device programs),

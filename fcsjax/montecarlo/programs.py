@@ -3,12 +3,18 @@ the samples (and the frequencies of a sweep) and sharded over every JAX device, 
 the static force fight at the trim.
 
 A chunk's parameter trees are stacked along a sample axis and put on the devices as global arrays
-sharded along it (``NamedSharding(Mesh(jax.devices(), ("samples",)), PartitionSpec("samples"))``);
-each device then runs a jitted ``vmap`` of the loop over its own rows, dispatched asynchronously so
-that accelerators run at once, and the results are reassembled into arrays of the same sharding
-(:func:`_on_every_device`: ``shard_map``/``pmap`` break lineax inside the trim). The CPU's host
-devices run their shares one after another: with jax 0.10.2 two of these programs in flight at once
-on host devices hung from the second chunk on, and so did a plain ``jit`` of the sharded batch.
+sharded along it (``NamedSharding(Mesh(jax.devices(), ("samples",)), PartitionSpec("samples"))``).
+Each program is one SPMD program over that mesh: a ``jit`` of the ``vmap`` of the loop, which XLA
+partitions so that every device runs the loop on its own rows, all at once; its results are sharded
+the same way. Across processes (``jax.distributed``) the mesh spans every process's devices and the
+results are gathered with ``multihost_utils.process_allgather``.
+
+The CPU's host devices (``XLA_FLAGS=--xla_force_host_platform_device_count=N``) run their shares on
+XLA's intra-op thread pool, one thread per device. jaxlib's batched LAPACK kernels (the SVD of the
+trim's least-squares Newton step) split their batch over that same pool and wait for it: with no more
+threads than devices every thread waits and the run hangs (seen with jax 0.10.2 and 2 host devices on
+2 cores, in the first chunk or the second). :mod:`fcsjax` therefore gives the pool more threads than devices
+when host devices are asked for (``NPROC``, read by XLA when it starts; see ``fcsjax/__init__.py``).
 
 A sample whose parameters break their physical bounds (:func:`fcsjax.physics.params.valid`) is run
 with the nominal values instead (so it cannot stall the batch) and flagged.
@@ -18,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fcsjax.montecarlo.spec import T_STEP, Scenario, Spec
+from fcsjax.montecarlo.spec import T_STEP, MonteCarloError, Scenario, Spec
 from fcsjax.physics import params as params_tree
 
 # Samples per device and chunk (see "Memory per chunk" in docs/montecarlo.md): on 2 CPU cores 64 ran at 0.041 s per
@@ -105,7 +111,7 @@ def metrics(out, result, trim_ok, steps):
 
 
 def _chunk_local(loop, batch, nominal, inputs, n, config, kind, duration):
-    """One device's share of a chunk: the loop vmapped over the rows of ``batch`` (a parameter tree)."""
+    """A chunk: the loop vmapped over the rows of ``batch`` (a parameter tree)."""
     import jax
     import jax.numpy as jnp
 
@@ -141,7 +147,7 @@ def _chunk_local(loop, batch, nominal, inputs, n, config, kind, duration):
 
 
 def _grad_local(loop, batch, nominal, inputs, t0):
-    """One device's share: the static force fight at the trim and its gradient w.r.t. every parameter.
+    """The static force fight at the trim and its gradient w.r.t. every parameter.
     An out-of-bounds sample is differentiated at the nominal values instead (as the chunk runs it) and
     flagged: a singular trim there would stop the whole batch's linear solves."""
     import jax
@@ -172,7 +178,7 @@ def figure_value(m: dict, figure: tuple[str, bool]):
 
 
 def _jacobian_local(loop, x, nominal, inputs, n, config, targets, figure):
-    """One device's share: a figure of the closed-loop run and its gradient with respect to the sampled
+    """A figure of the closed-loop run and its gradient with respect to the sampled
     variables (rows of ``x``; variable ``j`` sets the paths ``targets[j]``), by forward mode (``jacfwd``
     through the stepping loop). A sample out of its bounds runs the nominal values and is flagged."""
     import jax
@@ -205,7 +211,9 @@ _PROGRAMS: dict = {}
 
 
 def program(name: str, loop, n=None, config=None, kind=None, duration=None, targets=None, figure=None):
-    """The jitted per-device program ``name`` ("chunk", "gradients" or "jacobian"), kept per key."""
+    """The jitted SPMD program ``name`` ("chunk", "gradients" or "jacobian"), kept per key: called on
+    arrays sharded along the samples (:func:`_shard`), it runs every device's rows at once, and its
+    results are sharded the same way."""
     jax = _jax()
     key = (name, loop, n, config, kind, duration, targets, figure)
     if key not in _PROGRAMS:
@@ -218,44 +226,27 @@ def program(name: str, loop, n=None, config=None, kind=None, duration=None, targ
         else:
             def local(batch, nominal, inputs, t0):
                 return _grad_local(loop, batch, nominal, inputs, t0)
-        _PROGRAMS[key] = jax.jit(local)
+        _PROGRAMS[key] = jax.jit(local, out_shardings=_sharding())
     return _PROGRAMS[key]
 
 
-def _on_every_device(fn, batch, *replicated):
-    """``fn`` on each device's rows of ``batch`` (a tree of arrays sharded along the samples by
-    :func:`_sharding`), the replicated arguments copied to that device; the results reassembled into
-    arrays with the same sharding.
+def check_host_threads() -> None:
+    """Refuse, with the remedy, to run several CPU host devices on a thread pool that would hang (see
+    the module's docstring): XLA's pool has ``NPROC`` threads, else one per core, and needs more than
+    there are host devices."""
+    import os
 
-    Each device's call is dispatched asynchronously, so that accelerators run concurrently, and none
-    talks to another inside the solver's loop. (A plain ``jit`` of the sharded batch puts a
-    cross-device reduction of the loop predicate into every iteration of the solver's loop, and on
-    the CPU's host devices it hung; ``shard_map`` / ``pmap`` break lineax's linear solves inside the
-    trim.) The CPU's host devices run one after another (see the module's docstring). One compile per
-    device kind and placement: on n identical devices the program is compiled n times.
-    """
-    jax = _jax()
-    sharding = _sharding()
-    leaves, treedef = jax.tree.flatten(batch)
-    rows = leaves[0].shape[0]
-    by_device = [{s.device: s.data for s in leaf.addressable_shards} for leaf in leaves]
-    devices_here = sorted(by_device[0], key=lambda d: d.id)
-    outs = {}
-    for d in devices_here:
-        sub = jax.tree.unflatten(treedef, [m[d] for m in by_device])
-        rep = jax.device_put(replicated, d)
-        outs[d] = fn(sub, *rep)
-        if d.platform == "cpu" and len(devices_here) > 1:
-            # The CPU's host devices run one at a time: two of these programs in flight at once on
-            # XLA's host devices hung (jax 0.10.2, from the second chunk of 32 per device on), as did one SPMD program.
-            jax.block_until_ready(outs[d])
-    first = outs[devices_here[0]]
-    out_leaves = [jax.tree.leaves(outs[d]) for d in devices_here]
-    assembled = []
-    for j, leaf in enumerate(jax.tree.leaves(first)):
-        shape = (rows,) + tuple(leaf.shape[1:])
-        assembled.append(jax.make_array_from_single_device_arrays(shape, sharding, [o[j] for o in out_leaves]))
-    return jax.tree.unflatten(jax.tree.structure(first), assembled)
+    n = sum(d.platform == "cpu" for d in _jax().local_devices())
+    if n < 2:
+        return
+    try:
+        threads = int(os.environ.get("NPROC", ""))
+    except ValueError:
+        threads = os.cpu_count() or 1
+    if threads <= n:
+        raise MonteCarloError(f"{n} CPU host devices need more than {n} threads in XLA's pool, which has {threads}: "
+                              f"set NPROC={(os.cpu_count() or 1) + n} in the environment, or import fcsjax before "
+                              "JAX starts (it sets NPROC), or run one host device")
 
 
 def batch_params(spec: Spec, values: np.ndarray):
@@ -316,9 +307,10 @@ def figure_jacobian(spec: Spec, scenario: Scenario, values: np.ndarray, figure: 
     inputs = params_tree.as_arrays(scenario_inputs(scenario, spec.nominal))
     n = samples(loop, scenario.duration)
     targets = tuple(v.targets for v in spec.variables)
+    check_host_threads()
     jac = program("jacobian", loop, n, solver_config(), scenario.name, scenario.duration, targets, figure)
     x = _shard(np.asarray(values, dtype=float))
-    f, g, ok = _on_every_device(jac, x, nominal, inputs)
+    f, g, ok = jac(x, nominal, inputs)
     return {"figure": _gather(f), "gradient": _gather(g), "ok": _gather(ok)}
 
 
@@ -334,16 +326,17 @@ def simulate_chunk(spec: Spec, scenario: Scenario, values: np.ndarray, *, gradie
     inputs = params_tree.as_arrays(scenario_inputs(scenario, spec.nominal))
     n = samples(loop, scenario.duration)
     batch = jax.tree.map(_shard, batch_params(spec, np.asarray(values, dtype=float)))
+    check_host_threads()
     chunk = program("chunk", loop, n, solver_config(), scenario.name, scenario.duration)
-    m, flags, extra = _on_every_device(chunk, batch, nominal, inputs)
+    m, flags, extra = chunk(batch, nominal, inputs)
     res = {"metrics": {k: _gather(v) for k, v in m.items()}, "flags": {k: _gather(v) for k, v in flags.items()},
            "extra": {k: _gather(v) for k, v in extra.items()}}
     if gradients:
         # The static force fight at the trim of a zero command, where every scenario starts (the trim
         # at a scenario's final command is not used: from its zero-angle guess the trim's Newton does
         # not converge at a 15 deg command).
-        ff, ok, g = _on_every_device(program("gradients", loop), batch, nominal,
-                                     params_tree.as_arrays(ClosedLoopInputs()), jnp.asarray(0.0, dtype=float))
+        ff, ok, g = program("gradients", loop)(batch, nominal, params_tree.as_arrays(ClosedLoopInputs()),
+                                               jnp.asarray(0.0, dtype=float))
         g = jax.tree.map(_gather, g)
         grad = np.stack([sum(np.asarray(params_tree.get(g, t)) for t in v.targets) for v in spec.variables], axis=1)
         res["gradient"] = dict(static_force_fight_N=_gather(ff), ok=_gather(ok), grad=grad)

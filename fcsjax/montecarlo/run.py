@@ -23,7 +23,7 @@ import numpy as np
 
 from fcsjax.analysis import fatigue
 from fcsjax.files import output
-from fcsjax.montecarlo.programs import default_chunk_size, simulate_chunk
+from fcsjax.montecarlo.programs import check_host_threads, default_chunk_size, simulate_chunk
 from fcsjax.montecarlo.results import METRICS, summarise
 from fcsjax.montecarlo.sampling import sample
 from fcsjax.montecarlo.spec import MonteCarloError, Scenario, Spec
@@ -154,6 +154,7 @@ def run_montecarlo(spec: Spec, n: int, scenario: str, out: str | Path | None = N
     values = np.asarray(values, dtype=float)
     if values.shape != (n, len(spec.variables)):
         raise MonteCarloError(f"values: expected shape {(n, len(spec.variables))}, got {values.shape}")
+    check_host_threads()
     nd = len(jax.devices())
     chunk_size = default_chunk_size(sc, nd) if chunk_size is None else int(chunk_size)
     if chunk_size < 1 or chunk_size % nd:
