@@ -425,6 +425,39 @@ def test_sharded_over_two_host_devices_equals_unsharded(tmp_path):
     np.testing.assert_allclose(sharded["grad"], ref["merged"]["grad"], rtol=1e-8, atol=1e-3)
 
 
+def test_host_devices_get_a_thread_pool_that_cannot_hang():
+    """Two CPU host devices on a pool of one thread per core hang inside jaxlib's batched SVD
+    (fcsjax.montecarlo.programs): importing fcsjax first sets NPROC to cores + devices, and where JAX
+    started before fcsjax could, the Monte Carlo refuses with the remedy instead of hanging. Both are
+    checked in fresh processes, without compiling anything."""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    env.pop("NPROC", None)
+    first = ("import os, fcsjax, jax\n"
+             "from fcsjax.montecarlo.programs import check_host_threads\n"
+             "assert len(jax.devices()) == 2\n"
+             "check_host_threads()\n"
+             "print(os.environ['NPROC'], os.cpu_count())\n")
+    p = subprocess.run([sys.executable, "-c", first], env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    nproc, cores = map(int, p.stdout.split())
+    assert nproc == cores + 2
+    # as many host devices as cores (at least 2), so that one thread per core is too few anywhere
+    n = max(2, os.cpu_count() or 1)
+    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={n}"
+    late = ("import jax\n"
+            f"assert len(jax.devices()) == {n}\n"
+            "import os, fcsjax\n"
+            "from fcsjax import montecarlo as mc\n"
+            "assert 'NPROC' not in os.environ\n"
+            "try:\n"
+            f"    mc.run_montecarlo(mc.loads(mc.DEFAULT_TOLERANCES_TOML), {n}, 'step', chunk_size={n}, progress=None)\n"
+            "except mc.MonteCarloError as e:\n"
+            "    print(e)\n")
+    p = subprocess.run([sys.executable, "-c", late], env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert f"{n} CPU host devices need more than {n} threads" in p.stdout and "set NPROC=" in p.stdout
+
+
 _DISTRIBUTED = r"""
 import sys
 import numpy as np
