@@ -20,8 +20,9 @@ built-in tolerances (no output folder, no gradients: the force-fight statistics 
 
 ``--host-devices 1,2`` runs the same section once per count in a fresh process with that many CPU host
 devices (``XLA_FLAGS=--xla_force_host_platform_device_count=K``, the default chunk of 64 samples per
-device, so one SPMD program runs every device's 64 at once) and writes ``mc1000_s_host_devices_K``
-and ``mc_compile_s_host_devices_K`` for each, and ``mc_host_devices_ratio``: the last count's
+device, so one SPMD program runs every device's 64 at once) and writes ``mc1000_s_host_devices_K``,
+``mc_compile_s_host_devices_K``, ``mc_per_sample_s_host_devices_K`` and
+``mc_force_fight_peak_p99_N_host_devices_K`` for each, and ``mc_host_devices_ratio``: the last count's
 ``mc1000_s`` over the first's (the issue asks two host devices for at most 0.65x one).
 """
 
