@@ -24,10 +24,12 @@ def _host_device_threads(environ=_os.environ) -> None:
 
     With ``--xla_force_host_platform_device_count=N`` (or ``JAX_NUM_CPU_DEVICES=N``) an SPMD program
     runs each device's share on a thread of XLA's intra-op pool, whose size is the core count unless
-    ``NPROC`` says otherwise. jaxlib's batched LAPACK kernels (the trim's SVD) split their batch over
-    the same pool and block until it is done: with N devices on N cores every thread blocks and the
-    program hangs (jax 0.10.2, 2 host devices on 2 cores). ``NPROC`` = cores + N leaves threads free;
-    the extra threads mostly wait. It takes effect only if set before JAX starts its CPU backend
+    ``NPROC`` says otherwise. jaxlib's batched LAPACK kernels split their batch over the same pool and
+    block until it is done: with N devices on N cores every thread blocked in the trim's SVD and the
+    program hung (jax 0.10.2, 2 host devices on 2 cores). The trim no longer uses an SVD
+    (:mod:`fcsjax.solve.newton`); the batched LU the solver uses may share the pattern, so this stays.
+    ``NPROC`` = cores + N leaves threads free; the extra threads mostly wait. It takes effect only if set
+    before JAX starts its CPU backend
     (importing fcsjax first does that), and a value the user set is kept.
     """
     m = _re.search(r"--xla_force_host_platform_device_count=(\d+)", environ.get("XLA_FLAGS", ""))

@@ -426,7 +426,7 @@ def test_sharded_over_two_host_devices_equals_unsharded(tmp_path):
 
 
 def test_host_devices_get_a_thread_pool_that_cannot_hang():
-    """Two CPU host devices on a pool of one thread per core hang inside jaxlib's batched SVD
+    """Two CPU host devices on a pool of one thread per core hung inside jaxlib's batched LAPACK kernels
     (fcsjax.montecarlo.programs): importing fcsjax first sets NPROC to cores + devices, and where JAX
     started before fcsjax could, the Monte Carlo refuses with the remedy instead of hanging. Both are
     checked in fresh processes, without compiling anything."""

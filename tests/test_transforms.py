@@ -166,7 +166,7 @@ def test_no_recompilation_for_new_values(singles):
 
 
 def test_equilibrium_gradient_matches_finite_difference():
-    """Implicit differentiation through the equilibrium's Newton solve (optimistix): d x_p, d p_a w.r.t.
+    """Implicit differentiation through the equilibrium's Newton solve (lax.custom_root): d x_p, d p_a w.r.t.
     actuator 1's null bias and supply pressure, against central differences. Cheap to compile, so it
     runs in a few seconds; the full trajectory gradient is below."""
     system = ActiveActive()

@@ -19,11 +19,11 @@ import itertools
 import math
 
 import diffrax
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fcsjax.files.cache import jit
 from fcsjax.analysis.response import step_metrics
 from fcsjax.physics import units
 from fcsjax.physics.params import Params, as_arrays, replace, stack
@@ -71,7 +71,7 @@ def rig_params(beta: float, air: float, supply: float, base: RigParams | None = 
     return _fluid_and_supply(RigParams() if base is None else base, "actuator", beta, air, supply)
 
 
-@eqx.filter_jit
+@jit
 def _closed_batch(loop, batch, inputs, n, config):
     def one(p):
         _, _, out, result, steps, trim_ok = loop.run(p, inputs, n, config)
@@ -80,7 +80,7 @@ def _closed_batch(loop, batch, inputs, n, config):
     return jax.vmap(one)(batch)
 
 
-@eqx.filter_jit
+@jit
 def _sweep_batch(batch, inputs, ts, config):
     return jax.vmap(lambda p: simulate_arrays(Rig(), p, inputs, ts, None, config))(batch)
 

@@ -1,5 +1,5 @@
-"""The process set-up of the commands: JAX's persistent compilation cache, and error checks traced so
-that their programs can be cached.
+"""How fcsjax compiles: the XLA options of its programs (:func:`jit`), JAX's persistent compilation
+cache, and error checks traced so that the commands' programs can be cached.
 
 Compiled code is kept in ``$FCSJAX_CACHE_DIR`` or ``~/.cache/fcsjax/jax`` (an empty
 ``FCSJAX_CACHE_DIR=`` turns it off), so that running the same structure again does not compile again.
@@ -8,11 +8,77 @@ Compiled code is kept in ``$FCSJAX_CACHE_DIR`` or ``~/.cache/fcsjax/jax`` (an em
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import sys
 from pathlib import Path
 
 PROG = "fcsjax"
+
+# XLA's options for fcsjax's forward programs (simulate, the closed loop, the Monte Carlo's chunk).
+# "xla_cpu_use_fusion_emitters": False has XLA's CPU backend emit its fused loops with the older
+# elemental emitters instead of the MLIR fusion emitters. Measured (2026-12-21, same process, same
+# lowered program, min of interleaved runs): the paper's closed loop compiled in 7.8-8.7 s against
+# 13.9-15.1 s, running 362.8 against 361.4 ms; the peer benchmark's rig forward run in 7.9-9.1 s against
+# 11.3-13.3 s, running 54.1 against 52.4 ms; results equal to 2e-14 rad and 4e-10 m. Not used for the
+# derivative programs (the fits, the test design, multiple shooting): the rig's 3-column Jacobian
+# compiled in 15.4 against 18.6 s but ran 132.2 against 121.1 ms, and the example fit took as long in
+# all (123.1 against 122.4 s). It names a CPU option; other backends ignore it.
+COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
+_options = None
+
+
+def compiler_options() -> dict:
+    """:data:`COMPILER_OPTIONS`, or ``{}`` where this jaxlib does not know one of them (checked once, by
+    compiling a trivial program: an unknown option is an error at compile time)."""
+    global _options
+    if _options is None:
+        import jax
+        import jax.numpy as jnp
+
+        try:
+            jax.jit(lambda: jnp.zeros(())).lower().compile(compiler_options=COMPILER_OPTIONS)
+            _options = dict(COMPILER_OPTIONS)
+        except Exception:  # noqa: BLE001  (jaxlib raises its own runtime error for an unknown option)
+            _options = {}
+    return _options
+
+
+def jit(fun=None, **jitkwargs):
+    """``equinox.filter_jit(fun, **jitkwargs)``, compiled with :func:`compiler_options` where it is the
+    outermost program; a decorator too.
+
+    JAX accepts compiler options only on a top-level ``jit``, so a call with traced arguments (inside
+    another ``jit``, ``vmap`` or ``grad``) goes to the plain ``filter_jit`` and is traced into its caller
+    as usual; so does a call that JAX refuses for being nested although no argument is traced. The
+    options are looked up at the first call, not at import, so that importing fcsjax starts no JAX
+    backend (``fcsjax._host_device_threads`` must run first)."""
+    if fun is None:
+        return functools.partial(jit, **jitkwargs)
+    import equinox as eqx
+
+    plain = eqx.filter_jit(fun, **jitkwargs)
+    top = None
+
+    @functools.wraps(fun)
+    def call(*args, **kwargs):
+        nonlocal top
+        import jax
+
+        if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((args, kwargs))):
+            return plain(*args, **kwargs)
+        if top is None:
+            options = compiler_options()
+            top = eqx.filter_jit(fun, compiler_options=options, **jitkwargs) if options else plain
+        try:
+            return top(*args, **kwargs)
+        except ValueError as e:
+            if "compiler_options" not in str(e):
+                raise
+            return plain(*args, **kwargs)
+
+    return call
 
 
 def cache_dir() -> str | None:

@@ -10,11 +10,13 @@ the same way. Across processes (``jax.distributed``) the mesh spans every proces
 results are gathered with ``multihost_utils.process_allgather``.
 
 The CPU's host devices (``XLA_FLAGS=--xla_force_host_platform_device_count=N``) run their shares on
-XLA's intra-op thread pool, one thread per device. jaxlib's batched LAPACK kernels (the SVD of the
-trim's least-squares Newton step) split their batch over that same pool and wait for it: with no more
-threads than devices every thread waits and the run hangs (seen with jax 0.10.2 and 2 host devices on
-2 cores, in the first chunk or the second). :mod:`fcsjax` therefore gives the pool more threads than devices
-when host devices are asked for (``NPROC``, read by XLA when it starts; see ``fcsjax/__init__.py``).
+XLA's intra-op thread pool, one thread per device. jaxlib's batched SVD (the trim's least-squares
+Newton step until 2026-12-21) split its batch over that same pool and waited for it: with no more
+threads than devices every thread waited and the run hung (jax 0.10.2, 2 host devices on 2 cores, in
+the first chunk or the second). The trim now solves its steps by LU (:mod:`fcsjax.solve.newton`), but
+jaxlib's other batched LAPACK kernels (the solver's LU) may share the pattern, so :mod:`fcsjax` still
+gives the pool more threads than devices when host devices are asked for (``NPROC``, read by XLA when
+it starts; see ``fcsjax/__init__.py``).
 
 A sample whose parameters break their physical bounds (:func:`fcsjax.physics.params.valid`) is run
 with the nominal values instead (so it cannot stall the batch) and flagged.
@@ -24,6 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from fcsjax.files.cache import compiler_options
 from fcsjax.montecarlo.spec import T_STEP, MonteCarloError, Scenario, Spec
 from fcsjax.physics import params as params_tree
 
@@ -226,7 +229,10 @@ def program(name: str, loop, n=None, config=None, kind=None, duration=None, targ
         else:
             def local(batch, nominal, inputs, t0):
                 return _grad_local(loop, batch, nominal, inputs, t0)
-        _PROGRAMS[key] = jax.jit(local, out_shardings=_sharding())
+        # fcsjax's XLA options for the chunk (the closed loop: compiled in about half the time, running
+        # as fast; fcsjax.files.cache); the derivative programs keep XLA's defaults (unmeasured).
+        options = compiler_options() if name == "chunk" else {}
+        _PROGRAMS[key] = jax.jit(local, out_shardings=_sharding(), compiler_options=options)
     return _PROGRAMS[key]
 
 

@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fcsjax.files.cache import jit
 from fcsjax import analysis
 from fcsjax.files.output import check_output_folder, output_folder, write_json
 from fcsjax.physics import units
@@ -106,7 +107,7 @@ def step_case(params: Params, angle_deg: float, load_fraction: float = 0.0, *, l
 # --------------------------------------------------------------------------------------------------
 
 
-@eqx.filter_jit
+@jit
 def _sweep(loop, params, inputs, n, config):
     def one(inp):
         ts, _, outputs, result, steps, ok = loop.run(params, inp, n, config)

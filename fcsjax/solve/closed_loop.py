@@ -27,13 +27,13 @@ import equinox as eqx
 import equinox.internal  # noqa: F401  (eqx.internal.while_loop)
 import jax
 import jax.numpy as jnp
-import lineax as lx
-import optimistix as optx
 from jax.flatten_util import ravel_pytree
 
+from fcsjax.files.cache import jit
 from fcsjax.physics import fcc
 from fcsjax.physics.params import Params, as_arrays, stack
 from fcsjax.physics.signals import Constant, Failures, Signal
+from fcsjax.solve import newton
 from fcsjax.solve.simulate import SolverConfig, Trajectory, scaled_field, step_controller
 from fcsjax.physics.system import ActiveActive, PlantInputs, Rig, RigInputs, State
 
@@ -170,7 +170,7 @@ class ClosedLoop(eqx.Module):
         z0, unravel = ravel_pytree(jax.tree.map(jnp.divide, guess, scale))
         field = scaled_field(held)
 
-        def residual(w, _):
+        def residual(w):
             z, u = w[:-n], w[-n:] * rated
             y = unravel(z)
             dz = ravel_pytree(field(t0, y, (params, self.held_inputs(inputs, u), scale)))[0]
@@ -178,11 +178,9 @@ class ClosedLoop(eqx.Module):
             closing = jnp.where(lanes.ki > 0, error / scale.lvdt, (u - lanes.kp * error) / rated)
             return jnp.concatenate([dz, closing])
 
-        newton = optx.Newton(rtol=1e-9, atol=1e-9, linear_solver=lx.AutoLinearSolver(well_posed=False))
         w0 = jnp.concatenate([z0, jnp.zeros(n)])
-        sol = optx.root_find(residual, newton, w0, None, max_steps=60, throw=False)
-        ok = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.value))
-        w = jnp.where(ok, sol.value, w0)
+        w, ok = newton.root(residual, w0, rtol=1e-9, atol=1e-9, max_steps=60)
+        w = jnp.where(ok, w, w0)
         y = jax.tree.map(jnp.multiply, unravel(w[:-n]), scale)
         u = w[-n:] * rated
         error = x_cmd - y.lvdt
@@ -345,7 +343,7 @@ def rig_loop(sample_rate: float = 1000.0, plant: Rig | None = None) -> ClosedLoo
     return ClosedLoop(sample_rate=sample_rate, held=HeldPlant(Rig() if plant is None else plant))
 
 
-@eqx.filter_jit
+@jit
 def _simulate_closed(loop, params, inputs, n, config, start):
     ts, states, outputs, result, steps, ok = loop.run(params, inputs, n, config, start)
     return Trajectory(ts=ts, states=states, outputs=outputs, result=result, num_steps=steps, equilibrium_ok=ok)

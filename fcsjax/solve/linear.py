@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
+from fcsjax.files.cache import jit
 from fcsjax.physics import fcc
 from fcsjax.solve.closed_loop import ClosedLoop, ClosedLoopInputs, held_inputs
 from fcsjax.physics.params import as_arrays
@@ -106,7 +107,7 @@ def zoh(a, b, period):
     return e[:n, :n], e[:n, n:]
 
 
-@eqx.filter_jit
+@jit
 def _matrices(loop: ClosedLoop, params, inputs: ClosedLoopInputs, t0):
     y0, lane0, ok = loop.trim(params, inputs, t0)
     held = loop.held

@@ -18,16 +18,18 @@ state, step bound and step-size controller, ending a step on every sample instan
 
 from __future__ import annotations
 
+import functools
+
 import diffrax
 import equinox as eqx
 import jax
 import numpy as np
 import jax.numpy as jnp
-import lineax as lx
-import optimistix as optx
 from jax.flatten_util import ravel_pytree
 
+from fcsjax.files.cache import jit
 from fcsjax.physics.params import as_arrays
+from fcsjax.solve import newton
 from fcsjax.solve.rosenbrock import Rodas3, Ros34pw2
 from fcsjax.physics.signals import max_step
 from fcsjax.physics.system import ActiveActive
@@ -145,8 +147,15 @@ def _paths(tree) -> list[str]:
 
 def scaled_field(system):
     """The vector field of ``system`` on the O(1)-scaled state, as diffrax calls it:
-    ``f(t, z, (params, inputs, scale))`` with ``z = y / scale`` (``scale``: the system's reference values)."""
+    ``f(t, z, (params, inputs, scale))`` with ``z = y / scale`` (``scale``: the system's reference values).
 
+    ``f`` is a ``jit`` inlined into its caller: within one trace it is traced once, and every further call
+    (each solver stage, the Jacobian's ``jacfwd``, a Newton iteration) reuses that jaxpr and JAX's cached
+    transformations of it instead of running the model's Python again. Measured on the peer benchmark's
+    rig forward run: tracing and lowering 12.9-13.8 s before, 5.6-7.5 s after (the field had been traced 44
+    times); the compiled program is the same (inlined: XLA sees no call)."""
+
+    @functools.partial(jax.jit, inline=True)
     def f(t, z, args):
         params, inputs, scale = args
         y = jax.tree.map(jnp.multiply, z, scale)
@@ -172,15 +181,13 @@ def equilibrium(system, params, inputs, t0=0.0, guess=None):
     y_guess = system.guess(t0, params, inputs) if guess is None else guess
     z_guess = jax.tree.map(jnp.divide, y_guess, scale)
     field = scaled_field(system)
-    # A least-squares linear solve: a free load (no spring) leaves one direction neutral, and a plain
-    # LU would stall on the singular Jacobian there.
-    newton = optx.Newton(rtol=1e-10, atol=1e-10, linear_solver=lx.AutoLinearSolver(well_posed=False))
-    sol = optx.root_find(lambda z, a: field(t0, z, a), newton,
-                         z_guess, (params, inputs, scale), max_steps=60, throw=False)
-    ok = sol.result == optx.RESULTS.successful
-    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(sol.value)]))
-    ok = ok & finite
-    z = jax.tree.map(lambda a, b: jnp.where(ok, a, b), sol.value, z_guess)
+    z0, unravel = ravel_pytree(z_guess)
+    args = (params, inputs, scale)
+    # Least-squares Newton steps: a free load (no spring) leaves one direction neutral, and a plain
+    # Newton step would stall on the singular Jacobian there.
+    z, ok = newton.root(lambda v: ravel_pytree(field(t0, unravel(v), args))[0], z0, rtol=1e-10, atol=1e-10,
+                        max_steps=60)
+    z = unravel(jnp.where(ok, z, z0))
     return jax.tree.map(jnp.multiply, z, scale), ok
 
 
@@ -228,7 +235,7 @@ def solve_segment(system, params, inputs, y0, t0, t1, saveat, config: SolverConf
     return eqx.tree_at(lambda s: s.ys, sol, ys, is_leaf=lambda x: x is None)
 
 
-@eqx.filter_jit
+@jit
 def simulate_arrays(system, params, inputs, ts, y0, config):
     """:func:`simulate` compiled, for callers that already hold arrays (``params`` and ``inputs`` as
     :func:`fcsjax.physics.params.as_arrays` makes them, ``ts`` an array; ``y0`` None for the equilibrium):
