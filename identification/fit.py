@@ -472,7 +472,9 @@ def levenberg_marquardt(value_jac, u0, max_iterations, rtol, gtol, progress, *, 
                         stop=None):
     """Levenberg-Marquardt on the exact Jacobian (Marquardt's diagonal scaling; the damping halves on
     success and grows 4x on failure). Each trial point is evaluated with its Jacobian, which an
-    accepted step then reuses (one compiled function instead of two). Returns ``(u, history, stopped, t0)``;
+    accepted step then reuses (one compiled function instead of two). It stops when an accepted step
+    improves the cost by less than ``max(rtol * cost, COST_ATOL)``, or when a step fails whose
+    Gauss-Newton decrease was already less than that. Returns ``(u, history, stopped, t0)``;
     ``state`` (a :class:`FitState`) follows the accepted points, ``stop`` (an Event) ends it as Ctrl-C does."""
     t0 = time.perf_counter()
     u, history, lam, stopped = u0, [] if state is None else state.history, 1e-3, f"{max_iterations} iterations"
@@ -502,6 +504,7 @@ def levenberg_marquardt(value_jac, u0, max_iterations, rtol, gtol, progress, *, 
             h = jac.T @ jac
             d = np.diag(h).copy()
             d[d <= 0] = 1.0
+            at_minimum = False
             for _ in range(12):
                 step = -np.linalg.solve(h + lam * np.diag(d), g)
                 # At most MAX_U_STEP in any transformed parameter per step: a longer one can carry a
@@ -514,9 +517,20 @@ def levenberg_marquardt(value_jac, u0, max_iterations, rtol, gtol, progress, *, 
                 if c < value:
                     lam = max(lam / 2.0, 1e-9)
                     break
+                # A failed step whose Gauss-Newton decrease was already below what counts as progress
+                # (the test on an accepted step's improvement, below): more damping only shortens it, so
+                # stop here. Without this, at a minimum to the solver's accuracy every trial was
+                # evaluated until the damping had grown 4^12 times (the example fit once spent 12
+                # evaluations there).
+                if -float(g @ step + 0.5 * step @ h @ step) < max(rtol * value, COST_ATOL):
+                    at_minimum = True
+                    break
                 lam *= 4.0
             else:
                 stopped = "no step lowers the cost (at a minimum to the solver's accuracy)"
+                break
+            if at_minimum:
+                stopped = "no step lowers the cost, nor could one by the model (at a minimum to the solver's accuracy)"
                 break
             improvement = value - c
             u, r, jac, value = trial, r_t, jac_t, c
