@@ -473,8 +473,8 @@ def levenberg_marquardt(value_jac, u0, max_iterations, rtol, gtol, progress, *, 
     """Levenberg-Marquardt on the exact Jacobian (Marquardt's diagonal scaling; the damping halves on
     success and grows 4x on failure). Each trial point is evaluated with its Jacobian, which an
     accepted step then reuses (one compiled function instead of two). It stops when an accepted step
-    improves the cost by less than ``max(rtol * cost, COST_ATOL)``, or when a step fails whose
-    Gauss-Newton decrease was already less than that. Returns ``(u, history, stopped, t0)``;
+    improves the cost by less than ``max(rtol * cost, COST_ATOL)``, or when a step fails where the
+    undamped Gauss-Newton step's model decrease is less than that. Returns ``(u, history, stopped, t0)``;
     ``state`` (a :class:`FitState`) follows the accepted points, ``stop`` (an Event) ends it as Ctrl-C does."""
     t0 = time.perf_counter()
     u, history, lam, stopped = u0, [] if state is None else state.history, 1e-3, f"{max_iterations} iterations"
@@ -517,12 +517,15 @@ def levenberg_marquardt(value_jac, u0, max_iterations, rtol, gtol, progress, *, 
                 if c < value:
                     lam = max(lam / 2.0, 1e-9)
                     break
-                # A failed step whose Gauss-Newton decrease was already below what counts as progress
-                # (the test on an accepted step's improvement, below): more damping only shortens it, so
-                # stop here. Without this, at a minimum to the solver's accuracy every trial was
-                # evaluated until the damping had grown 4^12 times (the example fit once spent 12
-                # evaluations there).
-                if -float(g @ step + 0.5 * step @ h @ step) < max(rtol * value, COST_ATOL):
+                # A failed step where even the undamped Gauss-Newton step's model decrease is below what
+                # counts as progress (the test on an accepted step's improvement, below): no damping
+                # can help, so stop here. Without this, at a minimum to the solver's accuracy every
+                # trial was evaluated until the damping had grown 4^12 times (the example fit once
+                # spent 12 evaluations there). (The damped step's own model decrease is no measure: a
+                # heavily damped step is short anywhere, and stopping on it ended a fit far from its
+                # minimum.)
+                full = -np.linalg.lstsq(h, g, rcond=None)[0]
+                if -float(g @ full + 0.5 * full @ h @ full) < max(rtol * value, COST_ATOL):
                     at_minimum = True
                     break
                 lam *= 4.0
