@@ -21,7 +21,8 @@ residual on the O(1)-scaled state. :func:`root` finds it by Newton's method:
 
 Why not optimistix's Newton with lineax's least-squares solver, as before: that solver is an SVD, whose
 batched LAPACK kernel waits on XLA's CPU thread pool and hung two host devices (docs/montecarlo.md,
-Devices), and its machinery was the larger half of the equilibrium's compiled program.
+Devices), and its machinery was about a third of the equilibrium's compiled program (21.4k lines of
+optimised HLO, against 4.9k for the field and 9.4k for its Jacobian alone).
 """
 
 from __future__ import annotations

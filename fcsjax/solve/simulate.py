@@ -152,8 +152,9 @@ def scaled_field(system):
     ``f`` is a ``jit`` inlined into its caller: within one trace it is traced once, and every further call
     (each solver stage, the Jacobian's ``jacfwd``, a Newton iteration) reuses that jaxpr and JAX's cached
     transformations of it instead of running the model's Python again. Measured on the peer benchmark's
-    rig forward run: tracing and lowering 12.9-13.8 s before, 5.6-7.5 s after (the field had been traced 44
-    times); the compiled program is the same (inlined: XLA sees no call)."""
+    rig forward run: tracing and lowering 12.9-13.8 s before, 5.6-7.9 s after (the field had been traced 44
+    times). Being inlined, it leaves XLA no call to compile; the warm run was as fast (56-58 ms either
+    way in quiet runs, 2026-12-21)."""
 
     @functools.partial(jax.jit, inline=True)
     def f(t, z, args):
