@@ -40,6 +40,8 @@ import jax.scipy.linalg as jsl
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
+from fcsjax.solve import sparsity
+
 
 class Tableau:
     """The transformed coefficients of a Rosenbrock method (plain floats, fixed at import)."""
@@ -136,13 +138,17 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
         if self.w_method:
             # W needs no tangents: the Jacobian and df/dt from one forward-mode pass (n + 1 tangents
             # of (v, t)) on values cut off from differentiation.
+            # The Jacobian by compressed forward mode: one tangent per group of structurally
+            # independent columns (15 instead of 77 on the active-active plant), the same matrix.
             t0_, v0_, args_ = jax.lax.stop_gradient((t0, v0, args))
             vt = jnp.concatenate([v0_, jnp.zeros((1,), v0.dtype)])
-            jac_vt = jax.jacfwd(lambda x: f(t0_ + x[n], x[:n], args_))(vt)
+            jac_vt = sparsity.jacfwd(lambda x, t, a: f(t + x[n], x[:n], a), vt, t0_, args_)
             jac, dfdt = self.approximate_jacobian(jac_vt[:, :n]), jac_vt[:, n]
         else:
             dfdt = jax.jvp(lambda t: f(t, v0), (t0,), (jnp.ones_like(t0),))[1]
-            jac = jax.lax.stop_gradient(self.approximate_jacobian(jax.jacfwd(lambda v: f(t0, v))(v0)))
+            t0_, v0_, args_ = jax.lax.stop_gradient((t0, v0, args))
+            jac = jax.lax.stop_gradient(self.approximate_jacobian(
+                sparsity.jacfwd(lambda v, t, a: f(t, v, a), v0_, t0_, args_)))
         lu = jsl.lu_factor(jnp.eye(n, dtype=v0.dtype) / (h * tb.gamma) - jac)
         if self.w_method:
             # W (and the df/dt column of the autonomised system's W) held fixed: the tangents are the
