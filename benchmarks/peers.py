@@ -62,6 +62,7 @@ Keys written (times in seconds, compiled/warm, median of repeats; ratios are fcs
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import json
 import os
@@ -831,8 +832,10 @@ def main(argv=None):
     rng = np.random.default_rng(0)
     S = 1.0 + 0.2 * rng.uniform(-1.0, 1.0, size=(nbatch, 3))
     U = jnp.asarray(S * u0)
+    # SolverConfig(batched=True): W factorised per coupled block, cheaper per sample under vmap.
+    config_b = dataclasses.replace(config, batched=True)
     batched = jax.jit(jax.vmap(lambda u: simulate_arrays(system, set_params(params, u), inputs, ts, None,
-                                                         config).outputs["xp_1"]))
+                                                         config_b).outputs["xp_1"]))
     t = time.perf_counter()
     xb = np.asarray(jax.block_until_ready(batched(U)))
     res["peer_batch_first_call_s"] = time.perf_counter() - t

@@ -61,6 +61,7 @@ Open-loop plant (the built-in open-loop scenario), on this machine and in one ru
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -319,7 +320,8 @@ def main(argv=None):
     one = jax.tree.map(lambda x: x[0], batch)
     from fcsjax.solve.simulate import simulate_arrays
 
-    batched = jax.jit(jax.vmap(lambda p: simulate_arrays(system, p, inputs, ts, None, config).outputs["xp_1"]))
+    config_b = dataclasses.replace(config, batched=True)  # W per coupled block: cheaper per sample under vmap
+    batched = jax.jit(jax.vmap(lambda p: simulate_arrays(system, p, inputs, ts, None, config_b).outputs["xp_1"]))
     jax.block_until_ready(batched(batch))
     single = jax.jit(lambda p: simulate_arrays(system, p, inputs, ts, None, config).outputs["xp_1"])
     jax.block_until_ready(single(one))

@@ -34,9 +34,9 @@ from __future__ import annotations
 from typing import ClassVar
 
 import diffrax
+import equinox as eqx
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
@@ -110,6 +110,11 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
     # Measured (2026-12-15): unrolled, Rodas3's forward step is ~20 % cheaper on the 30-state plant and
     # its reverse mode much cheaper; in a scan, the W-method's forward-mode Jacobian is ~15 % cheaper.
     scan_stages: ClassVar[bool]
+    # The linear solves per coupled block of W (sparsity.block_form) instead of one LU of the whole:
+    # measured per step (2026-12-22), 11 % (active-active, 76 states) to 23 % (rig, 39) cheaper per sample
+    # in a vmapped batch of 64, and 25-30 % dearer alone, where the blocks' extra operations cost more
+    # than the smaller LUs save. SolverConfig(batched=True) sets it.
+    blocks: bool = eqx.field(static=True, default=False)
 
     def order(self, terms):
         return 3
@@ -135,21 +140,31 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
             return ravel_pytree(terms.vf(t, unravel(v), args))[0]
 
         f0 = f(t0, v0)
+        t0_, v0_, args_ = jax.lax.stop_gradient((t0, v0, args))
         if self.w_method:
-            # W needs no tangents: the Jacobian and df/dt from one forward-mode pass (n + 1 tangents
-            # of (v, t)) on values cut off from differentiation.
-            # The Jacobian by compressed forward mode: one tangent per group of structurally
-            # independent columns (15 instead of 77 on the active-active plant), the same matrix.
-            t0_, v0_, args_ = jax.lax.stop_gradient((t0, v0, args))
+            # W needs no tangents: the Jacobian and df/dt from one forward-mode pass over (v, t) on
+            # values cut off from differentiation, by compressed forward mode: one tangent per group of
+            # structurally independent columns (15 instead of 77 on the active-active plant), the same
+            # matrix.
+            def g(x, t, a):
+                return f(t + x[n], x[:n], a)
+
             vt = jnp.concatenate([v0_, jnp.zeros((1,), v0.dtype)])
-            jac_vt = sparsity.jacfwd(lambda x, t, a: f(t + x[n], x[:n], a), vt, t0_, args_)
+            pat = sparsity.pattern(g, vt, t0_, args_)
+            jac_vt = sparsity.jacfwd(g, vt, t0_, args_, pat=pat)
             jac, dfdt = self.approximate_jacobian(jac_vt[:, :n]), jac_vt[:, n]
+            pat = pat[:, :n]
         else:
+            def g(v, t, a):
+                return f(t, v, a)
+
             dfdt = jax.jvp(lambda t: f(t, v0), (t0,), (jnp.ones_like(t0),))[1]
-            t0_, v0_, args_ = jax.lax.stop_gradient((t0, v0, args))
-            jac = jax.lax.stop_gradient(self.approximate_jacobian(
-                sparsity.jacfwd(lambda v, t, a: f(t, v, a), v0_, t0_, args_)))
-        lu = jsl.lu_factor(jnp.eye(n, dtype=v0.dtype) / (h * tb.gamma) - jac)
+            pat = sparsity.pattern(g, v0_, t0_, args_)
+            jac = jax.lax.stop_gradient(self.approximate_jacobian(sparsity.jacfwd(g, v0_, t0_, args_, pat=pat)))
+        # In a batch, a plant of weakly coupled parts (two actuators joined at the surface) is factorised
+        # per part, bordered by the coupling states (sparsity.block_form); alone, as one LU.
+        form = sparsity.block_form(pat | np.eye(n, dtype=bool)) if self.blocks else None
+        lu = sparsity.factor(form, jnp.eye(n, dtype=v0.dtype) / (h * tb.gamma) - jac)
         if self.w_method:
             # W (and the df/dt column of the autonomised system's W) held fixed: the tangents are the
             # W-method on the sensitivity equations, with this step's factorisation.
@@ -157,15 +172,15 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
             dfdt = jax.lax.stop_gradient(dfdt)
 
             def solve(b):
-                return jsl.lu_solve(lu, b)
+                return sparsity.solve(form, lu, b)
         else:
             def matvec(x):
                 return x / (h * tb.gamma) - jax.jvp(lambda v: f(t0, v), (v0,), (x,))[1]
 
             def solve(b):
                 return jax.lax.custom_linear_solve(
-                    matvec, b, solve=lambda _, r: jsl.lu_solve(lu, r),
-                    transpose_solve=lambda _, r: jsl.lu_solve(lu, r, trans=1))
+                    matvec, b, solve=lambda _, r: sparsity.solve(form, lu, r),
+                    transpose_solve=lambda _, r: sparsity.solve(form, lu, r, trans=1))
 
         s = tb.stages
         if self.scan_stages:

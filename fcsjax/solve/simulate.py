@@ -53,6 +53,10 @@ class SolverConfig(eqx.Module):
     # "checkpoint": reverse mode (grad) through a checkpoint at every step; "forward": forward mode
     # (jvp, jacfwd), cheaper for a few parameters, and no reverse mode.
     adjoint: str = eqx.field(static=True, default="checkpoint")
+    # True where the solve runs vmapped over many samples (the Monte Carlo's chunks): the Rosenbrock
+    # solvers then factorise W per coupled block (fcsjax.solve.sparsity.block_form), cheaper per sample
+    # in a batch and dearer alone. Results agree to rounding either way.
+    batched: bool = eqx.field(static=True, default=False)
 
     @property
     def method(self) -> str:
@@ -67,6 +71,8 @@ class SolverConfig(eqx.Module):
         name = self.method
         if name not in solvers:
             raise ValueError(f"unknown solver {self.solver!r} (choose from auto, {', '.join(solvers)})")
+        if name in ("rodas3", "ros34pw2"):
+            return solvers[name](blocks=self.batched)
         return solvers[name]()
 
 
