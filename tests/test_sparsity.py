@@ -34,6 +34,16 @@ def test_pattern_of_a_function_with_every_rule_is_the_hand_derived_one():
     np.testing.assert_array_equal(pat, TOY)
 
 
+def test_padding_clipping_and_an_optimisation_barrier_keep_elements_apart():
+    def f(x):
+        a, b = jax.lax.optimization_barrier((x[:2] * 2.0, x[2:] + 1.0))
+        padded = jnp.pad(jnp.concatenate([a, b])[:2], (1, 1), constant_values=2.0)  # [2, x0, x1, 2]
+        return jnp.clip(x, 0.0, 1.0) * padded
+
+    expected = np.array([[1, 0, 0, 0], [1, 1, 0, 0], [0, 1, 1, 0], [0, 0, 0, 1]], bool)
+    np.testing.assert_array_equal(sparsity.pattern(f, jnp.ones(4)), expected)
+
+
 def test_an_unknown_primitive_is_taken_conservatively():
     # cumsum has no rule: each output depends on every input of the equation (here x[0:3]), never fewer.
     pat = sparsity.pattern(lambda x: jnp.concatenate([jnp.cumsum(x[:3]), x[3:] * 2.0]), jnp.ones(5))

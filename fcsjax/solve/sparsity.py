@@ -1,9 +1,9 @@
 """Jacobians by compressed forward mode: the structural sparsity of a function, read off its jaxpr.
 
-The plant's Jacobian is sparse: the active-active surface's 76 states have 361 structural nonzeros, at
-most 14 in a row, and its columns fall into 14 groups that share no row. ``jax.jacfwd`` pushes one
-tangent per column (77 with the time); :func:`jacfwd` pushes one per group and scatters the result
-back, the same matrix from a fifth of the tangents (Curtis, Powell & Reid, J. Inst. Maths Applics 13
+The plant's Jacobian is sparse: with respect to the active-active surface's 76 states and the time,
+389 structural nonzeros of 76 x 77 (361 nonzero in value at 100 random states), and its columns fall
+into 15 groups that share no row. ``jax.jacfwd`` pushes one tangent per column (77); :func:`jacfwd`
+pushes one per group and scatters the result back, the same matrix from a fifth of the tangents (Curtis, Powell & Reid, J. Inst. Maths Applics 13
 (1974) 117).
 
 The pattern is *structural*, not sampled: :func:`pattern` runs an abstract interpreter over the
@@ -27,6 +27,14 @@ The rules, all exact or conservative (an entry may be kept that is always zero, 
   the equation, which is safe and only makes the pattern denser.
 
 :func:`jacfwd` falls back to plain ``jax.jacfwd`` where the grouping would not save a tangent.
+
+The same pattern gives the linear solves a block form (:func:`block_form`, :class:`Arrow`): the
+smallest set of at most two states whose removal splits the rest into groups with no entry between
+them (the surface's two states, leaving the two actuators' 37 each), factorised as one batched LU per
+size of group, with partial pivoting within each block, bordered by the Schur complement of the
+separator. It is cheaper per sample under ``vmap``, where LAPACK's LU runs one call per sample and two
+37 x 37 factorisations cost half of one 76 x 76, and dearer alone; the solvers use it where
+``SolverConfig(batched=True)`` (measured in docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -42,7 +50,7 @@ _ELEMENTWISE = frozenset("""
     abs acos acosh add asin asinh atan atan2 atanh cbrt clamp convert_element_type copy copy_p cos cosh
     digamma div erf erf_inv erfc exp exp2 expm1 imag integer_pow is_finite lgamma log log1p logistic max
     min mul neg nextafter pow real reduce_precision rem rsqrt sin sinh sqrt square sub tan tanh
-    bessel_i0e bessel_i1e optimization_barrier
+    bessel_i0e bessel_i1e
 """.split())
 # Primitives that only move or copy elements: evaluated on element numbers.
 _MOVE = frozenset("""
@@ -110,6 +118,8 @@ def _rule(eqn, ins, n):
             if _is_float(v.aval):
                 acc = acc | np.broadcast_to(d, shape + (n,))
         return [acc]
+    if name == "optimization_barrier":  # the identity on each of its operands
+        return ins
     if name in _ZERO:
         return [_none(v.aval, n) for v in outs]
     if name == "select_n":  # the predicate (operand 0) has no tangent
