@@ -3,7 +3,8 @@
 Why not Kvaerno5 alone: diffrax's ESDIRK solvers solve a nonlinear system per stage by a chord Newton
 iteration with a linear solve per iteration. On this plant that machinery, not the physics, costs most
 of each step, and its inexact Newton solves make the error estimate noisy so that a third of the steps
-are rejected. A Rosenbrock method needs one Jacobian (jax.jacfwd) and one LU factorisation per step and
+are rejected. A Rosenbrock method needs one Jacobian (forward mode, compressed by the field's structural
+sparsity: fcsjax.solve.sparsity) and one factorisation per step and
 then only triangular solves, with no iteration that can fail. Both stay diffrax solvers: diffeqsolve
 drives them (step-size control, jump_ts, SaveAt, adjoints, throw=False), and the Kvaerno solvers remain
 selectable.
