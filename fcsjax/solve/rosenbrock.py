@@ -113,7 +113,7 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
     scan_stages: ClassVar[bool]
     # The linear solves per coupled block of W (sparsity.block_form) instead of one LU of the whole:
     # measured per step (2026-12-22), 11 % (active-active, 76 states) to 23 % (rig, 39) cheaper per sample
-    # in a vmapped batch of 64, and 25-30 % dearer alone, where the blocks' extra operations cost more
+    # in a vmapped batch of 64, and 23-31 % dearer alone, where the blocks' extra operations cost more
     # than the smaller LUs save. SolverConfig(batched=True) sets it.
     blocks: bool = eqx.field(static=True, default=False)
 
