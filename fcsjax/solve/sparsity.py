@@ -43,6 +43,7 @@ import itertools
 
 import jax
 import jax.numpy as jnp
+import jax.scipy.linalg as jsl
 import numpy as np
 
 # Primitives whose output element i depends only on element i of each operand (after broadcasting).
@@ -71,8 +72,8 @@ def _none(aval, n):
 
 
 def _open(jaxpr):
-    """(open jaxpr, its constants' count) of a ClosedJaxpr or Jaxpr parameter."""
-    return (jaxpr.jaxpr, len(jaxpr.consts)) if hasattr(jaxpr, "consts") else (jaxpr, 0)
+    """The open jaxpr of a ClosedJaxpr or Jaxpr parameter (its constants carry no dependence)."""
+    return jaxpr.jaxpr if hasattr(jaxpr, "consts") else jaxpr
 
 
 def _interpret(jaxpr, in_deps, n):
@@ -137,7 +138,7 @@ def _rule(eqn, ins, n):
                 "custom_vjp_call", "custom_vjp_call_jaxpr"):
         for key in _CALL_PARAMS:
             if key in eqn.params:
-                body, n_consts = _open(eqn.params[key])
+                body = _open(eqn.params[key])
                 # custom_vjp_call's operands may carry the residual function's constants first
                 args = ins[len(ins) - len(body.invars):] if len(ins) >= len(body.invars) else ins
                 if len(args) != len(body.invars):
@@ -149,7 +150,7 @@ def _rule(eqn, ins, n):
         args = ins[1:]  # operand 0 is the branch index
         result = None
         for br in branches:
-            body, _ = _open(br)
+            body = _open(br)
             res = _interpret(body, args, n)
             result = res if result is None else [a | b for a, b in zip(result, res)]
         return result
@@ -325,8 +326,6 @@ def arrow(pat: np.ndarray, max_separator: int = 2, largest: float = 0.6):
 def arrow_factor(a: Arrow, w):
     """Factorise ``w`` (dense, n x n) in ``a``'s block-arrow form: an LU (partial pivoting) per block,
     the blocks' solves against the border, and the LU of the border's Schur complement."""
-    import jax.scipy.linalg as jsl
-
     wp = w[a.perm][:, a.perm]
     nb = wp.shape[0] - a.n_sep
     col = wp[:nb, nb:]  # (nb, s)
@@ -349,8 +348,6 @@ def arrow_factor(a: Arrow, w):
 
 def arrow_solve(a: Arrow, factors, b, trans: int = 0):
     """Solve ``w x = b`` (``trans`` 1: ``w^T x = b``) with :func:`arrow_factor`'s factors."""
-    import jax.scipy.linalg as jsl
-
     groups, schur_lu = factors
     bp = b[a.perm]
     nb = bp.shape[0] - a.n_sep
@@ -391,13 +388,9 @@ def block_form(pat: np.ndarray, min_size: int = 20):
 
 def factor(a, w):
     """The factors of ``w`` for :func:`solve`: :func:`arrow_factor`'s in ``a``'s form, or a dense LU."""
-    import jax.scipy.linalg as jsl
-
     return jsl.lu_factor(w) if a is None else arrow_factor(a, w)
 
 
 def solve(a, factors, b, trans: int = 0):
     """``w x = b`` (``trans`` 1: ``w^T x = b``) with :func:`factor`'s factors of ``w``."""
-    import jax.scipy.linalg as jsl
-
     return jsl.lu_solve(factors, b, trans=trans) if a is None else arrow_solve(a, factors, b, trans)
