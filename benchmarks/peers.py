@@ -832,7 +832,7 @@ def main(argv=None):
     rng = np.random.default_rng(0)
     S = 1.0 + 0.2 * rng.uniform(-1.0, 1.0, size=(nbatch, 3))
     U = jnp.asarray(S * u0)
-    # SolverConfig(batched=True): W factorised per coupled block, cheaper per sample under vmap.
+    # SolverConfig(batched=True): W factorised by the sparse LU, cheaper per sample under vmap.
     config_b = dataclasses.replace(config, batched=True)
     batched = jax.jit(jax.vmap(lambda u: simulate_arrays(system, set_params(params, u), inputs, ts, None,
                                                          config_b).outputs["xp_1"]))

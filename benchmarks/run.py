@@ -320,7 +320,7 @@ def main(argv=None):
     one = jax.tree.map(lambda x: x[0], batch)
     from fcsjax.solve.simulate import simulate_arrays
 
-    config_b = dataclasses.replace(config, batched=True)  # W per coupled block: cheaper per sample under vmap
+    config_b = dataclasses.replace(config, batched=True)  # W by the sparse LU: cheaper per sample under vmap
     batched = jax.jit(jax.vmap(lambda p: simulate_arrays(system, p, inputs, ts, None, config_b).outputs["xp_1"]))
     jax.block_until_ready(batched(batch))
     single = jax.jit(lambda p: simulate_arrays(system, p, inputs, ts, None, config).outputs["xp_1"])

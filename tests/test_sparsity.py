@@ -131,61 +131,11 @@ def test_the_plants_pattern_holds_every_nonzero_of_its_jacobian_and_the_compress
         assert colours.max() + 1 <= n // 5
 
 
-def _arrow_matrix(rng, sizes, n_sep):
-    """A random well-conditioned matrix in block-arrow form, its rows and columns shuffled."""
-    n = sum(sizes) + n_sep
-    w = np.zeros((n, n))
-    start = 0
-    for s in sizes:
-        w[start:start + s, start:start + s] = rng.normal(size=(s, s))
-        start += s
-    w[:, start:] = rng.normal(size=(n, n_sep))
-    w[start:, :] = rng.normal(size=(n_sep, n))
-    w += n * np.eye(n) * rng.choice([-1.0, 1.0], size=n)
-    perm = rng.permutation(n)
-    return w[np.ix_(perm, perm)]
-
-
-@pytest.mark.parametrize("sizes, n_sep", [((9, 9), 2), ((12, 12, 12, 1), 2), ((7, 5), 1)])
-def test_block_arrow_solves_equal_a_dense_solve_both_ways(sizes, n_sep):
-    rng = np.random.default_rng(len(sizes) + n_sep)
-    w = _arrow_matrix(rng, sizes, n_sep)
-    form = sparsity.arrow(w != 0)
-    assert form is not None and form.n_sep == n_sep
-    assert sorted(s for s, c in form.groups for _ in range(c)) == sorted(sizes)
-    factors = sparsity.arrow_factor(form, jnp.asarray(w))
-    b = rng.normal(size=w.shape[0])
-    for trans, m in ((0, w), (1, w.T)):
-        x = np.asarray(sparsity.arrow_solve(form, factors, jnp.asarray(b), trans=trans))
-        np.testing.assert_allclose(x, np.linalg.solve(m, b), rtol=1e-12, atol=1e-14)
-
-
-def test_a_matrix_with_no_small_separator_has_no_block_form():
-    rng = np.random.default_rng(3)
-    assert sparsity.arrow(rng.uniform(size=(30, 30)) < 0.3) is None  # one tightly coupled group
-    assert sparsity.block_form(np.eye(10, dtype=bool)) is None  # below the size it pays at
-
-
-def test_the_active_active_plant_splits_into_its_two_actuators_at_the_surface():
-    name, system, params, inputs = _cases()[1]
-    g, x0, args = _plant(system, params, inputs)
-    n = x0.size - 1
-    pat = sparsity.pattern(g, x0, args)[:, :n] | np.eye(n, dtype=bool)
-    form = sparsity.block_form(pat)
-    assert form.groups == ((37, 2),) and form.n_sep == 2
-    y0, _ = equilibrium(system, params, inputs, 0.0)
-    names = [jax.tree_util.keystr(path) for path, leaf in jax.tree_util.tree_flatten_with_path(y0)[0]
-             for _ in range(np.size(leaf))]  # one name per element of the flat state, in ravel order
-    assert len(names) == n
-    assert sorted(names[i] for i in form.perm[-2:]) == [".surface.omega", ".surface.theta"]
-
-
 @pytest.mark.slow
-def test_a_batch_solved_per_block_agrees_with_one_lu_per_sample():
-    """SolverConfig(batched=True) factorises W per coupled block; a vmapped rig run over four parameter
-    sets gives the same trajectories to within the solver's tolerance (rtol = atol = 1e-6 on the scaled
-    state; measured 2.6e-14 of the stroke). The steps may differ by a few: a solve rounded differently can tip
-    a step's acceptance."""
+def test_a_batch_solved_by_the_sparse_lu_agrees_with_one_dense_lu_per_sample():
+    """SolverConfig(batched=True) factorises W by the sparse LU (fcsjax.solve.sparselu); a vmapped rig run
+    over four parameter sets gives the same trajectories as LAPACK's LU to rounding. The steps may differ
+    by a few: a solve rounded differently can tip a step's acceptance."""
     import dataclasses
 
     from fcsjax.solve.simulate import SolverConfig, simulate_arrays
@@ -203,15 +153,17 @@ def test_a_batch_solved_per_block_agrees_with_one_lu_per_sample():
         return jax.jit(jax.vmap(one))(k)
 
     xp_lu, steps_lu = run(SolverConfig())
-    xp_blocks, steps_blocks = run(dataclasses.replace(SolverConfig(), batched=True))
-    np.testing.assert_allclose(np.asarray(steps_blocks), np.asarray(steps_lu), rtol=0.02)
-    np.testing.assert_allclose(np.asarray(xp_blocks), np.asarray(xp_lu), rtol=0, atol=1e-10 * float(jnp.max(jnp.abs(xp_lu))))
+    xp_sp, steps_sp = run(dataclasses.replace(SolverConfig(), batched=True))
+    print("steps, dense LU:", np.asarray(steps_lu), "sparse LU:", np.asarray(steps_sp),
+          "largest difference / stroke:", float(jnp.max(jnp.abs(xp_sp - xp_lu)) / jnp.max(jnp.abs(xp_lu))))
+    np.testing.assert_allclose(np.asarray(steps_sp), np.asarray(steps_lu), rtol=0.02)
+    np.testing.assert_allclose(np.asarray(xp_sp), np.asarray(xp_lu), rtol=0, atol=1e-10 * float(jnp.max(jnp.abs(xp_lu))))
 
 
 @pytest.mark.parametrize("method", [pytest.param("rodas3", marks=pytest.mark.slow), "ros34pw2"])
-def test_a_vmapped_step_with_w_factorised_per_block_equals_the_one_lu_step(method):
-    """One Rosenbrock step of the active-active plant, vmapped over four states, from the per-block
-    factorisation and from one LU: the new states and error estimates agree to rounding."""
+def test_a_vmapped_step_with_the_sparse_lu_equals_the_dense_lu_step(method):
+    """One Rosenbrock step of the active-active plant, vmapped over four states, with W factorised by the
+    sparse LU and by LAPACK's: the new states and error estimates agree to rounding."""
     import diffrax
 
     from fcsjax.solve.simulate import SolverConfig
@@ -222,9 +174,9 @@ def test_a_vmapped_step_with_w_factorised_per_block_equals_the_one_lu_step(metho
     term = diffrax.ODETerm(lambda t, z, a: g(jnp.concatenate([z, jnp.reshape(t, (1,))]), a))
     zs = x0[:n] * (1.0 + 0.05 * jnp.linspace(-1.0, 1.0, 4))[:, None]
 
-    def step(blocks):
-        solver = SolverConfig(solver=method, batched=blocks).make_solver()
-        assert solver.blocks is blocks
+    def step(sparse):
+        solver = SolverConfig(solver=method, batched=sparse).make_solver()
+        assert solver.sparse is sparse
         one = lambda z: solver.step(term, 0.01, 0.01 + 2e-4, z, args, None, False)[:2]  # noqa: E731
         return jax.jit(jax.vmap(one))(zs)
 

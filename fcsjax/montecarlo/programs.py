@@ -114,8 +114,8 @@ def metrics(out, result, trim_ok, steps):
 
 
 def _chunk_local(loop, batch, nominal, inputs, n, config, kind, duration):
-    """A chunk: the loop vmapped over the rows of ``batch`` (a parameter tree), with the solver's linear
-    solves per coupled block (``SolverConfig.batched``)."""
+    """A chunk: the loop vmapped over the rows of ``batch`` (a parameter tree), with W factorised by the
+    sparse LU (``SolverConfig.batched``)."""
     import dataclasses
 
     import jax
@@ -188,7 +188,7 @@ def figure_value(m: dict, figure: tuple[str, bool]):
 def _jacobian_local(loop, x, nominal, inputs, n, config, targets, figure):
     """A figure of the closed-loop run and its gradient with respect to the sampled
     variables (rows of ``x``; variable ``j`` sets the paths ``targets[j]``), by forward mode (``jacfwd``
-    through the stepping loop), vmapped with the solver's linear solves per coupled block. A sample
+    through the stepping loop), vmapped, with W factorised by the sparse LU. A sample
     out of its bounds runs the nominal values and is flagged."""
     import dataclasses
 

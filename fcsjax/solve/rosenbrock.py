@@ -38,10 +38,11 @@ import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import jax.scipy.linalg as jsl
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from fcsjax.solve import sparsity
+from fcsjax.solve import sparselu, sparsity
 
 
 class Tableau:
@@ -111,11 +112,11 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
     # Measured (2026-12-15): unrolled, Rodas3's forward step is ~20 % cheaper on the 30-state plant and
     # its reverse mode much cheaper; in a scan, the W-method's forward-mode Jacobian is ~15 % cheaper.
     scan_stages: ClassVar[bool]
-    # The linear solves per coupled block of W (sparsity.block_form) instead of one LU of the whole:
-    # measured per step (2026-12-22), 11 % (active-active, 76 states) to 23 % (rig, 39) cheaper per sample
-    # in a vmapped batch of 64, and 23-31 % dearer alone, where the blocks' extra operations cost more
-    # than the smaller LUs save. SolverConfig(batched=True) sets it.
-    blocks: bool = eqx.field(static=True, default=False)
+    # W factorised by the sparse LU planned on its pattern (fcsjax.solve.sparselu) instead of LAPACK's
+    # dense one. Measured per sample (2026-12-22), Rodas3's step: 158 -> 65 us on the active-active plant
+    # in a vmapped batch of 64, 49 -> 30 us on the rig in one of 256; alone, the rig's 125 -> 152 us.
+    # SolverConfig(batched=True) sets it.
+    sparse: bool = eqx.field(static=True, default=False)
 
     def order(self, terms):
         return 3
@@ -162,26 +163,34 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
             dfdt = jax.jvp(lambda t: f(t, v0), (t0,), (jnp.ones_like(t0),))[1]
             pat = sparsity.pattern(g, v0_, t0_, args_)
             jac = jax.lax.stop_gradient(self.approximate_jacobian(sparsity.jacfwd(g, v0_, t0_, args_, pat=pat)))
-        # In a batch, a plant of weakly coupled parts (two actuators joined at the surface) is factorised
-        # per part, bordered by the coupling states (sparsity.block_form); alone, as one LU.
-        form = sparsity.block_form(pat | np.eye(n, dtype=bool)) if self.blocks else None
-        lu = sparsity.factor(form, jnp.eye(n, dtype=v0.dtype) / (h * tb.gamma) - jac)
+        w = jnp.eye(n, dtype=v0.dtype) / (h * tb.gamma) - jac
+        if self.sparse:
+            # In a batch: the sparse LU without row exchanges, checked on a probe (sparselu.factor). Where
+            # the check fails, the step's error is infinite, so that the controller rejects it.
+            plan = sparselu.plan_for(pat)
+            lu = sparselu.factor(plan, w)
+            ok = lu.ok
+
+            def lin(r, trans=0):
+                return sparselu.solve(plan, lu, r, trans)
+        else:
+            lu, ok = jsl.lu_factor(w), None
+
+            def lin(r, trans=0):
+                return jsl.lu_solve(lu, r, trans=trans)
         if self.w_method:
             # W (and the df/dt column of the autonomised system's W) held fixed: the tangents are the
             # W-method on the sensitivity equations, with this step's factorisation.
             lu = jax.lax.stop_gradient(lu)
             dfdt = jax.lax.stop_gradient(dfdt)
-
-            def solve(b):
-                return sparsity.solve(form, lu, b)
+            solve = lin
         else:
             def matvec(x):
                 return x / (h * tb.gamma) - jax.jvp(lambda v: f(t0, v), (v0,), (x,))[1]
 
             def solve(b):
                 return jax.lax.custom_linear_solve(
-                    matvec, b, solve=lambda _, r: sparsity.solve(form, lu, r),
-                    transpose_solve=lambda _, r: sparsity.solve(form, lu, r, trans=1))
+                    matvec, b, solve=lambda _, r: lin(r), transpose_solve=lambda _, r: lin(r, trans=1))
 
         s = tb.stages
         if self.scan_stages:
@@ -214,6 +223,8 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
             U = jnp.stack(us)
         v1 = v0 + jnp.asarray(tb.m, v0.dtype) @ U
         err = jnp.asarray(tb.e, v0.dtype) @ U
+        if ok is not None:
+            err = jnp.where(ok, err, jnp.inf)
         f1 = f(t1, v1)
         y1 = unravel(v1)
         dense_info = dict(y0=y0, y1=y1, k0=unravel(h * f0), k1=unravel(h * f1))

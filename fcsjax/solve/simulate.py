@@ -54,8 +54,8 @@ class SolverConfig(eqx.Module):
     # (jvp, jacfwd), cheaper for a few parameters, and no reverse mode.
     adjoint: str = eqx.field(static=True, default="checkpoint")
     # True where the solve runs vmapped over many samples (the Monte Carlo's chunks): the Rosenbrock
-    # solvers then factorise W per coupled block (fcsjax.solve.sparsity.block_form), cheaper per sample
-    # in a batch and dearer alone. Results agree to rounding either way.
+    # solvers then factorise W by the sparse LU planned on its pattern (fcsjax.solve.sparselu), far
+    # cheaper per sample in a batch and dearer alone. Results agree to rounding either way.
     batched: bool = eqx.field(static=True, default=False)
 
     @property
@@ -72,7 +72,7 @@ class SolverConfig(eqx.Module):
         if name not in solvers:
             raise ValueError(f"unknown solver {self.solver!r} (choose from auto, {', '.join(solvers)})")
         if name in ("rodas3", "ros34pw2"):
-            return solvers[name](blocks=self.batched)
+            return solvers[name](sparse=self.batched)
         return solvers[name]()
 
 

@@ -28,22 +28,14 @@ The rules, all exact or conservative (an entry may be kept that is always zero, 
 
 :func:`jacfwd` falls back to plain ``jax.jacfwd`` where the grouping would not save a tangent.
 
-The same pattern gives the linear solves a block form (:func:`block_form`, :class:`Arrow`): the
-smallest set of at most two states whose removal splits the rest into groups with no entry between
-them (the surface's two states, leaving the two actuators' 37 each), factorised as one batched LU per
-size of group, with partial pivoting within each block, bordered by the Schur complement of the
-separator. It is cheaper per sample under ``vmap``, where LAPACK's LU runs one call per sample and two
-37 x 37 factorisations cost half of one 76 x 76, and dearer alone; the solvers use it where
-``SolverConfig(batched=True)`` (measured in docs/benchmarks.md).
+The same pattern plans the sparse LU of W that the Rosenbrock solvers use in batches
+(:mod:`fcsjax.solve.sparselu`).
 """
 
 from __future__ import annotations
 
-import itertools
-
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 import numpy as np
 
 # Primitives whose output element i depends only on element i of each operand (after broadcasting).
@@ -247,150 +239,3 @@ def jacfwd(fun, x, *args, pat=None):
     seeds = jnp.asarray(np.eye(k)[colours].T, dtype=jnp.result_type(x))  # (k, n): seed c has 1 at columns of colour c
     compressed = jax.vmap(lambda s: jax.jvp(lambda v: fun(v, *args), (x,), (s,))[1])(seeds)  # (k, m)
     return jnp.where(jnp.asarray(pat), compressed[jnp.asarray(colours)].T, jnp.zeros((), compressed.dtype))
-
-
-class Arrow:
-    """A symmetric permutation that puts a sparse matrix in block-arrow form: ``blocks`` diagonal blocks
-    with no entry between them, bordered by a few ``separator`` rows and columns. Blocks of one size
-    are factorised as one batch.
-
-    ``perm`` lists the original indices in the new order: the blocks, grouped by size (``groups``:
-    ``(size, count)`` in that order), then the separator's ``n_sep`` indices.
-    """
-
-    def __init__(self, perm, groups, n_sep):
-        self.perm = np.asarray(perm, int)
-        self.inv = np.argsort(self.perm)
-        self.groups = tuple(groups)
-        self.n_sep = int(n_sep)
-
-
-def _components(adjacency, removed, limit):
-    """The coupled groups of the graph without ``removed`` (lists of indices), or None as soon as one
-    has more than ``limit`` members."""
-    n = len(adjacency)
-    seen = [False] * n
-    for r in removed:
-        seen[r] = True
-    out = []
-    for s in range(n):
-        if seen[s]:
-            continue
-        seen[s] = True
-        comp, stack = [s], [s]
-        while stack:
-            for j in adjacency[stack.pop()]:
-                if not seen[j]:
-                    seen[j] = True
-                    comp.append(j)
-                    stack.append(j)
-        if len(comp) > limit:
-            return None
-        out.append(comp)
-    return out
-
-
-def arrow(pat: np.ndarray, max_separator: int = 2, largest: float = 0.6):
-    """An :class:`Arrow` for the square pattern ``pat``: the smallest set of at most ``max_separator``
-    indices whose removal leaves at least two groups of coupled indices, none over ``largest`` of the
-    whole, the most balanced such set among those of that size; None where there is none (the matrix is
-    then factorised whole). On the active-active plant the separator is the surface's two states, which
-    leaves the two actuators' 37 each."""
-    n = pat.shape[0]
-    graph = (pat | pat.T) & ~np.eye(n, dtype=bool)
-    adjacency = [np.flatnonzero(graph[i]).tolist() for i in range(n)]
-    best = None
-    for k in range(1, max_separator + 1):
-        for sep in itertools.combinations(range(n), k):
-            limit = int(largest * n) if best is None else best[0] - 1
-            comps = _components(adjacency, sep, limit)
-            if comps is None or len(comps) < 2:
-                continue
-            best = (max(len(c) for c in comps), sep, comps)
-        if best is not None:
-            break
-    if best is None:
-        return None
-    _, sep, comps = best
-    comps = sorted((sorted(c) for c in comps), key=lambda c: (-len(c), c[0]))
-    perm, groups = [], []
-    for c in comps:
-        perm.extend(c)
-        if groups and groups[-1][0] == len(c):
-            groups[-1] = (len(c), groups[-1][1] + 1)
-        else:
-            groups.append((len(c), 1))
-    return Arrow(perm + list(sep), groups, len(sep))
-
-
-def arrow_factor(a: Arrow, w):
-    """Factorise ``w`` (dense, n x n) in ``a``'s block-arrow form: an LU (partial pivoting) per block,
-    the blocks' solves against the border, and the LU of the border's Schur complement."""
-    wp = w[a.perm][:, a.perm]
-    nb = wp.shape[0] - a.n_sep
-    col = wp[:nb, nb:]  # (nb, s)
-    row = wp[nb:, :nb]  # (s, nb)
-    schur = wp[nb:, nb:]
-    groups, start = [], 0
-    for size, count in a.groups:
-        stop = start + size * count
-        blocks = jnp.stack([wp[start + i * size:start + (i + 1) * size, start + i * size:start + (i + 1) * size]
-                            for i in range(count)])
-        lu = jax.vmap(jsl.lu_factor)(blocks)
-        c = col[start:stop].reshape(count, size, -1)
-        x = jax.vmap(lambda f, p, r: jsl.lu_solve((f, p), r))(lu[0], lu[1], c)  # B^-1 C
-        r = row[:, start:stop].reshape(-1, count, size).transpose(1, 0, 2)  # (count, s, size)
-        schur = schur - jnp.einsum("kis,ksj->ij", r, x)
-        groups.append((lu, x, r))
-        start = stop
-    return groups, jsl.lu_factor(schur)
-
-
-def arrow_solve(a: Arrow, factors, b, trans: int = 0):
-    """Solve ``w x = b`` (``trans`` 1: ``w^T x = b``) with :func:`arrow_factor`'s factors."""
-    groups, schur_lu = factors
-    bp = b[a.perm]
-    nb = bp.shape[0] - a.n_sep
-    bs = bp[nb:]
-    parts, start = [], 0
-    for (lu, x, r), (size, count) in zip(groups, a.groups):
-        stop = start + size * count
-        parts.append(bp[start:stop].reshape(count, size))
-        start = stop
-    if trans == 0:
-        ys = [jax.vmap(lambda f, p, v: jsl.lu_solve((f, p), v))(lu[0], lu[1], bb) for (lu, x, r), bb in zip(groups, parts)]
-        rhs = bs - sum(jnp.einsum("ksj,kj->s", r, y) for (lu, x, r), y in zip(groups, ys))
-        xs = jsl.lu_solve(schur_lu, rhs)
-        xb = [y - jnp.einsum("kjs,s->kj", x, xs) for (lu, x, r), y in zip(groups, ys)]
-    else:
-        rhs = bs - sum(jnp.einsum("kjs,kj->s", x, bb) for (lu, x, r), bb in zip(groups, parts))
-        xs = jsl.lu_solve(schur_lu, rhs, trans=1)
-        xb = [jax.vmap(lambda f, p, v: jsl.lu_solve((f, p), v, trans=1))(lu[0], lu[1], bb - jnp.einsum("ksj,s->kj", r, xs))
-              for (lu, x, r), bb in zip(groups, parts)]
-    xp = jnp.concatenate([v.reshape(-1) for v in xb] + [xs])
-    return xp[a.inv]
-
-
-_ARROWS: dict = {}
-
-
-def block_form(pat: np.ndarray, min_size: int = 20):
-    """The :class:`Arrow` for the linear solves of a matrix with pattern ``pat``, or None (one dense
-    LU) below ``min_size`` or where :func:`arrow` finds no split. Remembered per pattern, so that a
-    program traced again does not search again."""
-    if pat.shape[0] < min_size:
-        return None
-    key = (pat.shape, np.packbits(pat).tobytes())
-    if key not in _ARROWS:
-        _ARROWS[key] = arrow(pat)
-    return _ARROWS[key]
-
-
-def factor(a, w):
-    """The factors of ``w`` for :func:`solve`: :func:`arrow_factor`'s in ``a``'s form, or a dense LU."""
-    return jsl.lu_factor(w) if a is None else arrow_factor(a, w)
-
-
-def solve(a, factors, b, trans: int = 0):
-    """``w x = b`` (``trans`` 1: ``w^T x = b``) with :func:`factor`'s factors of ``w``."""
-    return jsl.lu_solve(factors, b, trans=trans) if a is None else arrow_solve(a, factors, b, trans)
