@@ -15,6 +15,8 @@ Every point of a map is one batch: one vmapped program per experiment, compiled 
 
 from __future__ import annotations
 
+import dataclasses
+
 import itertools
 import math
 
@@ -73,6 +75,8 @@ def rig_params(beta: float, air: float, supply: float, base: RigParams | None = 
 
 @jit
 def _closed_batch(loop, batch, inputs, n, config):
+    config = dataclasses.replace(config, batched=True)  # vmapped: W by the sparse LU
+
     def one(p):
         _, _, out, result, steps, trim_ok = loop.run(p, inputs, n, config)
         return dict(theta_s=out["theta_s"], force_fight=out["force_fight"]), result, steps, trim_ok
@@ -82,6 +86,7 @@ def _closed_batch(loop, batch, inputs, n, config):
 
 @jit
 def _sweep_batch(batch, inputs, ts, config):
+    config = dataclasses.replace(config, batched=True)  # vmapped: W by the sparse LU
     return jax.vmap(lambda p: simulate_arrays(Rig(), p, inputs, ts, None, config))(batch)
 
 
