@@ -121,3 +121,27 @@ def test_a_rosenbrock_step_whose_factorisation_is_refused_has_an_infinite_error(
     assert bool(jnp.all(jnp.isinf(err)))
     y1, err_dense, *_ = Ros34pw2().step(term, 0.0, h, y0, None, None, False)
     assert bool(jnp.all(jnp.isfinite(err_dense)) & jnp.all(jnp.isfinite(y1)))
+
+
+def test_a_batch_whose_every_factorisation_is_refused_reports_failure_not_numbers(monkeypatch):
+    """With the probe's tolerance below zero every factorisation is refused: every step is rejected, so
+    the vmapped solve ends on its step budget and says so (ok False), instead of returning numbers."""
+    import equinox as eqx
+
+    from fcsjax.solve.simulate import SolverConfig, simulate_arrays
+    from test_sparsity import _cases
+
+    monkeypatch.setattr(sparselu, "PROBE_TOL", -1.0)
+    name, system, params, inputs = _cases()[0]
+    ts = jnp.linspace(0.0, 0.01, 11)
+    k = jnp.asarray([1.0, 1.1]) * params.actuator.fluid.bulk_modulus
+    config = SolverConfig(batched=True, max_steps=50)
+
+    def one(b):
+        tr = simulate_arrays(system, eqx.tree_at(lambda q: q.actuator.fluid.bulk_modulus, params, b), inputs, ts,
+                             None, config)
+        return tr.ok, tr.result, tr.num_steps
+
+    ok, result, steps = jax.jit(jax.vmap(one))(k)
+    assert not bool(jnp.any(ok))
+    assert bool(jnp.all(result == diffrax.RESULTS.max_steps_reached)), [diffrax.RESULTS[r] for r in result]
