@@ -80,7 +80,8 @@ def plant(request):
 
 def test_the_plants_w_is_factorised_and_solved_as_numpy_does_over_the_step_sizes(plant):
     """At 30 random states far from equilibrium and h from 1 us to 10 ms: every factorisation passes
-    its check and solves W x = b and W^T x = b as numpy's dense LU does (measured: 5e-15 relative)."""
+    its check and solves W x = b and W^T x = b as numpy's dense LU does (measured: 3.7e-14 relative on
+    the rig, 4.9e-15 on the active-active plant)."""
     name, z0, jac, pat = plant
     n = z0.size
     rng = np.random.default_rng(0)
@@ -95,6 +96,7 @@ def test_the_plants_w_is_factorised_and_solved_as_numpy_does_over_the_step_sizes
         xs = np.asarray(jax.vmap(lambda f, b: sparselu.solve(p, f, b, trans))(factors, jnp.asarray(bs)))
         ref = np.linalg.solve(np.swapaxes(ws, 1, 2) if trans else ws, bs[..., None])[..., 0]
         err = np.max(np.abs(xs - ref), axis=1) / np.max(np.abs(ref), axis=1)
+        print(f"{name}, trans {trans}: worst relative error {err.max():.2e} over {len(err)} matrices")
         assert err.max() < 1e-12, f"{name}: worst relative error {err.max():.2e}"
 
 

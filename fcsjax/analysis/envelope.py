@@ -16,7 +16,6 @@ Every point of a map is one batch: one vmapped program per experiment, compiled 
 from __future__ import annotations
 
 import dataclasses
-
 import itertools
 import math
 

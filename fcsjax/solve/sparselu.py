@@ -2,8 +2,9 @@
 
 Under ``vmap``, LAPACK factorises one small matrix after another: 14 us per sample for the rig's
 39 x 39 W and 51 us for the active-active plant's 76 x 76, whatever the batch. But W is sparse
-(389 structural nonzeros of 76 x 76) and, in a minimum-degree order, its LU fills in only a little:
-the active-active plant's factors hold 420 entries and cost about 730 multiply-adds. This module
+(370 structural nonzeros of 76 x 76, the diagonal included) and, in a minimum-degree order, its LU
+fills in only a little: the active-active plant's factors hold 462 entries (the symmetrised
+pattern's 430 and their fill) and cost 739 multiply-adds and 193 divisions. This module
 plans that LU once per sparsity pattern (in numpy, at trace time) and runs it as a few vectorised
 gathers and scatters per level of the elimination tree, with the triangular solves by levels too:
 tens of array operations per factorisation or solve, each over the whole batch.
@@ -13,7 +14,7 @@ Every factorisation is checked: :func:`factor` solves W x = W 1 with it and repo
 unless every component of x is within :data:`PROBE_TOL` of 1 (a zero or non-finite pivot, or growth
 that spoils the solve, fails it). The Rosenbrock step then rejects the step (an infinite error
 estimate), and the shorter step's W, nearer I / (h gamma), is diagonally dominant, where elimination
-without exchanges is stable. Alone (no batch) the many small operations cost more than LAPACK's one
+without exchanges is stable. The check costs one more solve per factorisation. Alone (no batch) the many small operations cost more than LAPACK's one
 call, so single solves keep the dense LU (``SolverConfig(batched=False)``).
 """
 
@@ -81,7 +82,6 @@ class Plan:
     where: np.ndarray  # inverse of order
     gather: np.ndarray  # (nnz,) flat positions in the dense matrix of the stored entries
     diag: np.ndarray  # (n,) positions of the pivots
-    lower: np.ndarray  # positions of L's entries (the multipliers)
     lu_levels: tuple  # per level of the elimination tree: (l_pos, l_div, target, l, u)
     l_solve: tuple  # levels of L y = b: (rows, value positions, columns)
     u_solve: tuple  # levels of U x = y, from the last row
@@ -93,7 +93,7 @@ class Plan:
         return int(self.gather.size)
 
     @property
-    def n_ops(self) -> int:
+    def n_ops(self) -> tuple[int, int]:
         """Levels of the factorisation and of one solve (what sets the count of array operations)."""
         return len(self.lu_levels), len(self.l_solve) + len(self.u_solve)
 
@@ -145,7 +145,7 @@ def plan(pat: np.ndarray) -> Plan:
     upper_cols = [np.nonzero(s[i, i + 1:])[0] + i + 1 for i in range(n)]
     return Plan(
         n=n, order=order, where=where, gather=gather, diag=pos[np.arange(n), np.arange(n)].astype(np.int32),
-        lower=pos[rows[rows > cols], cols[rows > cols]].astype(np.int32), lu_levels=tuple(lu_levels),
+        lu_levels=tuple(lu_levels),
         l_solve=levels(lambda i: [(pos[i, j], j) for j in lower_cols[i]], False),
         u_solve=levels(lambda i: [(pos[i, k], k) for k in upper_cols[i]], True),
         ut_solve=levels(lambda i: [(pos[j, i], j) for j in lower_cols[i]], False),
