@@ -3,8 +3,8 @@
 The plant's Jacobian is sparse: with respect to the active-active surface's 76 states and the time,
 389 structural nonzeros of 76 x 77 (361 nonzero in value at 100 random states), and its columns fall
 into 15 groups that share no row. ``jax.jacfwd`` pushes one tangent per column (77); :func:`jacfwd`
-pushes one per group and scatters the result back, the same matrix from a fifth of the tangents (Curtis, Powell & Reid, J. Inst. Maths Applics 13
-(1974) 117).
+pushes one per group and scatters the result back, the same matrix from a fifth of the tangents
+(Curtis, Powell & Reid, J. Inst. Maths Applics 13 (1974) 117).
 
 The pattern is *structural*, not sampled: :func:`pattern` runs an abstract interpreter over the
 function's jaxpr that carries, for every element of every intermediate value, the set of inputs its
