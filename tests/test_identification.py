@@ -61,6 +61,75 @@ def test_unseen_parameter_gets_an_infinite_standard_error():
     assert any("b is poorly determined" in ln for ln in lines)
 
 
+def _counted(value_jac):
+    """``value_jac`` that counts its calls (each is one solve and Jacobian in a real fit)."""
+    calls = []
+
+    def f(u):
+        calls.append(np.asarray(u).copy())
+        return value_jac(u)
+
+    return f, calls
+
+
+def _exponential_fit_problem(seed=0, n=80):
+    """r(u) = (a exp(-b t) - y) / sigma: a small nonlinear least-squares problem with noise."""
+    t = np.linspace(0.0, 3.0, n)
+    rng = np.random.default_rng(seed)
+    sigma = 0.01
+    y = 2.0 * np.exp(-1.3 * t) + sigma * rng.normal(size=n)
+
+    def value_jac(u):
+        a, b = float(u[0]), float(u[1])
+        e = np.exp(-b * t)
+        r = (a * e - y) / sigma
+        jac = np.column_stack([e, -a * t * e]) / sigma
+        return r, True, jac
+
+    return value_jac
+
+
+def test_lm_stops_before_a_trial_at_the_minimum():
+    """At a point where the Gauss-Newton model predicts less than COST_ATOL of progress, the fit stops
+    without evaluating another trial, and its point is the least-squares minimum (to 1e-6 of a
+    standard error); started at the minimum, it makes exactly one evaluation."""
+    from identification.fit import COST_ATOL, levenberg_marquardt
+
+    value_jac, calls = _counted(_exponential_fit_problem())
+    u, history, stopped, _ = levenberg_marquardt(value_jac, jnp.asarray([1.0, 0.5]), 50, 1e-9, 1e-12, None)
+    assert stopped.startswith("no step could lower the cost by the Gauss-Newton model"), stopped
+    # every evaluation but the first was a trial; the last accepted point is the one returned
+    np.testing.assert_array_equal(calls[-1], np.asarray(u))
+    r, _, jac = value_jac(u)
+    g, h = jac.T @ r, jac.T @ jac
+    step = np.linalg.solve(h, -g)
+    se = np.sqrt(np.diag(np.linalg.inv(h)))
+    assert np.all(np.abs(step) < 1e-6 * se) or 0.5 * float(g @ np.linalg.solve(h, g)) < COST_ATOL
+    assert history[-1] == pytest.approx(0.5 * float(r @ r), rel=1e-12)
+
+    value_jac2, calls2 = _counted(_exponential_fit_problem())
+    _, history2, stopped2, _ = levenberg_marquardt(value_jac2, jnp.asarray(u), 50, 1e-9, 1e-12, None)
+    assert len(calls2) == 1 and len(history2) == 1, (len(calls2), stopped2)
+    assert stopped2.startswith("no step could")
+
+
+def test_lm_still_takes_a_step_worth_more_than_cost_atol():
+    """The test before a trial stops nothing that can progress: from 2 % off (many standard errors),
+    the model predicts far more than COST_ATOL, and LM moves to the minimum."""
+    from identification.fit import levenberg_marquardt
+
+    value_jac = _exponential_fit_problem(seed=1)
+    u_min, *_ = levenberg_marquardt(value_jac, jnp.asarray([1.0, 0.5]), 50, 1e-9, 1e-12, None)
+    start = np.asarray(u_min) * np.array([1.02, 1.0])
+    value_jac3, calls3 = _counted(value_jac)
+    u, history, stopped, _ = levenberg_marquardt(value_jac3, jnp.asarray(start), 50, 1e-9, 1e-12, None)
+    assert len(calls3) >= 2 and history[0] > history[-1] + 1.0
+    # both ends within COST_ATOL of the minimum's cost: sqrt(2 COST_ATOL) = 0.045 standard errors
+    _, _, jac = value_jac(u_min)
+    se = np.sqrt(np.diag(np.linalg.inv(jac.T @ jac)))
+    assert np.all(np.abs(np.asarray(u) - np.asarray(u_min)) < 0.1 * se), (np.asarray(u) - np.asarray(u_min)) / se
+
+
 def test_identifiability_names_correlated_pairs():
     corr = np.array([[1.0, 0.97, 0.1], [0.97, 1.0, 0.2], [0.1, 0.2, 1.0]])
     lines = identifiability_report(["a", "b", "c"], np.ones(3), np.full(3, 0.01), corr)
