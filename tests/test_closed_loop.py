@@ -109,6 +109,18 @@ def test_a_quiet_period_costs_one_step(params):
     assert n - 1 <= int(tr.num_steps) <= n + 5
 
 
+def test_first_same_as_last_through_the_sample_instants(params, step15):
+    """With ``ClosedLoop(fsal=True)`` a Rosenbrock step takes the field at its start from the step
+    before, except after a jump: a sample instant's new current, also when the first step of a period
+    is rejected and retried. The run is then the default's (fsal off) to rounding, step for step. (The
+    loop had carried the retry's made_jump from the step before the instant: the stale field cost the
+    main scenario 2689 steps against 2185.)"""
+    a, _ = paper.step_case(params, 15.0, loop=ClosedLoop(fsal=True))
+    b, _ = step15
+    assert int(a.num_steps) == int(b.num_steps)
+    np.testing.assert_allclose(np.asarray(a.outputs["theta_s"]), np.asarray(b.outputs["theta_s"]), rtol=0, atol=1e-12)
+
+
 @pytest.mark.slow  # 101 s in a full run on 2 cores (2026-12-20)
 def test_a_period_past_its_step_budget_fails_loudly(params):
     """With 2 steps allowed per period (set in the SolverConfig, as ``[solver] max_steps_per_sample``

@@ -374,3 +374,42 @@ def test_pytree_state_and_jump(solver):
     np.testing.assert_allclose(np.asarray(sol.ys["a"]), a, rtol=0, atol=1e-9)
     np.testing.assert_allclose(np.asarray(sol.ys["b"][:, 0]), b0, rtol=0, atol=1e-9)
     np.testing.assert_allclose(np.asarray(sol.ys["b"][:, 1]), np.exp(-t), rtol=1e-8)
+
+
+def _jump_problem(solver):
+    def f(t, y, args):
+        u = jnp.where(t < 0.5, 0.0, 1.0)
+        return {"a": -10.0 * y["a"] + u, "b": jnp.stack([y["a"], -y["b"][1]])}
+
+    y0 = {"a": jnp.asarray(0.0), "b": jnp.array([0.0, 1.0])}
+    ctrl = diffrax.ClipStepSizeController(diffrax.PIDController(rtol=1e-9, atol=1e-12), jump_ts=jnp.array([0.5]))
+    return diffrax.diffeqsolve(diffrax.ODETerm(f), solver, 0.0, 1.0, 1e-3, y0,
+                               saveat=diffrax.SaveAt(ts=jnp.array([0.25, 0.75, 1.0])), stepsize_controller=ctrl,
+                               max_steps=10_000, throw=False)
+
+
+@per_solver
+def test_first_same_as_last_is_the_fresh_evaluation(solver):
+    """With ``fsal`` (the default) a step takes the field at its start from the step before; without, it
+    evaluates it. The two give the same steps and the same solution to rounding, through a jump (where
+    the step after must evaluate afresh) and the rejected steps after it. A solver that takes the
+    carried value after the jump too (made_jump ignored) is caught by its error estimate only by
+    rejecting steps until the stale value is harmless: the count of steps tells it apart."""
+    import dataclasses
+
+    assert solver.fsal and not SolverConfig(batched=True).make_solver().fsal
+    a, b = _jump_problem(solver), _jump_problem(dataclasses.replace(solver, fsal=False))
+    assert a.result == b.result == diffrax.RESULTS.successful
+    assert int(a.stats["num_steps"]) == int(b.stats["num_steps"])
+    assert int(a.stats["num_rejected_steps"]) > 0
+    for x, y in zip(jax.tree.leaves(a.ys), jax.tree.leaves(b.ys)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-12, atol=1e-15)
+
+    class IgnoresJumps(type(solver)):
+        def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+            return super().step(terms, t0, t1, y0, args, solver_state, False)
+
+    c = _jump_problem(IgnoresJumps())
+    print(f"steps (rejected): fsal {int(a.stats['num_steps'])} ({int(a.stats['num_rejected_steps'])}), without "
+          f"{int(b.stats['num_steps'])}, made_jump ignored {int(c.stats['num_steps'])} ({int(c.stats['num_rejected_steps'])})")
+    assert int(c.stats["num_rejected_steps"]) > int(a.stats["num_rejected_steps"])

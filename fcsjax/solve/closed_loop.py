@@ -34,6 +34,7 @@ from fcsjax.physics import fcc
 from fcsjax.physics.params import Params, as_arrays, stack
 from fcsjax.physics.signals import Constant, Failures, Signal
 from fcsjax.solve import newton
+from fcsjax.solve.rosenbrock import _Rosenbrock
 from fcsjax.solve.simulate import SolverConfig, Trajectory, scaled_field, step_controller
 from fcsjax.physics.system import ActiveActive, PlantInputs, Rig, RigInputs, State
 
@@ -125,10 +126,14 @@ class ClosedLoop(eqx.Module):
     phase crossover.
     ``max_steps_per_sample`` bounds the solver's steps within one period; ``None`` (the default) takes
     the :class:`SolverConfig`'s (``[solver] max_steps_per_sample`` in a file, 256 by default).
+    ``fsal``: whether a Rosenbrock step takes the field at its start from the step before (first same
+    as last). Off by default: here most steps start a sample period, after the current's jump, and the
+    cond that decides made the main scenario's run 0.37 -> 0.45 s (2026-12-22).
     """
 
     sample_rate: float = eqx.field(static=True, default=1000.0)
     max_steps_per_sample: int | None = eqx.field(static=True, default=None)
+    fsal: bool = eqx.field(static=True, default=False)
     held: HeldPlant = HeldPlant()
 
     @property
@@ -228,6 +233,8 @@ class ClosedLoop(eqx.Module):
         field = scaled_field(held)
         term = diffrax.ODETerm(lambda t, z, args: ravel_pytree(field(t, unravel(z), args))[0])
         solver = config.make_solver()
+        if isinstance(solver, _Rosenbrock):
+            solver = dataclasses.replace(solver, fsal=self.fsal and solver.fsal)
         order = solver.error_order(term)
         # What the plant sees besides the held currents (hinge moment, failures) sets the jumps and
         # the largest step, with the same controller as fcsjax.solve.simulate.solve_segment.
@@ -306,7 +313,10 @@ class ClosedLoop(eqx.Module):
             result = diffrax.RESULTS.where(running & (result == diffrax.RESULTS.successful), ctrl_result, result)
             return dict(t=t_next, z=jnp.where(keep, z1, c["z"]), k=k, lane=lane, dt=jnp.where(running, dt, c["dt"]),
                         ctrl=choose(ctrl, c["ctrl"]), solver_state=choose(solver_state, c["solver_state"]),
-                        made_jump=jnp.where(keep, landed_on_jump, c["made_jump"]), steps=c["steps"] + running,
+                        # A rejected step's retry starts where it did, after the same jump (a sample
+                        # instant's new current included): the solvers that reuse the field from the
+                        # step before (first same as last) must evaluate it afresh there too.
+                        made_jump=jnp.where(keep, landed_on_jump, made_jump), steps=c["steps"] + running,
                         period_steps=period_steps, result=result, buffers=buffers)
 
         # A plain (forward-mode) loop with in-place writes to the records. Equinox's checkpointed kind

@@ -117,6 +117,12 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
     # in a vmapped batch of 64, 49 -> 30 us on the rig in one of 256; alone, the rig's 125 -> 152 us.
     # SolverConfig(batched=True) sets it.
     sparse: bool = eqx.field(static=True, default=False)
+    # First same as last: a step takes the field at its start from the step before (which evaluated it
+    # at its end for the dense output) instead of evaluating it again, except after a jump. Measured
+    # (2026-12-22, the peer benchmark's rig): the trajectory + 3-column Jacobian 167-170 -> 148-152 ms,
+    # the forward run unchanged (57-60 ms). The sampled closed loop turns it off (ClosedLoop.fsal), and
+    # so does SolverConfig(batched=True): under vmap the cond is a select that evaluates the field anyway.
+    fsal: bool = eqx.field(static=True, default=True)
 
     def order(self, terms):
         return 3
@@ -125,14 +131,15 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
         return 3  # the embedded solution is second order: local error O(h^3)
 
     def init(self, terms, t0, t1, y0, args):
-        return None
+        # With fsal, the state is the field at the step's start, which the step before evaluated at
+        # its end (for the dense output) and the step then reuses.
+        return ravel_pytree(terms.vf(t0, y0, args))[0] if self.fsal else None
 
     def approximate_jacobian(self, jac):
         """The matrix in W, given the exact Jacobian (a W-method would take any; tests perturb it)."""
         return jac
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
-        del solver_state, made_jump
         tb = self.tableau
         h = t1 - t0
         v0, unravel = ravel_pytree(y0)
@@ -141,7 +148,13 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
         def f(t, v, args=args):
             return ravel_pytree(terms.vf(t, unravel(v), args))[0]
 
-        f0 = f(t0, v0)
+        # The field at (t0, y0) is the last step's f1 (diffrax keeps a rejected step's state), except
+        # after a jump in the inputs at t0. Under vmap the cond is a select and evaluates both.
+        # (A caller that steps by hand may pass no state: the field is then evaluated.)
+        if self.fsal and solver_state is not None:
+            f0 = jax.lax.cond(made_jump, lambda: f(t0, v0), lambda: solver_state)
+        else:
+            f0 = f(t0, v0)
         t0_, v0_, args_ = jax.lax.stop_gradient((t0, v0, args))
         if self.w_method:
             # W needs no tangents: the Jacobian and df/dt from one forward-mode pass over (v, t) on
@@ -228,7 +241,7 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
         f1 = f(t1, v1)
         y1 = unravel(v1)
         dense_info = dict(y0=y0, y1=y1, k0=unravel(h * f0), k1=unravel(h * f1))
-        return y1, unravel(err), dense_info, None, diffrax.RESULTS.successful
+        return y1, unravel(err), dense_info, f1 if self.fsal else None, diffrax.RESULTS.successful
 
     def func(self, terms, t0, y0, args):
         return terms.vf(t0, y0, args)
