@@ -390,15 +390,15 @@ def _jump_problem(solver):
 
 @per_solver
 def test_first_same_as_last_is_the_fresh_evaluation(solver):
-    """With ``fsal`` (the default) a step takes the field at its start from the step before; without, it
-    evaluates it. The two give the same steps and the same solution to rounding, through a jump (where
+    """With ``fsal`` (off by default) a step takes the field at its start from the step before; without,
+    it evaluates it. The two give the same steps and the same solution to rounding, through a jump (where
     the step after must evaluate afresh) and the rejected steps after it. A solver that takes the
     carried value after the jump too (made_jump ignored) is caught by its error estimate only by
     rejecting steps until the stale value is harmless: the count of steps tells it apart."""
     import dataclasses
 
-    assert solver.fsal and not SolverConfig(batched=True).make_solver().fsal
-    a, b = _jump_problem(solver), _jump_problem(dataclasses.replace(solver, fsal=False))
+    assert not solver.fsal and not SolverConfig().make_solver().fsal
+    a, b = _jump_problem(dataclasses.replace(solver, fsal=True)), _jump_problem(solver)
     assert a.result == b.result == diffrax.RESULTS.successful
     assert int(a.stats["num_steps"]) == int(b.stats["num_steps"])
     assert int(a.stats["num_rejected_steps"]) > 0
@@ -409,7 +409,7 @@ def test_first_same_as_last_is_the_fresh_evaluation(solver):
         def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
             return super().step(terms, t0, t1, y0, args, solver_state, False)
 
-    c = _jump_problem(IgnoresJumps())
+    c = _jump_problem(IgnoresJumps(fsal=True))
     print(f"steps (rejected): fsal {int(a.stats['num_steps'])} ({int(a.stats['num_rejected_steps'])}), without "
           f"{int(b.stats['num_steps'])}, made_jump ignored {int(c.stats['num_steps'])} ({int(c.stats['num_rejected_steps'])})")
     assert int(c.stats["num_rejected_steps"]) > int(a.stats["num_rejected_steps"])

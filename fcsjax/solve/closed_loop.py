@@ -127,8 +127,9 @@ class ClosedLoop(eqx.Module):
     ``max_steps_per_sample`` bounds the solver's steps within one period; ``None`` (the default) takes
     the :class:`SolverConfig`'s (``[solver] max_steps_per_sample`` in a file, 256 by default).
     ``fsal``: whether a Rosenbrock step takes the field at its start from the step before (first same
-    as last). Off by default: here most steps start a sample period, after the current's jump, and the
-    cond that decides made the main scenario's run 0.37 -> 0.45 s (2026-12-22).
+    as last; :class:`fcsjax.solve.rosenbrock.Rodas3`'s ``fsal``). Off by default: here most steps
+    start a sample period, after the current's jump, and on, the main scenario ran 0.41-0.45 s against
+    0.36-0.38 s (2026-12-22). tests/test_closed_loop.py turns it on to check the loop's jump bookkeeping.
     """
 
     sample_rate: float = eqx.field(static=True, default=1000.0)
@@ -234,7 +235,7 @@ class ClosedLoop(eqx.Module):
         term = diffrax.ODETerm(lambda t, z, args: ravel_pytree(field(t, unravel(z), args))[0])
         solver = config.make_solver()
         if isinstance(solver, _Rosenbrock):
-            solver = dataclasses.replace(solver, fsal=self.fsal and solver.fsal)
+            solver = dataclasses.replace(solver, fsal=self.fsal)
         order = solver.error_order(term)
         # What the plant sees besides the held currents (hinge moment, failures) sets the jumps and
         # the largest step, with the same controller as fcsjax.solve.simulate.solve_segment.

@@ -118,11 +118,12 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
     # SolverConfig(batched=True) sets it.
     sparse: bool = eqx.field(static=True, default=False)
     # First same as last: a step takes the field at its start from the step before (which evaluated it
-    # at its end for the dense output) instead of evaluating it again, except after a jump. Measured
-    # (2026-12-22, the peer benchmark's rig): the trajectory + 3-column Jacobian 167-170 -> 148-152 ms,
-    # the forward run unchanged (57-60 ms). The sampled closed loop turns it off (ClosedLoop.fsal), and
-    # so does SolverConfig(batched=True): under vmap the cond is a select that evaluates the field anyway.
-    fsal: bool = eqx.field(static=True, default=True)
+    # at its end for the dense output) instead of evaluating it again, except after a jump. Off by
+    # default. Measured (2026-12-22, the peer benchmark's rig, interleaved with it off): the trajectory
+    # + 3-column Jacobian 148-152 against 167-170 ms, the forward run unchanged (57-60 ms), but the
+    # cond made the compile slower (the Jacobian's first call 31.6-37.5 s against 29.7-30.2 s, the
+    # example fit's 42.4 s against 38.0 s) and, vmapped, it is a select that evaluates the field anyway.
+    fsal: bool = eqx.field(static=True, default=False)
 
     def order(self, terms):
         return 3

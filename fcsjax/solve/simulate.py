@@ -72,8 +72,7 @@ class SolverConfig(eqx.Module):
         if name not in solvers:
             raise ValueError(f"unknown solver {self.solver!r} (choose from auto, {', '.join(solvers)})")
         if name in ("rodas3", "ros34pw2"):
-            # Vmapped, the first-same-as-last cond is a select that evaluates the field anyway.
-            return solvers[name](sparse=self.batched, fsal=not self.batched)
+            return solvers[name](sparse=self.batched)
         return solvers[name]()
 
 
