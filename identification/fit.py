@@ -482,8 +482,9 @@ def levenberg_marquardt(value_jac, u0, max_iterations, rtol, gtol, progress, *, 
     accepted step then reuses (one compiled function instead of two). It stops when an accepted step
     improves the cost by less than ``max(rtol * cost, COST_ATOL)``, and where the undamped
     Gauss-Newton step's model decrease is less than that: tested before each trial (so that a fit at
-    its minimum spends no evaluation on a step that cannot count) and again after a failed one. Returns ``(u, history, stopped, t0)``;
-    ``state`` (a :class:`FitState`) follows the accepted points, ``stop`` (an Event) ends it as Ctrl-C does."""
+    its minimum spends no evaluation on a step that cannot count) and again after a failed one.
+    Returns ``(u, history, stopped, t0)``; ``state`` (a :class:`FitState`) follows the accepted
+    points, ``stop`` (an Event) ends it as Ctrl-C does."""
     t0 = time.perf_counter()
     u, history, lam, stopped = u0, [] if state is None else state.history, 1e-3, f"{max_iterations} iterations"
 
@@ -515,7 +516,8 @@ def levenberg_marquardt(value_jac, u0, max_iterations, rtol, gtol, progress, *, 
             # make progress, and a trial would cost one more solve and Jacobian for nothing. (The
             # same test after a failed trial, below, catches a model that turns out optimistic.)
             if _model_decrease(h, g) < max(rtol * value, COST_ATOL):
-                stopped = "no step could lower the cost by the Gauss-Newton model (at a minimum to the solver's accuracy)"
+                stopped = ("no step could lower the cost by the Gauss-Newton model "
+                           "(at a minimum to the solver's accuracy)")
                 break
             d = np.diag(h).copy()
             d[d <= 0] = 1.0

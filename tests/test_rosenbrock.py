@@ -410,6 +410,6 @@ def test_first_same_as_last_is_the_fresh_evaluation(solver):
             return super().step(terms, t0, t1, y0, args, solver_state, False)
 
     c = _jump_problem(IgnoresJumps(fsal=True))
-    print(f"steps (rejected): fsal {int(a.stats['num_steps'])} ({int(a.stats['num_rejected_steps'])}), without "
-          f"{int(b.stats['num_steps'])}, made_jump ignored {int(c.stats['num_steps'])} ({int(c.stats['num_rejected_steps'])})")
+    steps = [(int(x.stats["num_steps"]), int(x.stats["num_rejected_steps"])) for x in (a, b, c)]
+    print(f"steps (rejected): fsal {steps[0]}, without {steps[1]}, made_jump ignored {steps[2]}")
     assert int(c.stats["num_rejected_steps"]) > int(a.stats["num_rejected_steps"])

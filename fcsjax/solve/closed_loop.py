@@ -34,7 +34,6 @@ from fcsjax.physics import fcc
 from fcsjax.physics.params import Params, as_arrays, stack
 from fcsjax.physics.signals import Constant, Failures, Signal
 from fcsjax.solve import newton
-from fcsjax.solve.rosenbrock import _Rosenbrock
 from fcsjax.solve.simulate import SolverConfig, Trajectory, scaled_field, step_controller
 from fcsjax.physics.system import ActiveActive, PlantInputs, Rig, RigInputs, State
 
@@ -234,7 +233,7 @@ class ClosedLoop(eqx.Module):
         field = scaled_field(held)
         term = diffrax.ODETerm(lambda t, z, args: ravel_pytree(field(t, unravel(z), args))[0])
         solver = config.make_solver()
-        if isinstance(solver, _Rosenbrock):
+        if hasattr(solver, "fsal"):  # the Rosenbrock solvers
             solver = dataclasses.replace(solver, fsal=self.fsal)
         order = solver.error_order(term)
         # What the plant sees besides the held currents (hinge moment, failures) sets the jumps and
