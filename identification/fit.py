@@ -468,23 +468,14 @@ normalised residuals, and moving a parameter by one standard error changes it by
 MAX_U_STEP = 1.0  # largest Levenberg-Marquardt step in a transformed parameter (u = logit of its place in its bounds)
 
 
-def _model_decrease(h, g) -> float:
-    """The decrease of the cost that the Gauss-Newton model ``0.5 |r + J s|^2`` predicts for its own
-    undamped step ``s`` (``h = J^T J``, ``g = J^T r``; least squares where ``h`` is singular)."""
-    full = -np.linalg.lstsq(h, g, rcond=None)[0]
-    return -float(g @ full + 0.5 * full @ h @ full)
-
-
 def levenberg_marquardt(value_jac, u0, max_iterations, rtol, gtol, progress, *, state: FitState | None = None,
                         stop=None):
     """Levenberg-Marquardt on the exact Jacobian (Marquardt's diagonal scaling; the damping halves on
     success and grows 4x on failure). Each trial point is evaluated with its Jacobian, which an
     accepted step then reuses (one compiled function instead of two). It stops when an accepted step
-    improves the cost by less than ``max(rtol * cost, COST_ATOL)``, and where the undamped
-    Gauss-Newton step's model decrease is less than that: tested before each trial (so that a fit at
-    its minimum spends no evaluation on a step that cannot count) and again after a failed one.
-    Returns ``(u, history, stopped, t0)``; ``state`` (a :class:`FitState`) follows the accepted
-    points, ``stop`` (an Event) ends it as Ctrl-C does."""
+    improves the cost by less than ``max(rtol * cost, COST_ATOL)``, or when a step fails where the
+    undamped Gauss-Newton step's model decrease is less than that. Returns ``(u, history, stopped, t0)``;
+    ``state`` (a :class:`FitState`) follows the accepted points, ``stop`` (an Event) ends it as Ctrl-C does."""
     t0 = time.perf_counter()
     u, history, lam, stopped = u0, [] if state is None else state.history, 1e-3, f"{max_iterations} iterations"
 
@@ -511,14 +502,6 @@ def levenberg_marquardt(value_jac, u0, max_iterations, rtol, gtol, progress, *, 
                 stopped = "gradient below gtol"
                 break
             h = jac.T @ jac
-            # Before any trial: where the undamped Gauss-Newton step's model decrease is below what
-            # counts as progress (the test on an accepted step's improvement, below), no step can
-            # make progress, and a trial would cost one more solve and Jacobian for nothing. (The
-            # same test after a failed trial, below, catches a model that turns out optimistic.)
-            if _model_decrease(h, g) < max(rtol * value, COST_ATOL):
-                stopped = ("no step could lower the cost by the Gauss-Newton model "
-                           "(at a minimum to the solver's accuracy)")
-                break
             d = np.diag(h).copy()
             d[d <= 0] = 1.0
             at_minimum = False
@@ -541,7 +524,8 @@ def levenberg_marquardt(value_jac, u0, max_iterations, rtol, gtol, progress, *, 
                 # spent 12 evaluations there). (The damped step's own model decrease is no measure: a
                 # heavily damped step is short anywhere, and stopping on it ended a fit far from its
                 # minimum.)
-                if _model_decrease(h, g) < max(rtol * value, COST_ATOL):
+                full = -np.linalg.lstsq(h, g, rcond=None)[0]
+                if -float(g @ full + 0.5 * full @ h @ full) < max(rtol * value, COST_ATOL):
                     at_minimum = True
                     break
                 lam *= 4.0
