@@ -127,8 +127,9 @@ class ClosedLoop(eqx.Module):
     the :class:`SolverConfig`'s (``[solver] max_steps_per_sample`` in a file, 256 by default).
     ``fsal``: whether a Rosenbrock step takes the field at its start from the step before (first same
     as last; :class:`fcsjax.solve.rosenbrock.Rodas3`'s ``fsal``). Off by default: here most steps
-    start a sample period, after the current's jump, and on, the main scenario ran 0.41-0.45 s against
-    0.36-0.38 s (2026-12-22). tests/test_closed_loop.py turns it on to check the loop's jump bookkeeping.
+    start a sample period, after the current's jump, and on, the main scenario ran 0.41, 0.45 and
+    0.77 s against 0.36-0.38 s (2026-12-22, interleaved, min of 5). tests/test_closed_loop.py turns
+    it on to check the loop's jump bookkeeping.
     """
 
     sample_rate: float = eqx.field(static=True, default=1000.0)
