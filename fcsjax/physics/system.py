@@ -146,8 +146,10 @@ def actuator_rates(a: Actuator, s: ActuatorState, d: Drive, x_att, v_att, lines=
     return rates, aux
 
 
-def actuator_scales(a: Actuator, n_modes: int = line.N_MODES) -> ActuatorState:
-    """Reference magnitude of each state, so that the solver sees an O(1) state."""
+def actuator_scales(a: Actuator, n_modes: int = line.N_MODES, lines=None) -> ActuatorState:
+    """Reference magnitude of each state, so that the solver sees an O(1) state (``lines``: as
+    :func:`actuator_rates`')."""
+    ks, kr = line_coefficients(a, n_modes) if lines is None else lines
     e = a.ehsv
     rb = e.flapper_length + e.feedback_length
     theta_ref = e.torque_constant * e.rated_current / (e.feedback_spring * rb**2)
@@ -156,16 +158,17 @@ def actuator_scales(a: Actuator, n_modes: int = line.N_MODES) -> ActuatorState:
     one = jnp.ones_like(p)
     flow = 0.1 * a.cylinder.piston_area  # m^3/s: the ram at 0.1 m/s
     return jax.lax.stop_gradient(ActuatorState(
-        supply_line=line.scales(supply.pressure_line(a.supply, a.fluid, n_modes=n_modes), p, flow),
-        return_line=line.scales(supply.return_line(a.supply, a.fluid, n_modes=n_modes), p, flow),
+        supply_line=line.scales(ks, p, flow), return_line=line.scales(kr, p, flow),
         p_inlet=p, p_return=p, v_reservoir=a.reservoir.capacity, p_a=p, p_b=p,
         x_p=a.cylinder.half_stroke, v_p=2.0 * a.cylinder.half_stroke * one, theta=theta_ref, omega=theta_ref * w_arm,
         x_v=e.spool_stroke, v_v=250.0 * e.spool_stroke, p_pilot=0.1 * p, mode=one,
     ))
 
 
-def actuator_guess(a: Actuator, d: Drive, x_att, n_modes: int = line.N_MODES) -> ActuatorState:
-    """A state near the powered equilibrium at null: the starting point of the equilibrium solve."""
+def actuator_guess(a: Actuator, d: Drive, x_att, n_modes: int = line.N_MODES, lines=None) -> ActuatorState:
+    """A state near the powered equilibrium at null: the starting point of the equilibrium solve
+    (``lines``: as :func:`actuator_rates`')."""
+    ks, kr = line_coefficients(a, n_modes) if lines is None else lines
     p_s = d.stagnation
     ic, rc = a.inlet_check, a.return_check
     # Start both check valves part open: where they are shut their flow has no slope and Newton stalls.
@@ -177,8 +180,7 @@ def actuator_guess(a: Actuator, d: Drive, x_att, n_modes: int = line.N_MODES) ->
     x_v = jnp.clip(ehsv.static_gain(a.ehsv) * (d.current + a.ehsv.null_bias), -a.ehsv.spool_stroke, a.ehsv.spool_stroke)
     zero = jnp.zeros_like(p_s)
     return ActuatorState(
-        supply_line=line.steady_state(supply.pressure_line(a.supply, a.fluid, n_modes=n_modes), p_s),
-        return_line=line.steady_state(supply.return_line(a.supply, a.fluid, n_modes=n_modes), a.supply.return_pressure),
+        supply_line=line.steady_state(ks, p_s), return_line=line.steady_state(kr, a.supply.return_pressure),
         p_inlet=p_in, p_return=p_r, v_reservoir=frac * r.capacity, p_a=p_mid, p_b=p_mid,
         x_p=x_att + zero, v_p=zero, theta=zero, omega=zero, x_v=x_v, v_v=zero, p_pilot=zero,
         mode=mode_valve.target(a.mode_valve, d.solenoid, p_s, p_r),
@@ -254,13 +256,14 @@ class ActiveActive(eqx.Module):
 
     def scales(self, params: Params) -> State:
         acts = stack([params.actuator_1, params.actuator_2])
-        scales = jax.vmap(lambda a: actuator_scales(a, self.line_modes))(acts)
+        scales = jax.vmap(lambda a, k: actuator_scales(a, self.line_modes, k))(acts, self.lines)
         return State(scales, SurfaceState(jnp.asarray(0.5), jnp.asarray(1.0)))
 
     def guess(self, t, params: Params, inputs: PlantInputs) -> State:
         acts = stack([params.actuator_1, params.actuator_2])
         x_att, _ = jax.vmap(surface.attachment_motion, (0, None, None))(acts.attachment, 0.0, 0.0)
-        a = jax.vmap(lambda a, d, x: actuator_guess(a, d, x, self.line_modes))(acts, self.drives(t, params, inputs), x_att)
+        d = self.drives(t, params, inputs)
+        a = jax.vmap(lambda a, d, x, k: actuator_guess(a, d, x, self.line_modes, k))(acts, d, x_att, self.lines)
         return State(a, SurfaceState(jnp.asarray(0.0), jnp.asarray(0.0)))
 
     def outputs(self, t, y: State, params: Params, inputs: PlantInputs) -> dict:
@@ -339,12 +342,12 @@ class Rig(eqx.Module):
         return self._parts(t, y, params, inputs)[0]
 
     def scales(self, params: RigParams) -> RigState:
-        a = actuator_scales(params.actuator, self.line_modes)
+        a = actuator_scales(params.actuator, self.line_modes, self.lines)
         return RigState(a, a.x_p, a.v_p)
 
     def guess(self, t, params: RigParams, inputs: RigInputs) -> RigState:
         d = drive(params.actuator, inputs.failures, 0, t, inputs.current(t))
-        guess = actuator_guess(params.actuator, d, jnp.asarray(0.0), self.line_modes)
+        guess = actuator_guess(params.actuator, d, jnp.asarray(0.0), self.line_modes, self.lines)
         return RigState(guess, jnp.asarray(0.0), jnp.asarray(0.0))
 
     def outputs(self, t, y: RigState, params: RigParams, inputs: RigInputs) -> dict:

@@ -184,7 +184,11 @@ def equilibrium(system, params, inputs, t0=0.0, guess=None):
     steady state) the initial guess is returned with ``ok`` False.
     """
     system = prepared(system, params)
-    scale = system.scales(params)
+    return _equilibrium(system, system.scales(params), params, inputs, t0, guess)
+
+
+def _equilibrium(system, scale, params, inputs, t0, guess):
+    """:func:`equilibrium` of a prepared ``system`` whose scales for ``params`` are ``scale``."""
     y_guess = system.guess(t0, params, inputs) if guess is None else guess
     z_guess = jax.tree.map(jnp.divide, y_guess, scale)
     field = scaled_field(system)
@@ -212,7 +216,11 @@ def solve_segment(system, params, inputs, y0, t0, t1, saveat, config: SolverConf
     """Integrate ``system`` from state ``y0`` (SI) at ``t0`` to ``t1``; returns the diffrax Solution
     with states in SI. The building block both of :func:`simulate` and of a sampled-data loop."""
     system = prepared(system, params)
-    scale = system.scales(params)
+    return _solve_segment(system, system.scales(params), params, inputs, y0, t0, t1, saveat, config, dt0)
+
+
+def _solve_segment(system, scale, params, inputs, y0, t0, t1, saveat, config, dt0):
+    """:func:`solve_segment` of a prepared ``system`` whose scales for ``params`` are ``scale``."""
     # The solver works on one flat, O(1)-scaled vector: every step-size, interpolation and save
     # operation is then one array op instead of one per state leaf.
     z0, unravel = ravel_pytree(jax.tree.map(jnp.divide, y0, scale))
@@ -247,12 +255,15 @@ def simulate_arrays(system, params, inputs, ts, y0, config):
     """:func:`simulate` compiled, for callers that already hold arrays (``params`` and ``inputs`` as
     :func:`fcsjax.physics.params.as_arrays` makes them, ``ts`` an array; ``y0`` None for the equilibrium):
     one compile per structure, reused across values and under ``vmap`` and ``jacfwd``."""
+    # The parameters' own computations (the lines' coefficients, the scales) once for the three uses:
+    # each copy is more program to trace, differentiate and compile.
+    plant = prepared(system, params)
+    scale = plant.scales(params)
     if y0 is None:
-        y0, eq_ok = equilibrium(system, params, inputs, ts[0])
+        y0, eq_ok = _equilibrium(plant, scale, params, inputs, ts[0], None)
     else:
         eq_ok = jnp.asarray(True)
-    sol = solve_segment(system, params, inputs, y0, ts[0], ts[-1], diffrax.SaveAt(ts=ts), config)
-    plant = prepared(system, params)
+    sol = _solve_segment(plant, scale, params, inputs, y0, ts[0], ts[-1], diffrax.SaveAt(ts=ts), config, None)
     outputs = jax.vmap(lambda t, y: plant.outputs(t, y, params, inputs))(ts, sol.ys)
     return Trajectory(ts=ts, states=sol.ys, outputs=outputs, result=sol.result,
                       num_steps=sol.stats["num_steps"], equilibrium_ok=eq_ok)
