@@ -73,6 +73,7 @@ class FitOptions:
     max_iterations: int = 50
     rtol: float = 1e-9
     shooting_segments: int = 1  # 1: single shooting; more: multiple shooting (identification.shooting)
+    coarse_factor: float | None = None  # LM's loosened first iterations (None: identification.fit.COARSE_FACTOR)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -433,7 +434,7 @@ def _refuse_duplicates(r: _Reader, shared, shared_keys, experiments, local_keys)
 def _options(r: _Reader, raw, experiments=None) -> FitOptions:
     """The ``[fit]`` table; ``shooting_segments`` is checked against the ``experiments`` when given
     (open loop, enough samples in each segment)."""
-    r.table("fit", raw, ("method", "max_iterations", "rtol", "shooting_segments"))
+    r.table("fit", raw, ("method", "max_iterations", "rtol", "shooting_segments", "coarse_factor"))
     kw = {}
     if "method" in raw:
         kw["method"] = r.string("fit.method", raw["method"], METHODS)
@@ -441,6 +442,11 @@ def _options(r: _Reader, raw, experiments=None) -> FitOptions:
         kw["max_iterations"] = r.positive_integer("fit.max_iterations", raw["max_iterations"])
     if "rtol" in raw:
         kw["rtol"] = r.fraction("fit.rtol", raw["rtol"])
+    if "coarse_factor" in raw:
+        k = r.number("fit.coarse_factor", raw["coarse_factor"])
+        if k < 1:
+            raise r.error("fit.coarse_factor", f"{k!r} must be at least 1 (1: no loosened iterations)")
+        kw["coarse_factor"] = float(k)
     if "shooting_segments" in raw:
         key, n = "fit.shooting_segments", r.positive_integer("fit.shooting_segments", raw["shooting_segments"])
         if n > MAX_SEGMENTS:

@@ -213,8 +213,8 @@ def _group_residuals(u, g: _Group, shared: tuple, config: SolverConfig):
     x_local = jnp.stack([jnp.stack([fp.to_x(u[j]) for fp, j in zip(g.local, idx)]) if idx else jnp.zeros((0,))
                          for idx in g.local_index])
 
-    if g.config is not None:  # the experiments' own settings, differentiated as the fit's
-        config = dataclasses.replace(g.config, adjoint=config.adjoint)
+    if g.config is not None:  # the experiments' own settings, differentiated and loosened as the fit's
+        config = dataclasses.replace(g.config, adjoint=config.adjoint, tolerance_factor=config.tolerance_factor)
 
     def one(params, inputs, ts, data, sigma, xl):
         p = with_values(params, list(shared) + list(g.local), x_shared + [xl[k] for k in range(len(g.local))])
@@ -291,8 +291,10 @@ def residual_function(experiments, shared, config: SolverConfig) -> Callable:
     def residuals(u):
         return _residuals(u, groups, shared, config, len(experiments))
 
-    def residuals_and_jacobian(u):
-        return _residuals_and_jacobian(u, groups, shared, config, len(experiments))
+    def residuals_and_jacobian(u, tolerance_factor=1.0):
+        # The factor as an array: one compiled program for every tolerance the fit asks for.
+        loosened = dataclasses.replace(config, tolerance_factor=jnp.asarray(tolerance_factor, dtype=float))
+        return _residuals_and_jacobian(u, groups, shared, loosened, len(experiments))
 
     residuals.with_jacobian = residuals_and_jacobian
     residuals.data = (groups, shared, len(experiments))  # for a caller that jits around them (optax path)
@@ -320,6 +322,7 @@ class FitResult:
     fitted_outputs: list = dataclasses.field(default_factory=list)  # per experiment {channel: simulated at the estimate, SI}
     initial_outputs: list = dataclasses.field(default_factory=list)  # per experiment {channel: simulated at the initial values}
     diagnostics: dict = dataclasses.field(default_factory=dict)  # consistency of the experiments, whiteness per channel
+    coarse_iterations: int = 0  # leading entries of history at loosened solver tolerances (levenberg_marquardt)
 
     def parameters(self) -> dict:
         return {n: dict(estimate=float(x), std_error=float(s), initial=float(i))
@@ -352,6 +355,7 @@ class FitState:
     r_initial: object = None
     history: list = dataclasses.field(default_factory=list)
     t0: float = dataclasses.field(default_factory=time.perf_counter)
+    coarse_iterations: int = 0  # leading entries of history at loosened tolerances (levenberg_marquardt)
 
     def reached(self, u, r, ok, jac) -> None:
         if self.r_initial is None:
@@ -366,7 +370,8 @@ def _check_stop(stop) -> None:
 
 def fit(experiments, shared, *, method: str = "lm", max_iterations: int = 100, rtol: float = 1e-9,
         gtol: float = 1e-8, learning_rate: float = 0.05, patience: int = 5, config: SolverConfig = SolverConfig(),
-        progress: Callable | None = None, stop=None, state: FitState | None = None) -> FitResult:
+        progress: Callable | None = None, stop=None, state: FitState | None = None,
+        coarse_factor: float | None = None) -> FitResult:
     """Fit the ``shared`` :class:`FitParameter` list (and each experiment's ``local`` ones) to the records.
 
     Stops when the cost changes by less than ``rtol`` of itself for ``patience`` iterations, when the
@@ -377,8 +382,14 @@ def fit(experiments, shared, *, method: str = "lm", max_iterations: int = 100, r
     The fitted and initial simulations of the result are the residuals' own (``data + sigma r``): no
     further solve. Experiments with their own ``config`` are solved with it (forward adjoint).
     :func:`identification.shooting.fit_multiple_shooting` is the same fit by multiple shooting.
+    Levenberg-Marquardt runs its first iterations at tolerances loosened by ``coarse_factor``
+    (:data:`COARSE_FACTOR` by default, 1 for none; :func:`levenberg_marquardt`) and ends at the given
+    ones; its result's ``coarse_iterations`` counts the loosened iterations.
     """
     experiments = list(experiments)
+    coarse_factor = COARSE_FACTOR if coarse_factor is None else float(coarse_factor)
+    if not coarse_factor >= 1.0:
+        raise ValueError(f"coarse_factor must be at least 1, got {coarse_factor}")
     state = FitState() if state is None else state
     # Forward mode through the solver: jacfwd with one tangent per parameter.
     config = dataclasses.replace(config, adjoint="forward")
@@ -389,9 +400,10 @@ def fit(experiments, shared, *, method: str = "lm", max_iterations: int = 100, r
     u0 = jnp.asarray([fp.to_u(fp.initial) for fp in everything])
 
     if method == "lm":
-        return finish(experiments, shared, everything, value_jac, *levenberg_marquardt(
-            value_jac, u0, max_iterations, rtol, gtol, progress, state=state, stop=stop), config=config,
-                       failed_u=u0, state=state)
+        res = finish(experiments, shared, everything, value_jac, *levenberg_marquardt(
+            value_jac, u0, max_iterations, rtol, gtol, progress, state=state, stop=stop, coarse_factor=coarse_factor),
+                     config=config, failed_u=u0, state=state)
+        return dataclasses.replace(res, coarse_iterations=state.coarse_iterations)
     if method == "lbfgs":
         # optax's default line search for L-BFGS: zoom, to the strong Wolfe conditions (a backtracking
         # search, Armijo only, let the curvature pairs go bad and the iterations stall off the minimum).
@@ -468,43 +480,82 @@ normalised residuals, and moving a parameter by one standard error changes it by
 MAX_U_STEP = 1.0  # largest Levenberg-Marquardt step in a transformed parameter (u = logit of its place in its bounds)
 
 
+COARSE_FACTOR = 10.0
+"""How much the solver's tolerances are loosened for the fit's first iterations: 10x (rtol 1e-5 for the
+default 1e-6) halves an evaluation of the example fit (5.05 s against 2.44 s) with its Jacobian's columns
+within 1 % and its Gauss-Newton step within 1 % of the fine ones; at 100x the bulk modulus's column was
+53 % off (docs/benchmarks.md, the fit's loosened first iterations)."""
+
+COARSE_ABOVE = 4.0
+"""The loosened tolerances serve while the cost is above this many times the noise floor (half the
+number of residuals, the cost of a right model with right noise levels)."""
+
+
 def levenberg_marquardt(value_jac, u0, max_iterations, rtol, gtol, progress, *, state: FitState | None = None,
-                        stop=None):
+                        stop=None, coarse_factor: float = 1.0):
     """Levenberg-Marquardt on the exact Jacobian (Marquardt's diagonal scaling; the damping halves on
     success and grows 4x on failure). Each trial point is evaluated with its Jacobian, which an
     accepted step then reuses (one compiled function instead of two). It stops when an accepted step
     improves the cost by less than ``max(rtol * cost, COST_ATOL)``, or when a step fails where the
     undamped Gauss-Newton step's model decrease is less than that. Returns ``(u, history, stopped, t0)``;
-    ``state`` (a :class:`FitState`) follows the accepted points, ``stop`` (an Event) ends it as Ctrl-C does."""
+    ``state`` (a :class:`FitState`) follows the accepted points, ``stop`` (an Event) ends it as Ctrl-C does.
+
+    With ``coarse_factor`` above 1, ``value_jac(u, factor)`` takes the solver's tolerance factor, and the
+    first iterations run at tolerances loosened by ``coarse_factor``, while the cost is above
+    :data:`COARSE_ABOVE` times the noise floor: far from the minimum the step does not need the last
+    digits of the simulation. The fit goes on at the given tolerances when the cost falls below that,
+    or when the loosened fit would stop (converged, or no step lowering its cost), or when a loosened
+    simulation fails; it stops only there. The first point evaluated at the given tolerances after the
+    switch is compared with the last loosened cost; where it is not lower, the current point is
+    evaluated again at the given tolerances before the damping grows. ``state.coarse_iterations``
+    counts the loosened iterations at the start of the history."""
     t0 = time.perf_counter()
     u, history, lam, stopped = u0, [] if state is None else state.history, 1e-3, f"{max_iterations} iterations"
+    factor = float(coarse_factor)
+    coarse_iterations = 0
 
     def evaluate(v):
         _check_stop(stop)
-        r, ok, jac = value_jac(v)
+        r, ok, jac = value_jac(v) if coarse_factor == 1.0 else value_jac(v, factor)
         r, jac = np.asarray(r), np.asarray(jac)
         ok = bool(ok) and bool(np.all(np.isfinite(r)))
         return r, jac, 0.5 * float(r @ r) if ok else math.inf
 
+    def reached(u, r, ok, jac):
+        if state is not None:
+            state.reached(u, r, ok, jac)
+            state.coarse_iterations = coarse_iterations
+
     try:
         r, jac, value = evaluate(u)
-        if state is not None:
-            state.reached(u, r, math.isfinite(value), jac)
-        for it in range(max_iterations):
+        if not math.isfinite(value) and factor != 1.0:  # a loosened simulation that fails: the given tolerances
+            factor = 1.0
+            r, jac, value = evaluate(u)
+        stale = False  # the current point's value is the loosened one, the trials' the given tolerances'
+        reached(u, r, math.isfinite(value), jac)
+        it = 0
+        while it < max_iterations:
             history.append(value)
+            if factor != 1.0:
+                coarse_iterations += 1
+                if state is not None:
+                    state.coarse_iterations = coarse_iterations
             if progress is not None:
                 progress(it, value)
+            it += 1
             if not math.isfinite(value):
                 stopped = "the simulation failed at the initial parameters"
                 break
+            if factor != 1.0 and value < COARSE_ABOVE * 0.5 * r.size:
+                factor, stale = 1.0, True
             g = jac.T @ r
-            if np.linalg.norm(g) < gtol:
+            if np.linalg.norm(g) < gtol and factor == 1.0 and not stale:
                 stopped = "gradient below gtol"
                 break
             h = jac.T @ jac
             d = np.diag(h).copy()
             d[d <= 0] = 1.0
-            at_minimum = False
+            at_minimum = refresh = False
             for _ in range(12):
                 step = -np.linalg.solve(h + lam * np.diag(d), g)
                 # At most MAX_U_STEP in any transformed parameter per step: a longer one can carry a
@@ -516,6 +567,11 @@ def levenberg_marquardt(value_jac, u0, max_iterations, rtol, gtol, progress, *, 
                 r_t, jac_t, c = evaluate(trial)
                 if c < value:
                     lam = max(lam / 2.0, 1e-9)
+                    break
+                if stale or (factor != 1.0 and not math.isfinite(c)):
+                    # Compared with a loosened cost, or a loosened simulation failed: the current point
+                    # at the given tolerances, then the step again (the damping unchanged).
+                    refresh = True
                     break
                 # A failed step where even the undamped Gauss-Newton step's model decrease is below what
                 # counts as progress (the test on an accepted step's improvement, below): no damping
@@ -530,16 +586,30 @@ def levenberg_marquardt(value_jac, u0, max_iterations, rtol, gtol, progress, *, 
                     break
                 lam *= 4.0
             else:
-                stopped = "no step lowers the cost (at a minimum to the solver's accuracy)"
-                break
+                if factor == 1.0:
+                    stopped = "no step lowers the cost (at a minimum to the solver's accuracy)"
+                    break
+                refresh = True  # the loosened fit is stuck: on at the given tolerances
+            if at_minimum and factor != 1.0:
+                at_minimum, refresh = False, True
             if at_minimum:
                 stopped = "no step lowers the cost, nor could one by the model (at a minimum to the solver's accuracy)"
                 break
+            if refresh:
+                factor, stale = 1.0, False
+                r, jac, value = evaluate(u)
+                reached(u, r, math.isfinite(value), jac)
+                continue
             improvement = value - c
             u, r, jac, value = trial, r_t, jac_t, c
-            if state is not None:
-                state.reached(u, r, True, jac)
+            stale = False
+            reached(u, r, True, jac)
             if improvement < max(rtol * value, COST_ATOL):
+                if factor != 1.0:  # converged at the loosened tolerances: on at the given ones
+                    factor, stale = 1.0, False
+                    r, jac, value = evaluate(u)
+                    reached(u, r, math.isfinite(value), jac)
+                    continue
                 history.append(value)
                 stopped = "cost changed less than rtol"
                 break
@@ -591,8 +661,9 @@ def result_from_state(experiments, shared, state: FitState, stopped: str = "inte
     experiments = list(experiments)
     everything = list(shared) + [fp for e in experiments for fp in e.local]
     with np.errstate(all="ignore"):
-        return statistics(experiments, shared, everything, (state.r, state.ok, state.jac), state.u,
-                           list(state.history), stopped, state.t0, state.r_initial)
+        res = statistics(experiments, shared, everything, (state.r, state.ok, state.jac), state.u,
+                         list(state.history), stopped, state.t0, state.r_initial)
+    return dataclasses.replace(res, coarse_iterations=state.coarse_iterations)
 
 
 def _outputs_from_residuals(experiments, r) -> list:

@@ -36,7 +36,8 @@ def fit_json(setup, res) -> dict:
     return output.jsonable(dict(
         source=setup.source, rig=setup.rig, method=setup.options.method, parameters=parameters,
         correlation=dict(names=names, matrix=np.asarray(res.correlation)),
-        cost_initial=res.cost_initial, cost_final=res.cost_final, iterations=res.iterations, converged=res.converged,
+        cost_initial=res.cost_initial, cost_final=res.cost_final, iterations=res.iterations,
+        coarse_iterations=res.coarse_iterations, converged=res.converged,
         stopped=res.stopped, wall_s=res.wall_s, history=list(res.history), rms_residual=rms,
         residual_variance=res.residual_variance, n_residuals=res.n_residuals, units=UNITS,
         consistency=diag.get("consistency"), whiteness=diag.get("whiteness"),

@@ -184,7 +184,10 @@ def test_defaults_without_fit_table_or_window(folder):
     (e,) = setup.experiments
     assert e.name == "experiment1" and np.asarray(e.ts).size == 101 and not e.local
     assert setup.options.method == "lm" and setup.options.max_iterations == 50
+    assert setup.options.coarse_factor is None  # the fit's own default (identification.fit.COARSE_FACTOR)
     assert isinstance(e.inputs.current, Constant)
+    with_factor = text.replace("[parameters.", "[fit]\ncoarse_factor = 1\n\n[parameters.", 1).replace("x_load", "xp_1")
+    assert load_experiments(_write(folder, with_factor)).options.coarse_factor == 1.0
 
 
 # --------------------------------------------------------------------------------------------------
@@ -198,6 +201,10 @@ BAD = {
                                "experiment.step.windoww: unknown key"),
     "unknown fit key": (lambda t: t.replace("rtol = 1e-6", "tolerance = 1e-6"), "fit.tolerance: unknown key"),
     "unknown method": (lambda t: t.replace('method = "lm"', 'method = "newton"'), "fit.method: 'newton' is not one"),
+    "coarse factor below 1": (lambda t: t.replace("rtol = 1e-6", "rtol = 1e-6\ncoarse_factor = 0.5"),
+                              "fit.coarse_factor: 0.5 must be at least 1"),
+    "coarse factor not a number": (lambda t: t.replace("rtol = 1e-6", "rtol = 1e-6\ncoarse_factor = \"10x\""),
+                                   "fit.coarse_factor: expected a number"),
     "bad max_iterations": (lambda t: t.replace("max_iterations = 7", "max_iterations = 0"), "fit.max_iterations"),
     "unknown parameter key": (lambda t: t.replace('initial = "1.0 GPa"', 'initial = "1.0 GPa"\nstart = "1 GPa"'),
                               'parameters."actuator.fluid.bulk_modulus".start: unknown key'),
@@ -449,8 +456,9 @@ def test_writes_results_together(capsys, folder, stand_ins):
                                                      "residuals_step.png"]
     assert sorted(p.name for p in folder.iterdir()) == ["exp.toml", "rec.csv", "results"]  # no temporary left
     rep = json.loads((out / "fit.json").read_text())
-    for key in ("parameters", "correlation", "cost_initial", "cost_final", "iterations", "converged", "stopped",
-                "wall_s", "rms_residual", "residual_variance", "identifiability", "units", "consistency", "whiteness"):
+    for key in ("parameters", "correlation", "cost_initial", "cost_final", "iterations", "coarse_iterations", "converged",
+                "stopped", "wall_s", "rms_residual", "residual_variance", "identifiability", "units", "consistency",
+                "whiteness"):
         assert key in rep
     assert rep["units"] == {"cost_initial": "1", "cost_final": "1", "history": "1", "residual_variance": "1",
                             "wall_s": "s"}

@@ -222,3 +222,98 @@ def test_a_failing_experiment_is_named_with_where_and_why():
     lines = diagnose(es, [fp], [1.4e9], SolverConfig(max_steps=40, adjoint="forward"))
     assert len(lines) == 1 and lines[0].startswith("experiment 'bench-7 step': stopped at t = ")
     assert "max_steps" in lines[0] and "states furthest from their scale there" in lines[0]
+
+
+# --------------------------------------------------------------------------------------------------
+# Levenberg-Marquardt's loosened first iterations, on a problem whose "solver error" is known: the
+# residuals of a two-exponential model with unit noise, to which an evaluation at tolerance factor k
+# adds a fixed error of size proportional to k (what a loosened solve does to the residuals).
+# --------------------------------------------------------------------------------------------------
+
+
+class _Loosenable:
+    """``value_jac(u, factor)`` of the problem, recording the factor of every evaluation."""
+
+    def __init__(self, error_per_factor=0.05, fail_below=None):
+        rng = np.random.default_rng(7)
+        self.t = np.linspace(0.0, 4.0, 400)
+        self.truth = np.array([1.0, 0.3])
+        self.y = self.model(self.truth) + rng.normal(size=self.t.size)
+        self.error = error_per_factor * rng.normal(size=self.t.size)  # the solver's error at factor 1, per unit
+        self.fail_below = fail_below  # loosened evaluations at a cost below this fail (not ok)
+        self.factors = []
+
+    def model(self, u):
+        return 30.0 * np.exp(-u[0] * self.t) + 20.0 * np.exp(-3.0 * u[1] * self.t)
+
+    def exact(self, u):
+        u = np.asarray(u, dtype=float)
+        r = self.model(u) - self.y
+        e0, e1 = np.exp(-u[0] * self.t), np.exp(-3.0 * u[1] * self.t)
+        return r, np.column_stack([-30.0 * self.t * e0, -60.0 * self.t * e1])
+
+    def __call__(self, u, factor=1.0):
+        factor = float(factor)
+        self.factors.append(factor)
+        r, jac = self.exact(u)
+        # At the given tolerances (factor 1) the error is negligible, loosened it is not.
+        r = r + (factor - 1.0) * self.error
+        ok = not (factor > 1.0 and self.fail_below is not None and 0.5 * float(r @ r) < self.fail_below)
+        return r, ok, jac
+
+
+def _minimum(problem):
+    from scipy.optimize import least_squares
+
+    sol = least_squares(lambda u: problem.exact(u)[0], np.array([2.0, 1.0]), jac=lambda u: problem.exact(u)[1],
+                        xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    r, jac = problem.exact(sol.x)
+    se = np.sqrt(np.diag(np.linalg.inv(jac.T @ jac)) * float(r @ r) / (r.size - 2))
+    return sol.x, se
+
+
+def test_loosened_first_iterations_end_at_the_minimum_of_the_given_tolerances():
+    """From far off (cost ~1e5 against a noise floor of 200), the first iterations run at the loosened
+    tolerances, the rest at the given ones: the fit ends within 0.05 standard errors of the exact
+    minimum of the unloosened residuals (Levenberg-Marquardt's own stopping tolerance, COST_ATOL), as
+    the fit without loosening does, and evaluates at the given tolerances fewer times than it."""
+    from identification.fit import FitState, levenberg_marquardt
+
+    problem = _Loosenable()
+    best, se = _minimum(problem)
+    u0 = jnp.asarray([3.0, 1.2])
+    state = FitState()
+    u, history, stopped, _ = levenberg_marquardt(problem, u0, 50, 1e-9, 1e-10, None, state=state, coarse_factor=10.0)
+    coarse = problem.factors
+    plain = _Loosenable()
+    u_plain, _, stopped_plain, _ = levenberg_marquardt(plain, u0, 50, 1e-9, 1e-10, None, coarse_factor=1.0)
+    assert stopped.startswith(("cost changed", "no step")) and stopped_plain.startswith(("cost changed", "no step"))
+    assert np.all(np.abs(np.asarray(u) - best) < 0.05 * se), (np.asarray(u) - best) / se
+    assert np.all(np.abs(np.asarray(u_plain) - best) < 0.05 * se)
+    # Loosened, then the given tolerances only: one switch, and the history's loosened entries counted.
+    k = coarse.index(1.0)
+    assert k >= 2 and set(coarse[:k]) == {10.0} and set(coarse[k:]) == {1.0}, coarse
+    n = state.coarse_iterations
+    assert n >= 2 and min(history[:n - 1]) > 4.0 * 0.5 * problem.t.size  # loosened while far above the floor
+    assert coarse.count(1.0) < len(plain.factors), (coarse, plain.factors)
+    assert state.r is not None and np.array_equal(np.asarray(state.u), np.asarray(u))
+    np.testing.assert_array_equal(state.r, problem.exact(u)[0])  # the reported residuals are the given tolerances'
+
+
+def test_a_failing_loosened_simulation_goes_on_at_the_given_tolerances():
+    """A loosened evaluation that fails is no stop: the fit goes on at the given tolerances from the
+    point it had, to the same minimum; and one that fails at the start is evaluated again at once."""
+    from identification.fit import FitState, levenberg_marquardt
+
+    for fail_below, first in ((5e3, [10.0]), (1e9, [10.0, 1.0])):
+        problem = _Loosenable(fail_below=fail_below)  # loosened evaluations fail at costs below fail_below
+        best, se = _minimum(problem)
+        state = FitState()
+        u, _, stopped, _ = levenberg_marquardt(problem, jnp.asarray([3.0, 1.2]), 50, 1e-9, 1e-10, None, state=state,
+                                               coarse_factor=10.0)
+        assert stopped.startswith(("cost changed", "no step")), stopped
+        assert np.all(np.abs(np.asarray(u) - best) < 0.05 * se)
+        assert problem.factors[:len(first)] == first, problem.factors
+        k = problem.factors.index(1.0)
+        assert set(problem.factors[k:]) == {1.0}
+        assert (state.coarse_iterations > 0) == (fail_below < 1e9)

@@ -196,7 +196,9 @@ def test_on_an_easy_problem_multiple_shooting_reaches_single_shootings_estimate(
     """From 1.3x the stiffness and a sensor offset of 0, both converge; the estimates agree to 1e-3
     of a standard error, and the result is single shooting's kind (physical parameters only)."""
     e = dataclasses.replace(_oscillator_record(), local=(FitParameter("offset", 0.0, -1e-3, 1e-3),))
-    single = fit([e], [_stiffness(1.3)], max_iterations=30)
+    # Single shooting at the given tolerances throughout, as multiple shooting's last stage is (loosened
+    # first iterations end it elsewhere within Levenberg-Marquardt's stopping tolerance, not to 1e-3).
+    single = fit([e], [_stiffness(1.3)], max_iterations=30, coarse_factor=1.0)
     multi = shooting.fit_multiple_shooting([e], [_stiffness(1.3)], 5, max_iterations=30)
     assert single.converged and multi.converged, (single.stopped, multi.stopped)
     assert "single shooting from multiple shooting (5 segments" in multi.stopped
@@ -216,8 +218,9 @@ def test_multiple_shooting_escapes_the_local_minimum_of_a_ringing_record():
     shooting stops in a local minimum near 3x; ten segments of 30 ms (0.6 of a period) converge to
     single shooting's estimate from near the truth."""
     e = _oscillator_record()
-    reference = fit([e], [_stiffness(1.05)], max_iterations=30)
-    stuck = fit([e], [_stiffness(3.0)], max_iterations=60)
+    # Single shooting at the given tolerances throughout, as multiple shooting's last stage is.
+    reference = fit([e], [_stiffness(1.05)], max_iterations=30, coarse_factor=1.0)
+    stuck = fit([e], [_stiffness(3.0)], max_iterations=60, coarse_factor=1.0)
     multi = shooting.fit_multiple_shooting([e], [_stiffness(3.0)], 10, max_iterations=60)
     assert reference.converged and abs(reference.estimates[0] / K - 1) < 3 * reference.std_errors[0] / K
     assert stuck.estimates[0] > 2.5 * K and stuck.cost_final > 100 * reference.cost_final  # stalled far off
@@ -252,8 +255,8 @@ def test_multiple_shooting_escapes_the_local_minimum_of_the_rigs_resonance():
     def start(factor):
         return [FitParameter("actuator.fluid.bulk_modulus", factor * beta, 0.2e9, 7e9)]
 
-    reference = fit([e], start(1.05), max_iterations=30)
-    stuck = fit([e], start(3.0), max_iterations=60)
+    reference = fit([e], start(1.05), max_iterations=30, coarse_factor=1.0)  # as multiple shooting's last stage
+    stuck = fit([e], start(3.0), max_iterations=60, coarse_factor=1.0)
     multi = shooting.fit_multiple_shooting([e], start(3.0), 4, max_iterations=60)
     for name, res in (("from 1.05x", reference), ("from 3x, single", stuck), ("from 3x, 4 segments", multi)):
         print(f"{name}: {res.estimates[0] / 1e9:.5f} GPa +- {res.std_errors[0] / 1e6:.2f} MPa, cost "

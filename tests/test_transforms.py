@@ -291,3 +291,23 @@ def test_one_bad_sample_does_not_spoil_the_batch(singles, batched):
         assert int(sample.num_steps) == int(batched.num_steps[k])
         # ... and as its single run
         assert_same_trajectory(sample, singles[k], f"sample {k}")
+
+
+def test_a_tolerance_factor_given_as_an_array_is_the_loosened_tolerances():
+    """SolverConfig.tolerance_factor as an array (what the fit's loosened iterations pass): the solve
+    is the one at rtol and atol times the factor, step for step, and one compiled program serves
+    every factor (the fit's trace and compile happen once)."""
+    params, inputs, ts = as_arrays(with_values()), as_arrays(INPUTS), jnp.asarray(TS)
+
+    def run(config):
+        return simulate_arrays(ActiveActive(), params, inputs, ts, None, config)
+
+    loose, default = run(SolverConfig(rtol=1e-5, atol=1e-5)), run(SolverConfig())
+    by_factor = run(SolverConfig(tolerance_factor=jnp.asarray(10.0)))
+    with CompileCounter() as counter:
+        by_factor_1 = run(SolverConfig(tolerance_factor=jnp.asarray(1.0)))
+        jax.block_until_ready(by_factor_1)
+    assert counter.count == 0, f"{counter.count} compilations for another tolerance factor"
+    assert int(by_factor.num_steps) == int(loose.num_steps) < int(by_factor_1.num_steps) == int(default.num_steps)
+    np.testing.assert_allclose(by_factor.outputs["theta_s"], loose.outputs["theta_s"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(by_factor_1.outputs["theta_s"], default.outputs["theta_s"], rtol=0, atol=1e-12)

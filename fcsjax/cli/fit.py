@@ -59,8 +59,9 @@ def run(args) -> int:
         width, n = 20, setup.options.max_iterations
         done = min(width, round(width * (it + 1) / n))
         drop = f", {cost / first[0]:.2e} of the initial" if it and math.isfinite(first[0]) and first[0] > 0 else ""
+        coarse = " (solver tolerances loosened)" if it < state.coarse_iterations else ""
         print(f"{PROG}: fit: iteration {it} cost {cost:.3e} [{'#' * done}{'.' * (width - done)}] "
-              f"{it + 1}/{n}{drop}", flush=True)
+              f"{it + 1}/{n}{drop}{coarse}", flush=True)
 
     with cacheable_error_checks():
         state, stop = FitState(), threading.Event()
@@ -69,7 +70,8 @@ def run(args) -> int:
             if segments == 1:
                 def job():
                     return fit(setup.experiments, setup.shared, method=opts.method, max_iterations=opts.max_iterations,
-                               rtol=opts.rtol, progress=progress, stop=stop, state=state)
+                               rtol=opts.rtol, progress=progress, stop=stop, state=state,
+                               coarse_factor=opts.coarse_factor)
             else:  # the file's reader has refused any method but lm with shooting segments
                 def job():
                     return fit_multiple_shooting(setup.experiments, setup.shared, segments,

@@ -36,7 +36,8 @@ from fcsjax.physics.system import ActiveActive
 
 
 class SolverConfig(eqx.Module):
-    """How a system is integrated (all static: changing one compiles anew)."""
+    """How a system is integrated (all static, changing one compiles anew, except
+    ``tolerance_factor``, which may be an array)."""
 
     # "auto": Rodas3 to simulate; the W-method ROS34PW2 where forward-mode derivatives are taken
     # (adjoint "forward", as the fits do). Measured (docs/model.md, Numerics): Rodas3 takes 40 % fewer
@@ -57,6 +58,10 @@ class SolverConfig(eqx.Module):
     # solvers then factorise W by the sparse LU planned on its pattern (fcsjax.solve.sparselu), far
     # cheaper per sample in a batch and dearer alone. Results agree to rounding either way.
     batched: bool = eqx.field(static=True, default=False)
+    # Multiplies rtol and atol. A float is static as the rest; a jax array is an argument of the
+    # compiled code, so that one program solves at several tolerances: the fit loosens its early
+    # iterations with it (identification.fit.levenberg_marquardt) without compiling again.
+    tolerance_factor: float = 1.0
 
     @property
     def method(self) -> str:
@@ -209,7 +214,8 @@ def step_controller(config: SolverConfig, inputs) -> diffrax.PIDController:
     dtmax = max_step(inputs)
     if config.dtmax is not None:
         dtmax = jnp.minimum(dtmax, config.dtmax)
-    return diffrax.PIDController(rtol=config.rtol, atol=config.atol, pcoeff=0.3, icoeff=0.3, dtmax=dtmax)
+    k = config.tolerance_factor
+    return diffrax.PIDController(rtol=config.rtol * k, atol=config.atol * k, pcoeff=0.3, icoeff=0.3, dtmax=dtmax)
 
 
 def solve_segment(system, params, inputs, y0, t0, t1, saveat, config: SolverConfig = SolverConfig(), dt0=None):
