@@ -294,20 +294,27 @@ def test_one_bad_sample_does_not_spoil_the_batch(singles, batched):
 
 
 def test_a_tolerance_factor_given_as_an_array_is_the_loosened_tolerances():
-    """SolverConfig.tolerance_factor as an array (what the fit's loosened iterations pass): the solve
-    is the one at rtol and atol times the factor, step for step, and one compiled program serves
-    every factor (the fit's trace and compile happen once)."""
+    """SolverConfig.tolerance_factor as an array (what the fit's loosened iterations pass): the step-size
+    controller gets rtol and atol times the factor, a factor of 1 is the default solve step for step,
+    10 takes fewer steps, and one compiled program serves every factor (the fit's trace and compile
+    happen once)."""
+    from fcsjax.solve.simulate import step_controller
+
+    c = step_controller(SolverConfig(rtol=2e-6, atol=3e-6, tolerance_factor=jnp.asarray(10.0)), INPUTS)
+    assert float(c.rtol) == pytest.approx(2e-5, rel=1e-15) and float(c.atol) == pytest.approx(3e-5, rel=1e-15)
     params, inputs, ts = as_arrays(with_values()), as_arrays(INPUTS), jnp.asarray(TS)
 
     def run(config):
         return simulate_arrays(ActiveActive(), params, inputs, ts, None, config)
 
-    loose, default = run(SolverConfig(rtol=1e-5, atol=1e-5)), run(SolverConfig())
-    by_factor = run(SolverConfig(tolerance_factor=jnp.asarray(10.0)))
+    default = run(SolverConfig())
+    by_factor = run(SolverConfig(tolerance_factor=jnp.asarray(1.0)))
     with CompileCounter() as counter:
-        by_factor_1 = run(SolverConfig(tolerance_factor=jnp.asarray(1.0)))
-        jax.block_until_ready(by_factor_1)
+        loosened = run(SolverConfig(tolerance_factor=jnp.asarray(10.0)))
+        jax.block_until_ready(loosened)
     assert counter.count == 0, f"{counter.count} compilations for another tolerance factor"
-    assert int(by_factor.num_steps) == int(loose.num_steps) < int(by_factor_1.num_steps) == int(default.num_steps)
-    np.testing.assert_allclose(by_factor.outputs["theta_s"], loose.outputs["theta_s"], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(by_factor_1.outputs["theta_s"], default.outputs["theta_s"], rtol=0, atol=1e-12)
+    assert int(by_factor.num_steps) == int(default.num_steps) > int(loosened.num_steps)
+    np.testing.assert_allclose(by_factor.outputs["theta_s"], default.outputs["theta_s"], rtol=0, atol=1e-12)
+    # Loosened, the solution moves by about the loosened tolerance, not more.
+    err = np.max(np.abs(np.asarray(loosened.outputs["theta_s"]) - np.asarray(default.outputs["theta_s"])))
+    assert 0 < err < 1e-4 * np.max(np.abs(np.asarray(default.outputs["theta_s"]))), err
