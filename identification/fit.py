@@ -400,9 +400,12 @@ def fit(experiments, shared, *, method: str = "lm", max_iterations: int = 100, r
     u0 = jnp.asarray([fp.to_u(fp.initial) for fp in everything])
 
     if method == "lm":
-        res = finish(experiments, shared, everything, value_jac, *levenberg_marquardt(
-            value_jac, u0, max_iterations, rtol, gtol, progress, state=state, stop=stop, coarse_factor=coarse_factor),
-                     config=config, failed_u=u0, state=state)
+        # A failure is at the point LM returns: the start, or where the given tolerances failed after
+        # loosened ones had solved.
+        u, history, stopped, t0 = levenberg_marquardt(value_jac, u0, max_iterations, rtol, gtol, progress, state=state,
+                                                      stop=stop, coarse_factor=coarse_factor)
+        res = finish(experiments, shared, everything, value_jac, u, history, stopped, t0, config=config, failed_u=u,
+                     state=state)
         return dataclasses.replace(res, coarse_iterations=state.coarse_iterations)
     if method == "lbfgs":
         # optax's default line search for L-BFGS: zoom, to the strong Wolfe conditions (a backtracking
@@ -526,6 +529,14 @@ def levenberg_marquardt(value_jac, u0, max_iterations, rtol, gtol, progress, *, 
             state.reached(u, r, ok, jac)
             state.coarse_iterations = coarse_iterations
 
+    def at_given_tolerances(u):
+        """On at the given tolerances from ``u``: its residuals, Jacobian and cost evaluated there."""
+        nonlocal factor
+        factor = 1.0
+        r, jac, value = evaluate(u)
+        reached(u, r, math.isfinite(value), jac)
+        return r, jac, value
+
     try:
         r, jac, value = evaluate(u)
         if not math.isfinite(value) and factor != 1.0:  # a loosened simulation that fails: the given tolerances
@@ -544,7 +555,8 @@ def levenberg_marquardt(value_jac, u0, max_iterations, rtol, gtol, progress, *, 
                 progress(it, value)
             it += 1
             if not math.isfinite(value):
-                stopped = "the simulation failed at the initial parameters"
+                stopped = ("the simulation failed at the initial parameters" if it == 1 else
+                           "the simulation failed at the given tolerances where the loosened one solved")
                 break
             if factor != 1.0 and value < COARSE_ABOVE * 0.5 * r.size:
                 factor, stale = 1.0, True
@@ -596,9 +608,8 @@ def levenberg_marquardt(value_jac, u0, max_iterations, rtol, gtol, progress, *, 
                 stopped = "no step lowers the cost, nor could one by the model (at a minimum to the solver's accuracy)"
                 break
             if refresh:
-                factor, stale = 1.0, False
-                r, jac, value = evaluate(u)
-                reached(u, r, math.isfinite(value), jac)
+                stale = False
+                r, jac, value = at_given_tolerances(u)
                 continue
             improvement = value - c
             u, r, jac, value = trial, r_t, jac_t, c
@@ -606,9 +617,7 @@ def levenberg_marquardt(value_jac, u0, max_iterations, rtol, gtol, progress, *, 
             reached(u, r, True, jac)
             if improvement < max(rtol * value, COST_ATOL):
                 if factor != 1.0:  # converged at the loosened tolerances: on at the given ones
-                    factor, stale = 1.0, False
-                    r, jac, value = evaluate(u)
-                    reached(u, r, math.isfinite(value), jac)
+                    r, jac, value = at_given_tolerances(u)
                     continue
                 history.append(value)
                 stopped = "cost changed less than rtol"

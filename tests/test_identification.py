@@ -234,13 +234,14 @@ def test_a_failing_experiment_is_named_with_where_and_why():
 class _Loosenable:
     """``value_jac(u, factor)`` of the problem, recording the factor of every evaluation."""
 
-    def __init__(self, error_per_factor=0.05, fail_below=None):
+    def __init__(self, error_per_factor=0.05, fail_below=None, given_fails_below=None):
         rng = np.random.default_rng(7)
         self.t = np.linspace(0.0, 4.0, 400)
         self.truth = np.array([1.0, 0.3])
         self.y = self.model(self.truth) + rng.normal(size=self.t.size)
         self.error = error_per_factor * rng.normal(size=self.t.size)  # the solver's error at factor 1, per unit
         self.fail_below = fail_below  # loosened evaluations at a cost below this fail (not ok)
+        self.given_fails_below = given_fails_below  # so do the given tolerances' evaluations
         self.factors = []
 
     def model(self, u):
@@ -258,7 +259,9 @@ class _Loosenable:
         r, jac = self.exact(u)
         # At the given tolerances (factor 1) the error is negligible, loosened it is not.
         r = r + (factor - 1.0) * self.error
-        ok = not (factor > 1.0 and self.fail_below is not None and 0.5 * float(r @ r) < self.fail_below)
+        cost = 0.5 * float(r @ r)
+        ok = not (factor > 1.0 and self.fail_below is not None and cost < self.fail_below)
+        ok = ok and not (factor == 1.0 and self.given_fails_below is not None and cost < self.given_fails_below)
         return r, ok, jac
 
 
@@ -317,3 +320,18 @@ def test_a_failing_loosened_simulation_goes_on_at_the_given_tolerances():
         k = problem.factors.index(1.0)
         assert set(problem.factors[k:]) == {1.0}
         assert (state.coarse_iterations > 0) == (fail_below < 1e9)
+
+
+def test_the_given_tolerances_failing_where_the_loosened_solved_is_said_and_kept():
+    """Where the loosened fit reaches a point at which the given tolerances' simulation fails, the fit
+    stops there and says so (not "at the initial parameters"), returning that point for diagnosis."""
+    from identification.fit import FitState, levenberg_marquardt
+
+    problem = _Loosenable(given_fails_below=5e3)
+    u0 = jnp.asarray([3.0, 1.2])
+    state = FitState()
+    u, history, stopped, _ = levenberg_marquardt(problem, u0, 50, 1e-9, 1e-10, None, state=state, coarse_factor=10.0)
+    assert stopped == "the simulation failed at the given tolerances where the loosened one solved", stopped
+    assert not math.isfinite(history[-1]) and state.coarse_iterations >= 1
+    assert not np.array_equal(np.asarray(u), np.asarray(u0))
+    assert problem.factors[-1] == 1.0 and 0.5 * float(problem.exact(u)[0] @ problem.exact(u)[0]) < 5e3
