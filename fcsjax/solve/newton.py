@@ -16,7 +16,7 @@ residual on the O(1)-scaled state. :func:`root` finds it by Newton's method:
   residual within ``n`` times that: a least-squares point that is not a root (a depressurised actuator,
   which has no steady state) is not reported as converged.
 - The root is differentiable with respect to whatever the residual closes over, by the implicit
-  function theorem (``lax.custom_root``): one linear solve with the Jacobian at the root, the same
+  function theorem (a ``custom_jvp``): one linear solve with the Jacobian at the root, the same
   least-squares solve, and no derivative through the iterations.
 
 Why not optimistix's Newton with lineax's least-squares solver, as before: that solver is an SVD, whose
@@ -26,6 +26,8 @@ optimised HLO, against 4.9k for the field and 9.4k for its Jacobian alone).
 """
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -82,14 +84,29 @@ def root(residual, x0, *, rtol=1e-10, atol=1e-10, max_steps=60):
 
     ``ok`` is False where Newton did not converge within ``max_steps`` or the iterate is not finite; ``x``
     is then the last iterate (callers fall back to their guess). Differentiable with respect to what
-    ``residual`` closes over (implicit function theorem), in forward and reverse mode."""
-
-    def solve(f, guess):
-        x, ok = _newton(f, guess, rtol, atol, max_steps)
-        return x, ok.astype(x.dtype)  # a float: custom_root's jvp gives its aux a float tangent
-
-    def tangent_solve(g, y):
-        return lstsq(jax.jacfwd(g)(y), y)
-
-    x, ok = jax.lax.custom_root(residual, x0, solve, tangent_solve, has_aux=True)
+    ``residual`` closes over (implicit function theorem), in forward and reverse mode; not with respect
+    to the guess ``x0``."""
+    # The values the residual closes over become explicit arguments of a custom_jvp: its derivative
+    # rule is traced only where the root is differentiated (lax.custom_root traced its tangent solve
+    # into every program, about a tenth of a plain simulation's tracing).
+    f, consts = jax.closure_convert(residual, x0)
+    x, ok = _root(f, float(rtol), float(atol), int(max_steps), jax.lax.stop_gradient(x0), *consts)
     return x, jax.lax.stop_gradient(ok) > 0.5
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2, 3))
+def _root(f, rtol, atol, max_steps, x0, *consts):
+    x, ok = _newton(lambda v: f(v, *consts), x0, rtol, atol, max_steps)
+    return x, ok.astype(x.dtype)
+
+
+@_root.defjvp
+def _root_jvp(f, rtol, atol, max_steps, primals, tangents):
+    # F(x(c), c) = 0, so F_x dx = -F_c dc: one forward-mode pass for F_c dc, the Jacobian at the root,
+    # and the same least-squares solve as Newton's steps.
+    x0, *consts = primals
+    _, *dconsts = tangents
+    x, ok = _root(f, rtol, atol, max_steps, x0, *consts)
+    _, rhs = jax.jvp(lambda *c: f(x, *c), tuple(consts), tuple(dconsts))
+    J = jax.jacfwd(lambda v: f(v, *consts))(x)
+    return (x, ok), (-lstsq(J, rhs), jnp.zeros_like(ok))

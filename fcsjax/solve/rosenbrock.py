@@ -32,6 +32,7 @@ run unrolled (Rodas3) or as one ``lax.scan`` (ROS34PW2), whichever measured chea
 
 from __future__ import annotations
 
+import functools
 from typing import ClassVar
 
 import diffrax
@@ -141,6 +142,11 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
         return jac
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        # Traced once (_traced_step); made_jump is a Python False in diffrax's first traces and an array
+        # in the last: one type for all, so that they share the trace.
+        return _traced_step(self, terms, t0, t1, y0, args, solver_state, jnp.asarray(made_jump))
+
+    def _step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         tb = self.tableau
         h = t1 - t0
         v0, unravel = ravel_pytree(y0)
@@ -184,27 +190,19 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
             plan = sparselu.plan_for(pat)
             lu = sparselu.factor(plan, w)
             ok = lu.ok
-
-            def lin(r, trans=0):
-                return sparselu.solve(plan, lu, r, trans)
         else:
-            lu, ok = jsl.lu_factor(w), None
-
-            def lin(r, trans=0):
-                return jsl.lu_solve(lu, r, trans=trans)
+            plan, lu, ok = None, jsl.lu_factor(w), None
         if self.w_method:
             # W (and the df/dt column of the autonomised system's W) held fixed: the tangents are the
             # W-method on the sensitivity equations, with this step's factorisation.
             lu = jax.lax.stop_gradient(lu)
             dfdt = jax.lax.stop_gradient(dfdt)
-            solve = lin
-        else:
-            def matvec(x):
-                return x / (h * tb.gamma) - jax.jvp(lambda v: f(t0, v), (v0,), (x,))[1]
 
             def solve(b):
-                return jax.lax.custom_linear_solve(
-                    matvec, b, solve=lambda _, r: lin(r), transpose_solve=lambda _, r: lin(r, trans=1))
+                return _lin(plan, lu, b)
+        else:
+            def solve(b):
+                return _exact_solve(terms, plan, tb.gamma, t0, h, y0, args, lu, b)
 
         s = tb.stages
         if self.scan_stages:
@@ -246,6 +244,75 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
 
     def func(self, terms, t0, y0, args):
         return terms.vf(t0, y0, args)
+
+
+class _Static:
+    """A pytree's non-array part as a static jit argument: equal where its structure and leaves are."""
+
+    def __init__(self, tree):
+        self.tree = tree
+        self._leaves, self._treedef = jax.tree.flatten(tree)
+
+    def __hash__(self):
+        def key(x):
+            try:
+                return hash(x)
+            except TypeError:
+                return id(x)
+
+        return hash((self._treedef, tuple(map(key, self._leaves))))
+
+    def __eq__(self, other):
+        def same(x, y):
+            if x is y:
+                return True
+            if type(x) is not type(y):
+                return False
+            eq = x == y
+            return eq if isinstance(eq, bool) else False
+
+        return (isinstance(other, _Static) and self._treedef == other._treedef
+                and len(self._leaves) == len(other._leaves)
+                and all(same(x, y) for x, y in zip(self._leaves, other._leaves)))
+
+
+def _traced_once(fn):
+    """``fn`` as an inlined jit of its arguments' arrays, the rest of them static: traced once per
+    structure within a trace, each further call reusing that jaxpr (and JAX's cached transformations of
+    it), with no call left in the program for XLA to compile."""
+    jitted = jax.jit(lambda dynamic, static: fn(*eqx.combine(dynamic, static.tree)), static_argnums=1, inline=True)
+
+    @functools.wraps(fn)
+    def call(*args):
+        dynamic, static = eqx.partition(args, eqx.is_array)
+        return jitted(dynamic, _Static(static))
+
+    return call
+
+
+def _lin(plan, lu, r, trans=0):
+    """W^-1 r (``trans`` 1: W^-T r) from W's factors: dense LAPACK (``plan`` None) or the sparse LU."""
+    if plan is None:
+        return jsl.lu_solve(lu, r, trans=trans)
+    return sparselu.solve(plan, lu, r, trans)
+
+
+@_traced_once
+def _exact_solve(terms, plan, gamma, t0, h, y0, args, lu, b):
+    """W^-1 b with W = I/(h gamma) - df/dy at (t0, y0), differentiated exactly: lax.custom_linear_solve
+    with W's matrix-free form (a jvp of the field), the factors for the solve and its transpose."""
+    v0, unravel = ravel_pytree(y0)
+
+    def matvec(x):
+        return x / (h * gamma) - jax.jvp(lambda v: ravel_pytree(terms.vf(t0, unravel(v), args))[0], (v0,), (x,))[1]
+
+    return jax.lax.custom_linear_solve(matvec, b, solve=lambda _, r: _lin(plan, lu, r),
+                                       transpose_solve=lambda _, r: _lin(plan, lu, r, trans=1))
+
+
+# diffrax traces a solver's step three times (the state's shape, then the loop body twice, the second
+# for which carries vmap or jvp batches): traced once instead, the others reuse its jaxpr.
+_traced_step = _traced_once(lambda solver, *args: solver._step(*args))
 
 
 class Rodas3(_Rosenbrock):
