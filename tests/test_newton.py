@@ -89,3 +89,21 @@ def test_no_root_is_not_converged():
     is False (a least-squares point is not reported as a steady state)."""
     x, ok = jax.jit(lambda x0: newton.root(lambda x: x**2 + 1.0, x0, max_steps=60))(jnp.array([0.7]))
     assert not bool(ok)
+
+
+def test_root_under_vmap_and_its_batched_derivatives():
+    """The root of x^3 + c x - d = 0 for a batch of d under vmap, with its derivative by vmapped
+    jacfwd and by vmapped grad: each against the closed form 1 / (3 x^2 + c) of its own sample."""
+    c = jnp.array([1.0, 2.0, 0.5])
+
+    def solve(d):
+        return newton.root(lambda x: x**3 + c * x - d, jnp.zeros(3))[0]
+
+    ds = jnp.array([[2.0, 12.0, 1.0e3], [0.1, -3.0, 7.0]])
+    xs = jax.jit(jax.vmap(solve))(ds)
+    np.testing.assert_allclose(np.asarray(xs**3 + c * xs), np.asarray(ds), rtol=1e-12, atol=1e-12)
+    exact = 1.0 / (3 * xs**2 + c)
+    fwd = jax.jit(jax.vmap(jax.jacfwd(solve)))(ds)
+    rev = jax.jit(jax.vmap(jax.grad(lambda d: jnp.sum(solve(d)))))(ds)
+    np.testing.assert_allclose(np.asarray(jnp.diagonal(fwd, axis1=1, axis2=2)), np.asarray(exact), rtol=1e-10)
+    np.testing.assert_allclose(np.asarray(rev), np.asarray(exact), rtol=1e-10)

@@ -413,3 +413,43 @@ def test_first_same_as_last_is_the_fresh_evaluation(solver):
     steps = [(int(x.stats["num_steps"]), int(x.stats["num_rejected_steps"])) for x in (a, b, c)]
     print(f"steps (rejected): fsal {steps[0]}, without {steps[1]}, made_jump ignored {steps[2]}")
     assert int(c.stats["num_rejected_steps"]) > int(a.stats["num_rejected_steps"])
+
+
+# --------------------------------------------------------------------------------------------------
+# Tracing: one trace of the step per structure (compile time, not numbers)
+# --------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("solver_cls", [Rodas3, Ros34pw2], ids=IDS)
+def test_the_step_is_traced_once_per_solve_and_anew_for_another_structure(solver_cls, monkeypatch):
+    """diffrax calls a solver's ``step`` more than once while tracing one solve (shape inference, the
+    loop body; three times in the plant's solves); the Rosenbrock step's Python runs once, the other
+    calls reuse its trace (without that, twice here). Another
+    structure (the sparse LU, a longer state) traces its own step, and every solve still gives the
+    answer of a linear system's exact solution to the tolerance."""
+    traced = []
+    original = solver_cls._step
+
+    def counting(self, *args):
+        traced.append((self.sparse, args[3].shape))
+        return original(self, *args)
+
+    monkeypatch.setattr(solver_cls, "_step", counting)
+    a = jnp.asarray(A_LIN)
+
+    def solve(solver, y0):
+        term = diffrax.ODETerm(lambda t, y, args: args @ y)  # a new field: nothing cached from other tests
+        return diffrax.diffeqsolve(term, solver, 0.0, T_LIN, 1e-3, y0, args=a[: y0.size, : y0.size],
+                                   saveat=diffrax.SaveAt(t1=True), max_steps=4096,
+                                   stepsize_controller=diffrax.PIDController(rtol=1e-8, atol=1e-8)).ys[-1]
+
+    y0 = jnp.asarray(Y0_LIN)
+    y1 = jax.jit(functools.partial(solve, solver_cls()))(y0)
+    assert traced == [(False, (3,))]
+    y1_sparse = jax.jit(functools.partial(solve, solver_cls(sparse=True)))(y0)
+    y1_two = jax.jit(functools.partial(solve, solver_cls()))(y0[:2])
+    assert traced == [(False, (3,)), (True, (3,)), (False, (2,))]
+    exact = scipy.linalg.expm(A_LIN * T_LIN) @ Y0_LIN
+    exact_two = scipy.linalg.expm(A_LIN[:2, :2] * T_LIN) @ Y0_LIN[:2]
+    for y, e in ((y1, exact), (y1_sparse, exact), (y1_two, exact_two)):
+        np.testing.assert_allclose(np.asarray(y), e, rtol=0, atol=1e-6)
