@@ -52,7 +52,7 @@ Open-loop plant (the built-in open-loop scenario), on this machine and in one ru
   JAX field and its jitted Jacobian, on the same scaled state, same rtol/atol, integrated piecewise
   between the same input discontinuities), i.e. scipy given every advantage we have except the
   solver loop itself; ``max_abs_diff_mm``: the largest difference of the ram positions against them;
-- ``kvaerno5_s``: diffrax's Kvaerno5 on the same problem (our default is the Rodas3 Rosenbrock);
+- ``kvaerno5_s``: diffrax's Kvaerno5 on the same problem (our default in the open loop is the ROS34PW2 Rosenbrock W-method);
 - ``batch256_per_sample_s``: a vmapped batch of 256 parameter sets, per sample; ``single_s``: one call;
 - ``grad_s``: jax.value_and_grad of a trajectory loss w.r.t. the whole parameter tree; ``fwd_s``: the
   same loss, forward only.
@@ -279,7 +279,7 @@ def main(argv=None):
     traj = fcsjax.simulate(params, inputs, ts, system=system, config=config)
     res["sim_steps"] = int(traj.num_steps)
     xp = np.stack([np.asarray(traj.outputs["xp_1"]), np.asarray(traj.outputs["xp_2"])], axis=1)
-    print(f"fcsjax rodas3: {res['sim_s']:.3f} s for {float(ts[-1] - ts[0]):.2f} s simulated, "
+    print(f"fcsjax {config.method}: {res['sim_s']:.3f} s for {float(ts[-1] - ts[0]):.2f} s simulated, "
           f"{res['sim_steps']} steps; compile {res['compile_s']:.1f} s")
 
     # diffrax's own stiff solver on the same problem, for comparison with our Rosenbrock solver.

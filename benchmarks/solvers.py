@@ -2,8 +2,8 @@
 
     python benchmarks/solvers.py --json PATH
 
-Why ``SolverConfig(solver="auto")`` simulates with Rodas3 and differentiates with the W-method ROS34PW2
-(docs/model.md, Numerics). For each of ``rodas3`` and ``ros34pw2``:
+Why ``SolverConfig(solver="auto")`` steps the sampled closed loop with Rodas3 and differentiates with the
+W-method ROS34PW2, which it also takes for open-loop solves (docs/model.md, Numerics). For each of ``rodas3`` and ``ros34pw2``:
 - ``closed_loop``: the paper's +15 deg closed-loop step (:func:`fcsjax.paper.step_case`, 1.5 s, both
   lanes at 1 kHz, rtol = atol = 1e-5): ``steps``, ``time_s`` (compiled, median of 3), ``err_theta_deg``
   (max |surface angle - reference|) and ``err_force_fight_n`` against Rodas3 at rtol = atol = 1e-9;

@@ -344,10 +344,14 @@ def test_holding_w_fixed_needs_a_w_method():
 @per_solver
 def test_solver_declares_its_orders(solver):
     assert solver.order(None) == 3 and solver.error_order(None) == 3
-    # the default, "auto": Rodas3 to simulate, the W-method where forward-mode derivatives are taken
-    assert isinstance(SolverConfig().make_solver(), Rodas3)
+    # the default, "auto": the W-method in the open loop; in the closed loop Rodas3, and the W-method
+    # where forward-mode derivatives are taken
+    assert isinstance(SolverConfig().make_solver(), Ros34pw2)
     assert isinstance(SolverConfig(adjoint="forward").make_solver(), Ros34pw2)
+    assert isinstance(SolverConfig().make_solver(closed_loop=True), Rodas3)
+    assert isinstance(SolverConfig(adjoint="forward").make_solver(closed_loop=True), Ros34pw2)
     assert isinstance(SolverConfig(solver="rodas3", adjoint="forward").make_solver(), Rodas3)
+    assert isinstance(SolverConfig(solver="rodas3").make_solver(closed_loop=True), Rodas3)
     assert isinstance(SolverConfig(solver="ros34pw2").make_solver(), Ros34pw2)
     with pytest.raises(ValueError, match="unknown solver"):
         SolverConfig(solver="euler").make_solver()

@@ -209,15 +209,21 @@ def test_sequences_of_one_length_jit_and_vmap():
 def test_a_step_sequence_drives_the_rig_like_a_sum_of_steps():
     from fcsjax.physics.signals import Sequence, Step, Sum
     from fcsjax.physics.system import Rig, RigInputs, RigParams
-    from fcsjax.solve.simulate import simulate
+    from fcsjax.solve.simulate import SolverConfig, simulate
 
     ts = np.linspace(0.0, 0.2, 101)
     seq = Sequence(times=[0.02, 0.1], values=[2e-3, -1e-3])
     steps = Sum((Step(time=0.02, after=2e-3), Step(time=0.1, after=-3e-3)))
     assert float(steps(0.15)) == float(seq(0.15))
     rig = Rig(line_modes=1)  # a short line: what is tested is the signal, at a smaller compile
-    a = simulate(RigParams(), RigInputs(current=seq), ts, system=rig).check()
-    b = simulate(RigParams(), RigInputs(current=steps), ts, system=rig).check()
+    # Rodas3: the two programs start from the same equilibrium to the last bit and take the same
+    # steps. (With ROS34PW2, the open loop's default, the two compile to equilibria 3e-13 m apart in
+    # x_p, and from there the adaptive steps part, 1278 against 1277, within the solver's tolerance:
+    # 6e-9 of the range. That is the solver's sensitivity, not the signal's.)
+    config = SolverConfig(solver="rodas3")
+    a = simulate(RigParams(), RigInputs(current=seq), ts, system=rig, config=config).check()
+    b = simulate(RigParams(), RigInputs(current=steps), ts, system=rig, config=config).check()
     xa, xb = np.asarray(a.outputs["xp_1"]), np.asarray(b.outputs["xp_1"])
     assert np.ptp(xa) > 1e-4  # the ram moved (out and back)
-    np.testing.assert_allclose(xa, xb, rtol=0, atol=1e-9 * np.ptp(xb))
+    assert int(a.num_steps) == int(b.num_steps)
+    np.testing.assert_allclose(xa, xb, rtol=0, atol=1e-12 * np.ptp(xb))

@@ -233,7 +233,7 @@ class ClosedLoop(eqx.Module):
         z0, unravel = ravel_pytree(jax.tree.map(jnp.divide, y0, scale))
         field = scaled_field(held)
         term = diffrax.ODETerm(lambda t, z, args: ravel_pytree(field(t, unravel(z), args))[0])
-        solver = config.make_solver()
+        solver = config.make_solver(closed_loop=True)
         if hasattr(solver, "fsal"):  # the Rosenbrock solvers
             solver = dataclasses.replace(solver, fsal=self.fsal)
         order = solver.error_order(term)

@@ -39,10 +39,12 @@ class SolverConfig(eqx.Module):
     """How a system is integrated (all static, changing one compiles anew, except
     ``tolerance_factor``, which may be an array)."""
 
-    # "auto": Rodas3 to simulate; the W-method ROS34PW2 where forward-mode derivatives are taken
-    # (adjoint "forward", as the fits do). Measured (docs/model.md, Numerics): Rodas3 takes 40 % fewer
-    # steps in the sampled closed loop, whose every period starts at a jump in the current; ROS34PW2's
-    # derivatives cost about half of Rodas3's, with no second derivatives of the field to compile.
+    # "auto": the W-method ROS34PW2 for open-loop solves; in the sampled closed loop Rodas3, except
+    # where forward-mode derivatives are taken (adjoint "forward", as the fits do). Measured
+    # (docs/model.md, Numerics): Rodas3 takes 40 % fewer steps in the closed loop, whose every period
+    # starts at a jump in the current; in the open loop the two run alike, and ROS34PW2 compiles faster
+    # and its derivatives, forward or reverse, cost about half of Rodas3's, with no second derivatives
+    # of the field to compile.
     solver: str = eqx.field(static=True, default="auto")
     rtol: float = eqx.field(static=True, default=1e-6)
     atol: float = eqx.field(static=True, default=1e-6)  # on the O(1)-scaled state
@@ -65,15 +67,22 @@ class SolverConfig(eqx.Module):
 
     @property
     def method(self) -> str:
-        """The solver's name, "auto" resolved: what a scenario's ``[solver] method`` names to get the same."""
+        """The open-loop solver's name, "auto" resolved: what a scenario's ``[solver] method`` names to get
+        the same."""
+        return "ros34pw2" if self.solver == "auto" else self.solver
+
+    @property
+    def closed_loop_method(self) -> str:
+        """The sampled closed loop's solver's name, "auto" resolved."""
         if self.solver == "auto":
             return "ros34pw2" if self.adjoint == "forward" else "rodas3"
         return self.solver
 
-    def make_solver(self):
-        solvers = {"rodas3": Rodas3, "ros34pw2": Ros34pw2, "kvaerno5": diffrax.Kvaerno5, "kvaerno4": diffrax.Kvaerno4, "kvaerno3": diffrax.Kvaerno3,
-                   "tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5}
-        name = self.method
+    def make_solver(self, closed_loop: bool = False):
+        """The solver of an open-loop solve, or with ``closed_loop`` of the sampled closed loop."""
+        solvers = {"rodas3": Rodas3, "ros34pw2": Ros34pw2, "kvaerno5": diffrax.Kvaerno5, "kvaerno4": diffrax.Kvaerno4,
+                   "kvaerno3": diffrax.Kvaerno3, "tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5}
+        name = self.closed_loop_method if closed_loop else self.method
         if name not in solvers:
             raise ValueError(f"unknown solver {self.solver!r} (choose from auto, {', '.join(solvers)})")
         if name in ("rodas3", "ros34pw2"):
