@@ -162,63 +162,30 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
             f0 = jax.lax.cond(made_jump, lambda: f(t0, v0), lambda: solver_state)
         else:
             f0 = f(t0, v0)
-        t0_, v0_, args_ = jax.lax.stop_gradient((t0, v0, args))
         if self.w_method:
-            # W needs no tangents: the Jacobian and df/dt from one forward-mode pass over (v, t) on
-            # values cut off from differentiation, by compressed forward mode: one tangent per group of
-            # structurally independent columns (15 instead of 77 on the active-active plant), the same
-            # matrix.
-            def g(x, t, a):
-                return f(t + x[n], x[:n], a)
-
-            vt = jnp.concatenate([v0_, jnp.zeros((1,), v0.dtype)])
-            pat = sparsity.pattern(g, vt, t0_, args_)
-            jac_vt = sparsity.jacfwd(g, vt, t0_, args_, pat=pat)
-            jac, dfdt = self.approximate_jacobian(jac_vt[:, :n]), jac_vt[:, n]
-            pat = pat[:, :n]
+            # W (and the df/dt column of the autonomised system's W) held fixed: the tangents are the
+            # W-method on the sensitivity equations, with this step's factorisation.
+            lin = self.linearise(f, t0, h, v0, args)
+            ok = lin.ok
+            solve = lin.solve
+            dfdt = lin.dfdt
         else:
+            t0_, v0_, args_ = jax.lax.stop_gradient((t0, v0, args))
+
             def g(v, t, a):
                 return f(t, v, a)
 
             dfdt = jax.jvp(lambda t: f(t, v0), (t0,), (jnp.ones_like(t0),))[1]
             pat = sparsity.pattern(g, v0_, t0_, args_)
             jac = jax.lax.stop_gradient(self.approximate_jacobian(sparsity.jacfwd(g, v0_, t0_, args_, pat=pat)))
-        w = jnp.eye(n, dtype=v0.dtype) / (h * tb.gamma) - jac
-        if self.sparse:
-            # In a batch: the sparse LU without row exchanges, checked on a probe (sparselu.factor). Where
-            # the check fails, the step's error is infinite, so that the controller rejects it.
-            plan = sparselu.plan_for(pat)
-            lu = sparselu.factor(plan, w)
-            ok = lu.ok
-        else:
-            plan, lu, ok = None, jsl.lu_factor(w), None
-        if self.w_method:
-            # W (and the df/dt column of the autonomised system's W) held fixed: the tangents are the
-            # W-method on the sensitivity equations, with this step's factorisation.
-            lu = jax.lax.stop_gradient(lu)
-            dfdt = jax.lax.stop_gradient(dfdt)
+            plan, lu, ok = _factor(self.sparse, pat, jnp.eye(n, dtype=v0.dtype) / (h * tb.gamma) - jac)
 
-            def solve(b):
-                return _lin(plan, lu, b)
-        else:
             def solve(b):
                 return _exact_solve(terms, plan, tb.gamma, t0, h, y0, args, lu, b)
 
         s = tb.stages
         if self.scan_stages:
-            # The stages as one loop, the field traced once: stage i sits at (t0 + alpha_i h,
-            # v0 + sum_j a_ij u_j); stage 0 at (t0, v0), whose f0 is known.
-            A = jnp.asarray(np.array([list(r) + [0.0] * (s - len(r)) for r in tb.a]), v0.dtype)
-            C = jnp.asarray(np.array([list(r) + [0.0] * (s - len(r)) for r in tb.c]), v0.dtype)
-            alpha = jnp.asarray(tb.alpha, v0.dtype)
-            gsum = jnp.asarray(tb.gamma_sum, v0.dtype)
-            U0 = jnp.zeros((s, n), v0.dtype).at[0].set(solve(f0 + (h * tb.gamma_sum[0]) * dfdt))
-
-            def stage(U, i):
-                fi = f(t0 + alpha[i] * h, v0 + A[i] @ U)
-                return U.at[i].set(solve(fi + (C[i] @ U) / h + (h * gsum[i]) * dfdt)), None
-
-            U, _ = jax.lax.scan(stage, U0, jnp.arange(1, s))
+            U = self.stages(f, solve, t0, h, v0, f0, dfdt)
         else:
             # Unrolled, each stage with only its nonzero coefficients, and f0 reused where a stage
             # sits at (t0, v0).
@@ -244,6 +211,79 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
 
     def func(self, terms, t0, y0, args):
         return terms.vf(t0, y0, args)
+
+    def linearise(self, f, t0, h, v0, args) -> "Linearisation":
+        """A W-method step's constants at (t0, v0) with step ``h``, for the flat field ``f(t, v, args)``:
+        the exact Jacobian df/dv and df/dt (one compressed forward-mode pass over (v, t), on values cut
+        off from differentiation: fcsjax.solve.sparsity) and the factors of W = I/(h gamma) - J, J the
+        :meth:`approximate_jacobian` of the exact one. All held fixed under differentiation."""
+        n = v0.size
+        t0_, v0_, args_ = jax.lax.stop_gradient((t0, v0, args))
+
+        def g(x, t, a):
+            return f(t + x[n], x[:n], a)
+
+        # One tangent per group of structurally independent columns (15 instead of 77 on the
+        # active-active plant), the same matrix.
+        vt = jnp.concatenate([v0_, jnp.zeros((1,), v0.dtype)])
+        pat = sparsity.pattern(g, vt, t0_, args_)
+        jac_vt = sparsity.jacfwd(g, vt, t0_, args_, pat=pat)
+        jac, dfdt = jac_vt[:, :n], jac_vt[:, n]
+        w = jnp.eye(n, dtype=v0.dtype) / (h * self.tableau.gamma) - self.approximate_jacobian(jac)
+        plan, lu, ok = _factor(self.sparse, pat[:, :n], w)
+        return Linearisation(jac=jax.lax.stop_gradient(jac), dfdt=jax.lax.stop_gradient(dfdt), plan=plan,
+                             lu=jax.lax.stop_gradient(lu), ok=ok)
+
+    def stages(self, f, solve, t0, h, v0, f0, dfdt):
+        """The stage increments U (stages x n) as one loop, the field traced once: stage i sits at
+        (t0 + alpha_i h, v0 + sum_j a_ij u_j); stage 0 at (t0, v0), whose field ``f0`` is given.
+        ``solve(b)`` is W^-1 b. The stage points are ``v0 + a @ U`` (:meth:`coefficients`)."""
+        tb = self.tableau
+        A, C, alpha, gsum, _ = self.coefficients(v0.dtype)
+        s, n = tb.stages, v0.size
+        U0 = jnp.zeros((s, n), v0.dtype).at[0].set(solve(f0 + (h * tb.gamma_sum[0]) * dfdt))
+
+        def stage(U, i):
+            fi = f(t0 + alpha[i] * h, v0 + A[i] @ U)
+            return U.at[i].set(solve(fi + (C[i] @ U) / h + (h * gsum[i]) * dfdt)), None
+
+        U, _ = jax.lax.scan(stage, U0, jnp.arange(1, s))
+        return U
+
+    def coefficients(self, dtype):
+        """The tableau as arrays: a and c (stages x stages, strictly lower), alpha, gamma_sum, m."""
+        tb = self.tableau
+        s = tb.stages
+        A = jnp.asarray(np.array([list(r) + [0.0] * (s - len(r)) for r in tb.a]), dtype)
+        C = jnp.asarray(np.array([list(r) + [0.0] * (s - len(r)) for r in tb.c]), dtype)
+        return A, C, jnp.asarray(tb.alpha, dtype), jnp.asarray(tb.gamma_sum, dtype), jnp.asarray(tb.m, dtype)
+
+
+class Linearisation(eqx.Module):
+    """A W-method step's fixed part: the exact Jacobian ``jac`` and ``dfdt`` at the step's start, and
+    the factors of its W (dense LAPACK where ``plan`` is None, else the sparse LU; ``ok`` False where
+    the sparse LU's check failed)."""
+
+    jac: jax.Array
+    dfdt: jax.Array
+    plan: object = eqx.field(static=True)
+    lu: object
+    ok: object
+
+    def solve(self, b, trans=0):
+        """W^-1 b (``trans`` 1: W^-T b)."""
+        return _lin(self.plan, self.lu, b, trans)
+
+
+def _factor(sparse, pat, w):
+    """W's factors ``(plan, lu, ok)``: in a batch (``sparse``) the sparse LU without row exchanges,
+    checked on a probe (sparselu.factor; where the check fails, the step's error is infinite, so that
+    the controller rejects it); else LAPACK's dense LU (plan and ok None)."""
+    if sparse:
+        plan = sparselu.plan_for(pat)
+        lu = sparselu.factor(plan, w)
+        return plan, lu, lu.ok
+    return None, jsl.lu_factor(w), None
 
 
 class _Static:

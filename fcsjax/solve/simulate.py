@@ -29,10 +29,13 @@ from jax.flatten_util import ravel_pytree
 
 from fcsjax.files.cache import jit
 from fcsjax.physics.params import as_arrays
-from fcsjax.solve import newton
+from fcsjax.solve import adjoint, newton
 from fcsjax.solve.rosenbrock import Rodas3, Ros34pw2
 from fcsjax.physics.signals import max_step
 from fcsjax.physics.system import ActiveActive
+
+
+ADJOINTS = ("checkpoint", "recursive", "forward")
 
 
 class SolverConfig(eqx.Module):
@@ -53,8 +56,10 @@ class SolverConfig(eqx.Module):
     # step or a jump in the command costs tens of steps in its period, a quiet period one or two.
     max_steps_per_sample: int = eqx.field(static=True, default=256)
     dtmax: float | None = eqx.field(static=True, default=None)
-    # "checkpoint": reverse mode (grad) through a checkpoint at every step; "forward": forward mode
-    # (jvp, jacfwd), cheaper for a few parameters, and no reverse mode.
+    # "checkpoint": reverse mode (grad) from a checkpoint at every accepted step: the W-method's
+    # discrete adjoint (fcsjax.solve.adjoint) where it applies, else diffrax's checkpointed loop;
+    # "recursive": diffrax's checkpointed loop, a checkpoint at every step, whatever the solver;
+    # "forward": forward mode (jvp, jacfwd), cheaper for a few parameters, and no reverse mode.
     adjoint: str = eqx.field(static=True, default="checkpoint")
     # True where the solve runs vmapped over many samples (the Monte Carlo's chunks): the Rosenbrock
     # solvers then factorise W by the sparse LU planned on its pattern (fcsjax.solve.sparselu), far
@@ -64,6 +69,10 @@ class SolverConfig(eqx.Module):
     # compiled code, so that one program solves at several tolerances: the fit loosens its early
     # iterations with it (identification.fit.levenberg_marquardt) without compiling again.
     tolerance_factor: float = 1.0
+
+    def __check_init__(self):
+        if self.adjoint not in ADJOINTS:
+            raise ValueError(f"unknown adjoint {self.adjoint!r} (choose from {', '.join(ADJOINTS)})")
 
     @property
     def method(self) -> str:
@@ -248,17 +257,28 @@ def _solve_segment(system, scale, params, inputs, y0, t0, t1, saveat, config, dt
     controller = step_controller(config, inputs)
     if jumps.shape[0]:
         controller = diffrax.ClipStepSizeController(controller, jump_ts=jumps)
-    sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(flat_field), config.make_solver(), t0, t1,
-        dt0=dt0 if dt0 is not None else 1e-5, y0=z0, args=(params, inputs, scale), saveat=saveat,
-        stepsize_controller=controller, max_steps=config.max_steps, throw=False,
-        # A checkpoint at every step: the backward pass then never recomputes a step. (With fewer,
-        # diffrax's recursive recomputation gave a reverse-mode gradient wrong by up to 2x after a
-        # current step on this plant, while forward mode and full checkpointing agree with finite
-        # differences: tests/test_transforms.py.) The price is memory: one saved loop state per step.
-        adjoint=(diffrax.ForwardMode() if config.adjoint == "forward"
-                 else diffrax.RecursiveCheckpointAdjoint(checkpoints=config.max_steps)),
-    )
+    solver = config.make_solver()
+    args = (params, inputs, scale)
+    dt0 = dt0 if dt0 is not None else 1e-5
+    if config.adjoint == "checkpoint" and adjoint.applies(solver, saveat):
+        # Reverse mode by the W-method's discrete adjoint (fcsjax.solve.adjoint): the same solve.
+        ts = saveat.subs.ts
+        zs, result, num_steps = adjoint.solve(flat_field, solver, controller, t0, t1, dt0, z0, args, ts, jumps,
+                                              config.max_steps)
+        sol = diffrax.Solution(t0=t0, t1=t1, ts=ts, ys=zs, interpolation=None, stats={"num_steps": num_steps},
+                               result=result, solver_state=None, controller_state=None, made_jump=None,
+                               event_mask=None)
+    else:
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(flat_field), solver, t0, t1, dt0=dt0, y0=z0, args=args, saveat=saveat,
+            stepsize_controller=controller, max_steps=config.max_steps, throw=False,
+            # A checkpoint at every step: the backward pass then never recomputes a step. (With fewer,
+            # diffrax's recursive recomputation gave a reverse-mode gradient wrong by up to 2x after a
+            # current step on this plant, while forward mode and full checkpointing agree with finite
+            # differences: tests/test_transforms.py.) The price is memory: one saved loop state per step.
+            adjoint=(diffrax.ForwardMode() if config.adjoint == "forward"
+                     else diffrax.RecursiveCheckpointAdjoint(checkpoints=config.max_steps)),
+        )
     ys = None
     if sol.ys is not None:
         ys = jax.tree.map(jnp.multiply, jax.vmap(unravel)(sol.ys), scale)

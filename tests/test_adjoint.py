@@ -1,0 +1,157 @@
+"""The W-method's discrete adjoint (fcsjax.solve.adjoint): reverse mode of a ROS34PW2 solve.
+
+The derivative it takes is the transpose of the W-method's linearisation with W, df/dt and the step
+sizes held fixed, which is what JAX's own reverse mode through diffrax's checkpointed loop and forward
+mode through diffrax's plain loop compute for the same steps: so all three must agree to rounding,
+on a problem with a jump in its input (the step before it ends just before the jump, the one after
+starts just after) and save times between steps, at a step's end and at the jump itself.
+"""
+
+from __future__ import annotations
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import fcsjax
+from fcsjax.physics.params import as_arrays
+from fcsjax.physics.signals import Step
+from fcsjax.physics.system import Rig, RigInputs, RigParams
+from fcsjax.solve import adjoint
+from fcsjax.solve.rosenbrock import Ros34pw2, Rodas3
+from fcsjax.solve.simulate import SolverConfig, simulate_arrays
+
+JUMP = 0.3
+TS = jnp.sort(jnp.concatenate([jnp.linspace(0.0, 1.0, 23), jnp.array([JUMP])]))
+WEIGHTS = jnp.asarray(np.random.default_rng(1).normal(size=(TS.size, 3)))
+MAX_STEPS = 4096
+
+
+def _field(t, y, args):
+    """A damped oscillator forced by a step at JUMP, driving a stiff first-order lag of its square;
+    ``args``: floating parameters and an integer leaf (which gets no cotangent)."""
+    p, n = args
+    u = jnp.where(t < JUMP, 0.0, p["b"]) * n
+    return jnp.stack([y[1], -p["k"] * y[0] - p["c"] * y[1] + u, -p["tau"] * (y[2] - y[0] ** 2)])
+
+
+def _controller():
+    return diffrax.ClipStepSizeController(diffrax.PIDController(rtol=1e-6, atol=1e-8), jump_ts=jnp.array([JUMP]))
+
+
+def _loss(theta, how):
+    """sum(WEIGHTS * y(TS)) of the solve from theta = (parameters, y0); the field closes over a value
+    computed from the parameters (a constant that closure conversion must hoist)."""
+    p, y0 = theta
+    gain = 1.0 + 0.01 * p["c"]
+
+    def field(t, y, args):
+        return _field(t, y, args) * jnp.stack([1.0, gain, 1.0])
+
+    args = (p, jnp.asarray(2, jnp.int32))
+    if how == "discrete":
+        ys, result, _ = adjoint.solve(field, Ros34pw2(), _controller(), 0.0, 1.0, 1e-3, y0, args, TS,
+                                      jnp.array([JUMP]), MAX_STEPS)
+    else:
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(field), Ros34pw2(), 0.0, 1.0, 1e-3, y0, args=args, saveat=diffrax.SaveAt(ts=TS),
+            stepsize_controller=_controller(), max_steps=MAX_STEPS, throw=False,
+            adjoint=(diffrax.ForwardMode() if how == "forward" else diffrax.RecursiveCheckpointAdjoint(MAX_STEPS)))
+        ys, result = sol.ys, sol.result
+    return jnp.sum(WEIGHTS * ys), result
+
+
+THETA = ({"k": jnp.asarray(40.0), "c": jnp.asarray(3.0), "b": jnp.asarray(1.5), "tau": jnp.asarray(200.0)},
+         jnp.array([0.1, -0.2, 0.05]))
+
+
+def _flat(tree):
+    return np.concatenate([np.ravel(np.asarray(x)) for x in jax.tree.leaves(tree)])
+
+
+@pytest.fixture(scope="module")
+def gradients():
+    out = {}
+    for how in ("discrete", "recursive"):
+        out[how] = jax.jit(jax.grad(lambda th, how=how: _loss(th, how)[0]))(THETA)
+    flat, unflat = jax.flatten_util.ravel_pytree(THETA)
+    jac = jax.jit(jax.jacfwd(lambda v: _loss(unflat(v), "forward")[0]))(flat)
+    out["forward"] = unflat(jac)
+    return out
+
+
+def test_the_primal_is_diffraxs_solve():
+    ours, ok = jax.jit(lambda th: _loss(th, "discrete"))(THETA)
+    ref, _ = jax.jit(lambda th: _loss(th, "forward"))(THETA)
+    assert ok == diffrax.RESULTS.successful
+    assert float(ours) == float(ref)
+
+
+@pytest.mark.parametrize("other", ["recursive", "forward"])
+def test_the_discrete_adjoint_is_the_derivative_of_the_same_steps(gradients, other):
+    ours, ref = _flat(gradients["discrete"]), _flat(gradients[other])
+    assert np.all(np.abs(ref) > 1e-9)  # every parameter and initial state matters
+    np.testing.assert_allclose(ours, ref, rtol=1e-9, atol=1e-12 * np.max(np.abs(ref)))
+
+
+def test_the_jump_is_in_the_derivative(gradients):
+    """The forcing's size enters only after the jump: its derivative is that of the steps after it (and
+    the adjoint would be wrong if it put the jump at the wrong step's end)."""
+    g = gradients["discrete"][0]["b"]
+    late = jax.jit(jax.grad(lambda b: _loss(({**THETA[0], "b": b}, THETA[1]), "recursive")[0]))(THETA[0]["b"])
+    assert float(g) == pytest.approx(float(late), rel=1e-9)
+
+
+def test_under_vmap_each_sample_gets_its_own_gradient():
+    ks = jnp.array([20.0, 40.0, 80.0])
+
+    def grad_k(k):
+        return jax.grad(lambda th: _loss(th, "discrete")[0])(({**THETA[0], "k": k}, THETA[1]))
+
+    batched = jax.jit(jax.vmap(grad_k))(ks)
+    for i, k in enumerate(ks):
+        one = jax.jit(grad_k)(k)
+        np.testing.assert_allclose(_flat(jax.tree.map(lambda x: x[i], batched)), _flat(one), rtol=1e-10)
+
+
+def test_applies_to_the_w_method_saving_at_times_only():
+    assert adjoint.applies(Ros34pw2(), diffrax.SaveAt(ts=TS))
+    assert not adjoint.applies(Rodas3(), diffrax.SaveAt(ts=TS))  # differentiated exactly, by diffrax
+    assert not adjoint.applies(Ros34pw2(fsal=True), diffrax.SaveAt(ts=TS))
+    assert not adjoint.applies(Ros34pw2(), diffrax.SaveAt(ts=TS, t1=True))
+    assert not adjoint.applies(Ros34pw2(), diffrax.SaveAt(steps=True))
+
+
+# Two gradient programs of the plant to compile (165 s here): slow. tests/test_transforms.py checks the
+# plant's gradient by the discrete adjoint against finite differences by default.
+@pytest.mark.slow
+def test_the_rigs_gradient_over_the_whole_tree_is_diffraxs():
+    """On the plant (the rig, a current step inside the record): the gradient of a trajectory loss with
+    respect to every parameter leaf, by the discrete adjoint ("checkpoint") and by JAX's reverse mode
+    through diffrax's loop ("recursive"), the same to 1e-8 of each leaf's size."""
+    p = as_arrays(RigParams())
+    inputs = as_arrays(RigInputs(current=Step(0.01, 0.004)))
+    ts = jnp.linspace(0.0, 0.04, 41)
+
+    def loss(params, how):
+        out = simulate_arrays(Rig(), params, inputs, ts, None, SolverConfig(adjoint=how)).outputs
+        return jnp.mean((out["xp_1"] / 1e-3) ** 2) + jnp.mean((out["p_a_1"] / 1e7) ** 2)
+
+    ours = jax.jit(jax.grad(lambda q: loss(q, "checkpoint")))(p)
+    ref = jax.jit(jax.grad(lambda q: loss(q, "recursive")))(p)
+    a, b = jax.tree.leaves(ours), jax.tree.leaves(ref)
+    assert len(a) == len(b) > 50
+    nonzero = 0
+    for x, y in zip(a, b):
+        x, y = np.asarray(x), np.asarray(y)
+        assert np.all(np.isfinite(x))
+        np.testing.assert_allclose(x, y, rtol=1e-8, atol=1e-8 * np.max(np.abs(y)))
+        nonzero += bool(np.any(y != 0))
+    assert nonzero > 20
+
+
+def test_an_unknown_adjoint_is_refused():
+    with pytest.raises(ValueError, match="adjoint"):
+        fcsjax.SolverConfig(adjoint="backsolve")
