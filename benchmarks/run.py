@@ -54,8 +54,9 @@ Open-loop plant (the built-in open-loop scenario), on this machine and in one ru
   solver loop itself; ``max_abs_diff_mm``: the largest difference of the ram positions against them;
 - ``kvaerno5_s``: diffrax's Kvaerno5 on the same problem (our default in the open loop is the ROS34PW2 Rosenbrock W-method);
 - ``batch256_per_sample_s``: a vmapped batch of 256 parameter sets, per sample; ``single_s``: one call;
-- ``grad_s``: jax.value_and_grad of a trajectory loss w.r.t. the whole parameter tree; ``fwd_s``: the
-  same loss, forward only.
+- ``grad_s``: jax.value_and_grad of a trajectory loss w.r.t. the whole parameter tree (the W-method's
+  discrete adjoint, fcsjax.solve.adjoint); ``grad_recursive_s``: the same through diffrax's
+  checkpointed loop; ``fwd_s``: the same loss, forward only (``--grad-only`` runs just these).
 """
 
 from __future__ import annotations
@@ -218,6 +219,48 @@ def fit_valve_section_into(res):
           f"compile {res['fit_valve_compile_s']:.1f} s")
 
 
+def grad_section(res, repeats, system, params, inputs, ts, config, target):
+    """value_and_grad of a trajectory loss over the whole parameter tree: by the W-method's discrete
+    adjoint (the default, ``grad_s``) and by JAX's reverse mode through diffrax's checkpointed loop
+    (``adjoint="recursive"``, ``grad_recursive_s``), against the loss's forward run (``fwd_s``), the
+    three timed in turn, ``repeats`` rounds, medians; first calls (trace and compile) with ``_first_s``."""
+    from fcsjax.solve.simulate import simulate_arrays
+
+    def loss_with(cfg):
+        def loss(p):
+            out = simulate_arrays(system, p, inputs, ts, None, cfg).outputs["xp_1"]
+            return jnp.mean(((out - target) / 1e-3) ** 2)
+
+        return loss
+
+    programs = {"fwd": jax.jit(loss_with(config)),
+                "grad": jax.jit(jax.value_and_grad(loss_with(config))),
+                "grad_recursive": jax.jit(jax.value_and_grad(loss_with(dataclasses.replace(config, adjoint="recursive"))))}
+    for key, fn in programs.items():
+        t = time.perf_counter()
+        jax.block_until_ready(fn(params))
+        res[f"{key}_first_s"] = time.perf_counter() - t
+    # Interleaved, one call of each in turn, so that a slow spell of the machine falls on all three.
+    times = {key: [] for key in programs}
+    for _ in range(repeats):
+        for key, fn in programs.items():
+            times[key].append(_timed(lambda: fn(params), 1))
+    for key, ts_ in times.items():
+        res[f"{key}_s"] = statistics.median(ts_)
+    g, g_rec = programs["grad"](params)[1], programs["grad_recursive"](params)[1]
+    res["grad_finite"] = bool(all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(g)))
+    res["grad_vs_recursive_max_rel"] = max(
+        float(jnp.max(jnp.abs(a - b)) / jnp.maximum(jnp.max(jnp.abs(b)), 1e-300))
+        for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_rec)) if bool(jnp.any(b != 0)))
+    res["ratio_grad_vs_fwd"] = res["grad_s"] / res["fwd_s"]
+    res["ratio_grad_recursive_vs_fwd"] = res["grad_recursive_s"] / res["fwd_s"]
+    print(f"loss forward {res['fwd_s']:.3f} s; value_and_grad {res['grad_s']:.3f} s "
+          f"({res['ratio_grad_vs_fwd']:.2f} forward runs; first call {res['grad_first_s']:.1f} s), through "
+          f"diffrax's loop {res['grad_recursive_s']:.3f} s ({res['ratio_grad_recursive_vs_fwd']:.2f}; first call "
+          f"{res['grad_recursive_first_s']:.1f} s); gradients agree to {res['grad_vs_recursive_max_rel']:.1e}, "
+          f"finite {res['grad_finite']}")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", help="write the figures to this JSON file")
@@ -228,6 +271,8 @@ def main(argv=None):
     ap.add_argument("--montecarlo-only", action="store_true", help="only the Monte Carlo of tolerances")
     ap.add_argument("--design-only", action="store_true", help="only fcsjax design-test on the shipped example")
     ap.add_argument("--allocation-only", action="store_true", help="only fcsjax allocate against COBYLA")
+    ap.add_argument("--grad-only", action="store_true",
+                    help="only value_and_grad over the parameter tree, the discrete adjoint against diffrax's loop")
     args = ap.parse_args(argv)
     repeats = 2 if args.quick else 5
     nbatch = 32 if args.quick else 256
@@ -258,6 +303,13 @@ def main(argv=None):
         from montecarlo import montecarlo_section  # benchmarks/montecarlo.py
 
         res.update(montecarlo_section())
+        _finish(res, args)
+        return
+    if args.grad_only:
+        system, params, inputs, ts = default_case()
+        config = fcsjax.SolverConfig()
+        target = fcsjax.simulate(params, inputs, ts, system=system, config=config).outputs["xp_1"] * 1.01
+        grad_section(res, repeats, system, params, inputs, ts, config, target)
         _finish(res, args)
         return
     closed_loop_section(res, repeats)
@@ -332,30 +384,13 @@ def main(argv=None):
     print(f"batch of {nbatch}: {tb:.2f} s, {res['batch256_per_sample_s'] * 1e3:.2f} ms per sample; "
           f"single {res['single_s'] * 1e3:.1f} ms (ratio {res['batch256_per_sample_s'] / res['single_s']:.3f})")
 
-    # Gradient of a trajectory loss w.r.t. the whole parameter tree.
-    target = jnp.asarray(xp[:, 0]) * 1.01
-
-    def loss(p):
-        out = simulate_arrays(system, p, inputs, ts, None, config).outputs["xp_1"]
-        return jnp.mean(((out - target) / 1e-3) ** 2)
-
-    fwd = jax.jit(loss)
-    vg = jax.jit(jax.value_and_grad(loss))
-    jax.block_until_ready(fwd(params))
-    jax.block_until_ready(vg(params))
-    res["fwd_s"] = _timed(lambda: fwd(params), repeats)
-    res["grad_s"] = _timed(lambda: vg(params), repeats)
-    g = vg(params)[1]
-    res["grad_finite"] = bool(all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(g)))
-    print(f"loss forward {res['fwd_s']:.3f} s, value_and_grad {res['grad_s']:.3f} s "
-          f"(ratio {res['grad_s'] / res['fwd_s']:.2f}), finite {res['grad_finite']}")
+    grad_section(res, repeats, system, params, inputs, ts, config, jnp.asarray(xp[:, 0]) * 1.01)
 
     fit_section(res, repeats)
     fit_valve_section_into(res)
 
     res["ratio_sim_vs_lsoda"] = res["sim_s"] / res["scipy_lsoda_s"]
     res["ratio_batch_vs_single"] = res["batch256_per_sample_s"] / res["single_s"]
-    res["ratio_grad_vs_fwd"] = res["grad_s"] / res["fwd_s"]
     _finish(res, args)
 
 

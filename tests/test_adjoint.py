@@ -41,7 +41,7 @@ def _controller():
     return diffrax.ClipStepSizeController(diffrax.PIDController(rtol=1e-6, atol=1e-8), jump_ts=jnp.array([JUMP]))
 
 
-def _loss(theta, how):
+def _loss(theta, how, sparse=False):
     """sum(WEIGHTS * y(TS)) of the solve from theta = (parameters, y0); the field closes over a value
     computed from the parameters (a constant that closure conversion must hoist)."""
     p, y0 = theta
@@ -52,7 +52,7 @@ def _loss(theta, how):
 
     args = (p, jnp.asarray(2, jnp.int32))
     if how == "discrete":
-        ys, result, _ = adjoint.solve(field, Ros34pw2(), _controller(), 0.0, 1.0, 1e-3, y0, args, TS,
+        ys, result, _ = adjoint.solve(field, Ros34pw2(sparse=sparse), _controller(), 0.0, 1.0, 1e-3, y0, args, TS,
                                       jnp.array([JUMP]), MAX_STEPS)
     else:
         sol = diffrax.diffeqsolve(
@@ -94,6 +94,13 @@ def test_the_discrete_adjoint_is_the_derivative_of_the_same_steps(gradients, oth
     ours, ref = _flat(gradients["discrete"]), _flat(gradients[other])
     assert np.all(np.abs(ref) > 1e-9)  # every parameter and initial state matters
     np.testing.assert_allclose(ours, ref, rtol=1e-9, atol=1e-12 * np.max(np.abs(ref)))
+
+
+def test_the_sparse_lu_gives_the_same_gradient(gradients):
+    """W factorised by the sparse LU (SolverConfig(batched=True)): its transposed solves in the adjoint."""
+    ours = jax.jit(jax.grad(lambda th: _loss(th, "discrete", sparse=True)[0]))(THETA)
+    ref = _flat(gradients["recursive"])
+    np.testing.assert_allclose(_flat(ours), ref, rtol=1e-9, atol=1e-12 * np.max(np.abs(ref)))
 
 
 def test_the_jump_is_in_the_derivative(gradients):

@@ -36,8 +36,10 @@ import equinox.internal as eqxi
 import jax
 import jax.numpy as jnp
 
-# Steps whose stage points share one batched vjp for the cotangents of the field's arguments.
-CHUNK = 32
+# Steps whose stage points share one batched vjp for the cotangents of the field's arguments. Measured
+# on the active-active main scenario (2299 steps, 2026-12-23, min of 7, the backward pass alone): 1.39 s
+# with 32, 0.93-1.05 s with 128, 0.90 s with 256, 1.07 s with 512 (forward run 0.57-0.62 s).
+CHUNK = 256
 
 
 def applies(solver, saveat) -> bool:
@@ -150,8 +152,8 @@ def _solve_bwd(residuals, grad_obj, perturbed, vjp_arg, problem):
     def step_back(k, lam, j, jac_next, t0_next):
         """The cotangent of step k's start from ``lam``, that of its end (the save times' share added
         here); and the points and cotangents for the arguments' vjp."""
-        valid = k < K
-        kk = jnp.minimum(k, jnp.maximum(K - 1, 0))
+        valid = (k >= 0) & (k < K)  # (under vmap, a sample whose loop has ended runs on, discarded)
+        kk = jnp.clip(k, 0, jnp.maximum(K - 1, 0))
         t0 = jnp.where(valid, t0s[kk], problem.t0)
         t1 = jnp.where(valid, t1s[kk], problem.t0 + 1.0)
         v0 = jnp.where(valid, V0[kk], z0)
@@ -210,20 +212,24 @@ def _solve_bwd(residuals, grad_obj, perturbed, vjp_arg, problem):
         return jax.vjp(lambda d: jax.vmap(lambda t, x: f(t, x, eqx.combine(d, nondiff)))(T, X), diff)[1](Cb)[0]
 
     def chunk(carry):
-        c, lam, j, jac_next, t0_next, theta_bar = carry
+        done, lam, j, jac_next, t0_next, theta_bar = carry
+        count = jnp.minimum(CHUNK, K - done)  # steps K-1-done down to K-done-count
 
-        def one(i, inner):
-            lam, j, jac_next, t0_next, points = inner
-            lam, j, jac_next, t0_next, p = step_back(c * CHUNK + (CHUNK - 1 - i), lam, j, jac_next, t0_next)
+        def one(inner):
+            i, lam, j, jac_next, t0_next, points = inner
+            lam, j, jac_next, t0_next, p = step_back(K - 1 - done - i, lam, j, jac_next, t0_next)
             points = jax.tree.map(lambda buf, x: buf.at[i].set(x), points, p)
-            return lam, j, jac_next, t0_next, points
+            return i + 1, lam, j, jac_next, t0_next, points
 
-        empty = (jnp.zeros((CHUNK, s + 1)), jnp.zeros((CHUNK, s + 1, n)), jnp.zeros((CHUNK, s + 1, n)))
-        lam, j, jac_next, t0_next, points = jax.lax.fori_loop(0, CHUNK, one, (lam, j, jac_next, t0_next, empty))
+        # Rows not reached keep a valid point (the initial state) and a zero cotangent.
+        empty = (jnp.full((CHUNK, s + 1), problem.t0), jnp.broadcast_to(z0, (CHUNK, s + 1, n)),
+                 jnp.zeros((CHUNK, s + 1, n), z0.dtype))
+        _, lam, j, jac_next, t0_next, points = jax.lax.while_loop(
+            lambda c: c[0] < count, one, (jnp.asarray(0), lam, j, jac_next, t0_next, empty))
         theta_bar = jax.tree.map(jnp.add, theta_bar, args_cotangent(points))
-        return c - 1, lam, j, jac_next, t0_next, theta_bar
+        return done + count, lam, j, jac_next, t0_next, theta_bar
 
-    init = ((K + CHUNK - 1) // CHUNK - 1, jnp.zeros(n, z0.dtype), j0, jnp.zeros((n, n), z0.dtype),
+    init = (jnp.asarray(0, K.dtype), jnp.zeros(n, z0.dtype), j0, jnp.zeros((n, n), z0.dtype),
             jnp.asarray(jnp.inf, t0s.dtype), jax.tree.map(jnp.zeros_like, diff))
-    _, lam, _, _, _, theta_bar = jax.lax.while_loop(lambda c: c[0] >= 0, chunk, init)
+    _, lam, _, _, _, theta_bar = jax.lax.while_loop(lambda c: c[0] < K, chunk, init)
     return theta_bar, lam
