@@ -5,6 +5,7 @@
   in diffrax's solver interface.
 - :mod:`~fcsjax.solve.simulate`: the one driver of ``diffrax.diffeqsolve`` (solver settings,
   trajectories, equilibria, the scaled vector field).
+- :mod:`~fcsjax.solve.adjoint`: reverse mode of an open-loop ROS34PW2 solve, by its discrete adjoint.
 - :mod:`~fcsjax.solve.closed_loop`: the sampled-data loop of the plant and the lanes, with its trim.
 - :mod:`~fcsjax.solve.linear`: linearisation of the loop at its trim, frequency responses.
 - :mod:`~fcsjax.solve.reference`: the same closed loop stepped by scipy's ``solve_ivp``, for tests.

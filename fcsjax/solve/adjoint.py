@@ -1,6 +1,6 @@
 """Reverse mode of an open-loop solve with the W-method ROS34PW2: its discrete adjoint.
 
-Why. Reverse mode through diffrax's checkpointed loop (a checkpoint at every step) costs 6-7 forward
+Why. Reverse mode through diffrax's checkpointed loop (a checkpoint at every step) costs 5-7 forward
 runs of the active-active main scenario: every step's backward pass is JAX's transpose of the whole
 step, rejected steps included, and in it the field's vjp with respect to its arguments (about 200
 parameter leaves) costs 237 us against 16 us for the field and 36 us for its vjp with respect to the
@@ -23,7 +23,7 @@ a_ij u_j, v1 = v0 + sum_i m_i u_i, stage by stage from the last:
 step's start f_v is the Jacobian the step formed (J^T, no vjp), and at its end the next step's where
 no jump lies between them. The cotangents of the field's arguments (parameters, inputs) are the sum
 over all stage points of f_args(x_i)^T r_i*: they are gathered over a chunk of :data:`CHUNK` steps and
-taken as one vmapped vjp (7 us a point instead of 237).
+taken as one vmapped vjp (7 us a point instead of 237, measured alone).
 """
 
 from __future__ import annotations
