@@ -419,6 +419,45 @@ def test_first_same_as_last_is_the_fresh_evaluation(solver):
     assert int(c.stats["num_rejected_steps"]) > int(a.stats["num_rejected_steps"])
 
 
+def _count_primitive(jaxpr, name):
+    """How often primitive ``name`` occurs in ``jaxpr``, its sub-jaxprs (loops, conds, jits) included."""
+    from jax.extend.core import ClosedJaxpr, Jaxpr
+
+    n = 0
+    for eqn in jaxpr.eqns:
+        n += eqn.primitive.name == name
+        for v in eqn.params.values():
+            for j in (v if isinstance(v, (tuple, list)) else (v,)):
+                if isinstance(j, (ClosedJaxpr, Jaxpr)):
+                    n += _count_primitive(getattr(j, "jaxpr", j), name)
+    return n
+
+
+def test_an_undifferentiated_w_method_takes_the_start_from_its_jacobian_pass():
+    """``undifferentiated`` (the discrete adjoint's solves) has a ROS34PW2 step take the field at its start
+    from the value of its Jacobian's forward-mode pass instead of evaluating it again: one evaluation of
+    the field a step fewer (counted by the primitives of a field that calls ``sin`` once), and the same
+    steps and solution to rounding through a jump."""
+    import dataclasses
+
+    plain, undiff = Ros34pw2(), dataclasses.replace(Ros34pw2(), undifferentiated=True)
+    a, b = _jump_problem(undiff), _jump_problem(plain)
+    assert a.result == b.result == diffrax.RESULTS.successful
+    assert int(a.stats["num_steps"]) == int(b.stats["num_steps"])
+    for x, y in zip(jax.tree.leaves(a.ys), jax.tree.leaves(b.ys)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-12, atol=1e-15)
+
+    term = diffrax.ODETerm(lambda t, y, k: -k * (y - jnp.sin(t)))
+
+    def sines(solver):
+        step = jax.make_jaxpr(lambda y, k: solver.step(term, 0.0, 0.1, y, k, None, False)[0])
+        return _count_primitive(step(jnp.ones(3), 2.0).jaxpr, "sin")
+
+    # The plain step's program: the field at its start, in the Jacobian's pass, in the stages' loop
+    # body and at its end.
+    assert sines(plain) == 4 and sines(undiff) == 3
+
+
 # --------------------------------------------------------------------------------------------------
 # Tracing: one trace of the step per structure (compile time, not numbers)
 # --------------------------------------------------------------------------------------------------

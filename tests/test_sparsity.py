@@ -73,6 +73,11 @@ def test_compressed_jacfwd_equals_jacfwd_on_a_dense_and_a_sparse_function():
     np.testing.assert_array_equal(np.asarray(sparsity.jacfwd(_toy, x)), np.asarray(jax.jacfwd(_toy)(x)))
     dense = lambda v: jnp.sin(v) * jnp.sum(v)  # noqa: E731  every column in every row: plain jacfwd
     np.testing.assert_array_equal(np.asarray(sparsity.jacfwd(dense, x)), np.asarray(jax.jacfwd(dense)(x)))
+    # With value=True, the function's value from the same pass, on either path.
+    for fun in (_toy, dense):
+        y, jac = sparsity.jacfwd(fun, x, value=True)
+        np.testing.assert_allclose(np.asarray(y), np.asarray(fun(x)), rtol=1e-15, atol=0)
+        np.testing.assert_array_equal(np.asarray(jac), np.asarray(jax.jacfwd(fun)(x)))
 
 
 def _plant(system, params, inputs):

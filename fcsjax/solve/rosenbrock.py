@@ -125,6 +125,11 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
     # cond made the compile slower (the Jacobian's first call 31.6-37.5 s against 29.7-30.2 s, the
     # example fit's 42.4 s against 38.0 s) and, vmapped, it is a select that evaluates the field anyway.
     fsal: bool = eqx.field(static=True, default=False)
+    # True where JAX never differentiates the steps (the discrete adjoint's solves: fcsjax.solve.adjoint's
+    # backward pass is their derivative). A W-method's step then takes the field at its start from its
+    # Jacobian's forward-mode pass (the jvp's value) instead of evaluating it once more to carry its
+    # tangents: one field evaluation a step fewer.
+    undifferentiated: bool = eqx.field(static=True, default=False)
 
     def order(self, terms):
         return 3
@@ -158,14 +163,17 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
         # The field at (t0, y0) is the last step's f1 (diffrax keeps a rejected step's state), except
         # after a jump in the inputs at t0. Under vmap the cond is a select and evaluates both.
         # (A caller that steps by hand may pass no state: the field is then evaluated.)
-        if self.fsal and solver_state is not None:
+        fsal = self.fsal and solver_state is not None
+        if fsal:
             f0 = jax.lax.cond(made_jump, lambda: f(t0, v0), lambda: solver_state)
-        else:
+        elif not (self.w_method and self.undifferentiated):
             f0 = f(t0, v0)
         if self.w_method:
             # W (and the df/dt column of the autonomised system's W) held fixed: the tangents are the
             # W-method on the sensitivity equations, with this step's factorisation.
             lin = self.linearise(f, t0, h, v0, args)
+            if self.undifferentiated and not fsal:
+                f0 = lin.f0  # the value of the Jacobian's forward-mode pass: no tangents to carry
             ok = lin.ok
             solve = lin.solve
             dfdt = lin.dfdt
@@ -227,12 +235,12 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
         # active-active plant), the same matrix.
         vt = jnp.concatenate([v0_, jnp.zeros((1,), v0.dtype)])
         pat = sparsity.pattern(g, vt, t0_, args_)
-        jac_vt = sparsity.jacfwd(g, vt, t0_, args_, pat=pat)
+        f0, jac_vt = sparsity.jacfwd(g, vt, t0_, args_, pat=pat, value=True)
         jac, dfdt = jac_vt[:, :n], jac_vt[:, n]
         w = jnp.eye(n, dtype=v0.dtype) / (h * self.tableau.gamma) - self.approximate_jacobian(jac)
         plan, lu, ok = _factor(self.sparse, pat[:, :n], w)
         return Linearisation(jac=jax.lax.stop_gradient(jac), dfdt=jax.lax.stop_gradient(dfdt), plan=plan,
-                             lu=jax.lax.stop_gradient(lu), ok=ok)
+                             lu=jax.lax.stop_gradient(lu), ok=ok, f0=jax.lax.stop_gradient(f0))
 
     def stages(self, f, solve, t0, h, v0, f0, dfdt):
         """The stage increments U (stages x n) as one loop, the field traced once: stage i sits at
@@ -269,6 +277,7 @@ class Linearisation(eqx.Module):
     plan: object = eqx.field(static=True)
     lu: object
     ok: object
+    f0: jax.Array  # the field at the step's start, from the Jacobian's pass (no tangents)
 
     def solve(self, b, trans=0):
         """W^-1 b (``trans`` 1: W^-T b)."""

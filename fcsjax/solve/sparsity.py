@@ -226,16 +226,20 @@ def colour_columns(pat: np.ndarray) -> np.ndarray:
     return colours
 
 
-def jacfwd(fun, x, *args, pat=None):
+def jacfwd(fun, x, *args, pat=None, value=False):
     """``jax.jacfwd(fun)(x, *args)`` (x and the output flat vectors) from one tangent per colour of
     :func:`colour_columns` on the structural :func:`pattern` (``pat``, if the caller has it); plain
-    ``jax.jacfwd`` where that would not save a tangent."""
+    ``jax.jacfwd`` where that would not save a tangent. With ``value``, ``(fun(x, *args), jacobian)``
+    from the same pass."""
     pat = pattern(fun, x, *args) if pat is None else pat
     n = pat.shape[1]
     colours = colour_columns(pat)
     k = int(colours.max()) + 1 if n else 0
     if k >= n:
-        return jax.jacfwd(fun)(x, *args)
+        jac, y = jax.jacfwd(lambda v: (fun(v, *args),) * 2, has_aux=True)(x)
+        return (y, jac) if value else jac
     seeds = jnp.asarray(np.eye(k)[colours].T, dtype=jnp.result_type(x))  # (k, n): seed c has 1 at columns of colour c
-    compressed = jax.vmap(lambda s: jax.jvp(lambda v: fun(v, *args), (x,), (s,))[1])(seeds)  # (k, m)
-    return jnp.where(jnp.asarray(pat), compressed[jnp.asarray(colours)].T, jnp.zeros((), compressed.dtype))
+    # (k, m); the value is the same for every seed, unbatched
+    y, compressed = jax.vmap(lambda s: jax.jvp(lambda v: fun(v, *args), (x,), (s,)), out_axes=(None, 0))(seeds)
+    jac = jnp.where(jnp.asarray(pat), compressed[jnp.asarray(colours)].T, jnp.zeros((), compressed.dtype))
+    return (y, jac) if value else jac
