@@ -20,22 +20,35 @@ import re as _re
 
 
 def _host_device_threads(environ=_os.environ) -> None:
-    """Give XLA's CPU thread pool more threads than host devices, where several are asked for.
+    """Size XLA's CPU thread pool (``NPROC``, read when JAX starts its CPU backend) for fcsjax's programs.
 
-    With ``--xla_force_host_platform_device_count=N`` (or ``JAX_NUM_CPU_DEVICES=N``) an SPMD program
-    runs each device's share on a thread of XLA's intra-op pool, whose size is the core count unless
-    ``NPROC`` says otherwise. jaxlib's batched LAPACK kernels split their batch over the same pool and
-    block until it is done: with N devices on N cores every thread blocked in the trim's SVD and the
-    program hung (jax 0.10.2, 2 host devices on 2 cores). The trim no longer uses an SVD
-    (:mod:`fcsjax.solve.newton`); the batched LU the solver uses may share the pattern, so this stays.
-    ``NPROC`` = cores + N leaves threads free; the extra threads mostly wait. It takes effect only if set
-    before JAX starts its CPU backend
-    (importing fcsjax first does that), and a value the user set is kept.
+    One host device (the default): one thread. fcsjax's programs are loops of many small operations
+    (a solver step is hundreds of kernels on vectors of tens of states), which XLA's CPU runtime may
+    spread over the pool's threads; on 2 cores they ran faster on one thread than on two (the cause not
+    traced further; most likely the handoffs between threads cost more than the kernels). Measured (2026-12-24, 2 cores, fresh processes in turn, docs/benchmarks.md):
+    the peer benchmark's rig forward run 23.7-24.6 ms against 46.1-50.0 ms, its trajectory + 3-column
+    Jacobian 68-70 ms against 104-107 ms, the active-active open-loop scenario 147-148 ms against
+    169-222 ms, one closed-loop run of the Monte Carlo's step 0.114 s against 0.165 s; a Monte Carlo
+    chunk and the example fit as fast either way. Compile times do not change.
+
+    Several host devices (``--xla_force_host_platform_device_count=N`` or ``JAX_NUM_CPU_DEVICES=N``): an
+    SPMD program runs each device's share on a thread of the pool, and jaxlib's batched LAPACK kernels
+    split their batch over the same pool and block until it is done: with N devices on N threads
+    every thread blocked in the trim's SVD and the program hung (jax 0.10.2, 2 host devices on 2 cores).
+    The trim no longer uses an SVD (:mod:`fcsjax.solve.newton`); the batched LU the solver uses may
+    share the pattern, so ``NPROC`` = cores + N, leaving threads free; the extra threads mostly wait.
+
+    It takes effect only if set before JAX starts its CPU backend (importing fcsjax first does that).
+    A value the user set is kept; one that fcsjax set in a parent process (which passed its environment
+    on) is worked out afresh for this process's devices.
     """
+    ours = environ.get("_FCSJAX_NPROC")
+    if ours is not None and environ.get("NPROC") == ours:
+        del environ["NPROC"]
     m = _re.search(r"--xla_force_host_platform_device_count=(\d+)", environ.get("XLA_FLAGS", ""))
     n = int(m.group(1)) if m else int(environ.get("JAX_NUM_CPU_DEVICES", "1") or 1)
-    if n > 1 and "NPROC" not in environ and not _backend_started():
-        environ["NPROC"] = str((_os.cpu_count() or 1) + n)
+    if "NPROC" not in environ and not _backend_started():
+        environ["NPROC"] = environ["_FCSJAX_NPROC"] = str((_os.cpu_count() or 1) + n) if n > 1 else "1"
 
 
 def _backend_started() -> bool:

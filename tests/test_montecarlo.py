@@ -458,6 +458,29 @@ def test_host_devices_get_a_thread_pool_that_cannot_hang():
     assert f"{n} CPU host devices need more than {n} threads" in p.stdout and "set NPROC=" in p.stdout
 
 
+def test_one_host_device_gets_a_pool_of_one_thread_and_a_users_setting_is_kept():
+    """fcsjax's programs run faster on one thread of XLA's CPU pool than on one per core (the
+    small-kernel handoffs; fcsjax._host_device_threads): importing fcsjax first sets NPROC=1 for one host
+    device. A value the user set is kept; one that fcsjax set in a parent process, passed on in the
+    environment to a process with two host devices, is worked out afresh (one thread would hang them)."""
+    code = "import os, fcsjax, jax\nprint(os.environ.get('NPROC'), len(jax.devices()), os.cpu_count())\n"
+
+    def nproc(**env):
+        base = {k: v for k, v in os.environ.items() if k not in ("NPROC", "_FCSJAX_NPROC", "XLA_FLAGS")}
+        p = subprocess.run([sys.executable, "-c", code], env={**base, "JAX_PLATFORMS": "cpu", **env},
+                           capture_output=True, text=True, timeout=300)
+        assert p.returncode == 0, p.stderr[-2000:]
+        threads, devices, cores = p.stdout.split()
+        return threads, int(devices), int(cores)
+
+    assert nproc()[:2] == ("1", 1)
+    assert nproc(NPROC="3")[0] == "3"
+    two = "--xla_force_host_platform_device_count=2"
+    threads, devices, cores = nproc(NPROC="1", _FCSJAX_NPROC="1", XLA_FLAGS=two)
+    assert devices == 2 and int(threads) == cores + 2
+    assert nproc(NPROC="5", _FCSJAX_NPROC="1", XLA_FLAGS=two)[0] == "5"  # the user's, not fcsjax's
+
+
 _DISTRIBUTED = r"""
 import sys
 import numpy as np
