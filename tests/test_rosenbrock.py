@@ -433,29 +433,18 @@ def _count_primitive(jaxpr, name):
     return n
 
 
-def test_an_undifferentiated_w_method_takes_the_start_from_its_jacobian_pass():
-    """``undifferentiated`` (the discrete adjoint's solves) has a ROS34PW2 step take the field at its start
-    from the value of its Jacobian's forward-mode pass instead of evaluating it again: one evaluation of
-    the field a step fewer (counted by the primitives of a field that calls ``sin`` once), and the same
-    steps and solution to rounding through a jump."""
-    import dataclasses
-
-    plain, undiff = Ros34pw2(), dataclasses.replace(Ros34pw2(), undifferentiated=True)
-    a, b = _jump_problem(undiff), _jump_problem(plain)
-    assert a.result == b.result == diffrax.RESULTS.successful
-    assert int(a.stats["num_steps"]) == int(b.stats["num_steps"])
-    for x, y in zip(jax.tree.leaves(a.ys), jax.tree.leaves(b.ys)):
-        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-12, atol=1e-15)
-
+def test_the_w_method_takes_the_field_at_its_start_from_its_jacobian_pass():
+    """A ROS34PW2 step takes the field at its start from the value of its Jacobian's forward-mode pass
+    (with the field's tangents where it is differentiated: the sensitivity and adjoint tests check
+    those) instead of evaluating it once more: counted by the primitives of a field that calls ``sin``
+    once, its program holds the field three times (the Jacobian's pass, the stages' loop body, the
+    step's end)."""
     term = diffrax.ODETerm(lambda t, y, k: -k * (y - jnp.sin(t)))
 
-    def sines(solver):
-        step = jax.make_jaxpr(lambda y, k: solver.step(term, 0.0, 0.1, y, k, None, False)[0])
-        return _count_primitive(step(jnp.ones(3), 2.0).jaxpr, "sin")
+    def step(y, k):
+        return Ros34pw2().step(term, 0.0, 0.1, y, k, None, False)[0]
 
-    # The plain step's program: the field at its start, in the Jacobian's pass, in the stages' loop
-    # body and at its end.
-    assert sines(plain) == 4 and sines(undiff) == 3
+    assert _count_primitive(jax.make_jaxpr(step)(jnp.ones(3), jnp.asarray(2.0)).jaxpr, "sin") == 3
 
 
 # --------------------------------------------------------------------------------------------------

@@ -28,7 +28,6 @@ taken as one vmapped vjp (7 us a point instead of 237, measured alone).
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Callable
 
 import diffrax
@@ -60,8 +59,6 @@ def solve(field: Callable, solver, controller, t0, t1, dt0, z0, args, ts, jumps,
     ``ts``, differentiable in reverse mode by the W-method's discrete adjoint (``jumps``: the
     controller's jump times, sorted). Returns ``(ys, result, num_steps)``."""
     fn, consts = jax.closure_convert(field, t0, z0, args)
-    # Its steps are never differentiated by JAX (this module's backward pass is their derivative).
-    solver = dataclasses.replace(solver, undifferentiated=True)
     problem = _Problem(fn, solver, controller, jnp.asarray(t0, float), jnp.asarray(t1, float),
                        jnp.asarray(dt0, float), jnp.asarray(ts, float), jnp.asarray(jumps, float), max_steps)
     return _solve(((args, tuple(consts)), z0), problem)

@@ -125,11 +125,6 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
     # cond made the compile slower (the Jacobian's first call 31.6-37.5 s against 29.7-30.2 s, the
     # example fit's 42.4 s against 38.0 s) and, vmapped, it is a select that evaluates the field anyway.
     fsal: bool = eqx.field(static=True, default=False)
-    # True where JAX never differentiates the steps (the discrete adjoint's solves: fcsjax.solve.adjoint's
-    # backward pass is their derivative). A W-method's step then takes the field at its start from its
-    # Jacobian's forward-mode pass (the jvp's value) instead of evaluating it once more to carry its
-    # tangents: one field evaluation a step fewer.
-    undifferentiated: bool = eqx.field(static=True, default=False)
 
     def order(self, terms):
         return 3
@@ -166,14 +161,16 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
         fsal = self.fsal and solver_state is not None
         if fsal:
             f0 = jax.lax.cond(made_jump, lambda: f(t0, v0), lambda: solver_state)
-        elif not (self.w_method and self.undifferentiated):
+        elif not self.w_method:
             f0 = f(t0, v0)
         if self.w_method:
             # W (and the df/dt column of the autonomised system's W) held fixed: the tangents are the
             # W-method on the sensitivity equations, with this step's factorisation.
             lin = self.linearise(f, t0, h, v0, args)
-            if self.undifferentiated and not fsal:
-                f0 = lin.f0  # the value of the Jacobian's forward-mode pass: no tangents to carry
+            if not fsal:
+                # The field at the step's start: the value of the Jacobian's forward-mode pass (one
+                # evaluation of the field a step fewer), with the field's tangents where differentiated.
+                f0 = _with_tangents(terms, unravel, t0, v0, args, lin.f0)
             ok = lin.ok
             solve = lin.solve
             dfdt = lin.dfdt
@@ -282,6 +279,31 @@ class Linearisation(eqx.Module):
     def solve(self, b, trans=0):
         """W^-1 b (``trans`` 1: W^-T b)."""
         return _lin(self.plan, self.lu, b, trans)
+
+
+def _with_tangents(terms, unravel, t, v, args, value):
+    """The flat field at ``(t, v)``, whose ``value`` is known (held fixed): that value, with the field's
+    tangents. Its arrays, those of the terms and those it closes over, go in as arguments, so that none
+    is captured from this trace into the derivative's."""
+    dyn, static = eqx.partition(terms, eqx.is_array)
+
+    def field(t, v, args, dyn):
+        return ravel_pytree(eqx.combine(dyn, static).vf(t, unravel(v), args))[0]
+
+    fn, consts = jax.closure_convert(field, t, v, args, dyn)
+    return _given_value(fn, t, v, args, dyn, tuple(consts), value)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _given_value(fn, t, v, args, dyn, consts, value):
+    return value
+
+
+@_given_value.defjvp
+def _given_value_jvp(fn, primals, tangents):
+    *x, value = primals
+    *dx, _ = tangents
+    return value, jax.jvp(lambda t, v, a, d, c: fn(t, v, a, d, *c), tuple(x), tuple(dx))[1]
 
 
 def _factor(sparse, pat, w):
