@@ -36,7 +36,9 @@ def _host_device_threads(environ=_os.environ) -> None:
     split their batch over the same pool and block until it is done: with N devices on N threads
     every thread blocked in the trim's SVD and the program hung (jax 0.10.2, 2 host devices on 2 cores).
     The trim no longer uses an SVD (:mod:`fcsjax.solve.newton`); the batched LU the solver uses may
-    share the pattern, so ``NPROC`` = cores + N, leaving threads free; the extra threads mostly wait.
+    share the pattern, so ``NPROC`` = N + 1, one thread more than devices. (It was cores + N until
+    2026-12-24; the Monte Carlo's 1000 samples on 2 host devices took 20.1 and 20.6 s with 3 threads
+    against 22.4, 22.9 and 24.0 s with 4, docs/benchmarks.md.)
 
     It takes effect only if set before JAX starts its CPU backend (importing fcsjax first does that).
     A value the user set is kept; one that fcsjax set in a parent process (which passed its environment
@@ -48,7 +50,7 @@ def _host_device_threads(environ=_os.environ) -> None:
     m = _re.search(r"--xla_force_host_platform_device_count=(\d+)", environ.get("XLA_FLAGS", ""))
     n = int(m.group(1)) if m else int(environ.get("JAX_NUM_CPU_DEVICES", "1") or 1)
     if "NPROC" not in environ and not _backend_started():
-        environ["NPROC"] = environ["_FCSJAX_NPROC"] = str((_os.cpu_count() or 1) + n) if n > 1 else "1"
+        environ["NPROC"] = environ["_FCSJAX_NPROC"] = str(n + 1) if n > 1 else "1"
 
 
 def _backend_started() -> bool:

@@ -427,7 +427,7 @@ def test_sharded_over_two_host_devices_equals_unsharded(tmp_path):
 
 def test_host_devices_get_a_thread_pool_that_cannot_hang():
     """Two CPU host devices on a pool of one thread per core hung inside jaxlib's batched LAPACK kernels
-    (fcsjax.montecarlo.programs): importing fcsjax first sets NPROC to cores + devices, and where JAX
+    (fcsjax.montecarlo.programs): importing fcsjax first sets NPROC to devices + 1, and where JAX
     started before fcsjax could, the Monte Carlo refuses with the remedy instead of hanging. Both are
     checked in fresh processes, without compiling anything."""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
@@ -440,7 +440,7 @@ def test_host_devices_get_a_thread_pool_that_cannot_hang():
     p = subprocess.run([sys.executable, "-c", first], env=env, capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
     nproc, cores = map(int, p.stdout.split())
-    assert nproc == cores + 2
+    assert nproc == 3
     # as many host devices as cores (at least 2), so that one thread per core is too few anywhere
     n = max(2, os.cpu_count() or 1)
     env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={n}"
@@ -477,7 +477,7 @@ def test_one_host_device_gets_a_pool_of_one_thread_and_a_users_setting_is_kept()
     assert nproc(NPROC="3")[0] == "3"
     two = "--xla_force_host_platform_device_count=2"
     threads, devices, cores = nproc(NPROC="1", _FCSJAX_NPROC="1", XLA_FLAGS=two)
-    assert devices == 2 and int(threads) == cores + 2
+    assert devices == 2 and threads == "3"
     assert nproc(NPROC="5", _FCSJAX_NPROC="1", XLA_FLAGS=two)[0] == "5"  # the user's, not fcsjax's
 
 

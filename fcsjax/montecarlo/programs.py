@@ -261,7 +261,7 @@ def check_host_threads() -> None:
         threads = os.cpu_count() or 1
     if threads <= n:
         raise MonteCarloError(f"{n} CPU host devices need more than {n} threads in XLA's pool, which has {threads}: "
-                              f"set NPROC={(os.cpu_count() or 1) + n} in the environment, or import fcsjax before "
+                              f"set NPROC={n + 1} in the environment, or import fcsjax before "
                               "JAX starts (it sets NPROC), or run one host device")
 
 
