@@ -25,11 +25,12 @@ def _host_device_threads(environ=_os.environ) -> None:
     One host device (the default): one thread. fcsjax's programs are loops of many small operations
     (a solver step is hundreds of kernels on vectors of tens of states), which XLA's CPU runtime may
     spread over the pool's threads; on 2 cores they ran faster on one thread than on two (the cause not
-    traced further; most likely the handoffs between threads cost more than the kernels). Measured (2026-12-24, 2 cores, fresh processes in turn, docs/benchmarks.md):
-    the peer benchmark's rig forward run 23.7-24.6 ms against 46.1-50.0 ms, its trajectory + 3-column
-    Jacobian 68-70 ms against 104-107 ms, the active-active open-loop scenario 147-148 ms against
-    169-222 ms, one closed-loop run of the Monte Carlo's step 0.114 s against 0.165 s; a Monte Carlo
-    chunk and the example fit as fast either way. Compile times do not change.
+    traced further; most likely the handoffs between threads cost more than the kernels). Measured
+    (2026-12-24, 2 cores, fresh processes in turn, docs/benchmarks.md): the peer benchmark's rig
+    forward run 23.7-24.6 ms against 46.1-50.0 ms, its trajectory + 3-column Jacobian 68-70 ms against
+    104-107 ms, the active-active open-loop scenario 147-148 ms against 169-222 ms, one closed-loop run
+    of the Monte Carlo's step 0.114 s against 0.165 s; a Monte Carlo chunk and the example fit as fast
+    either way. Compile times do not change.
 
     Several host devices (``--xla_force_host_platform_device_count=N`` or ``JAX_NUM_CPU_DEVICES=N``): an
     SPMD program runs each device's share on a thread of the pool, and jaxlib's batched LAPACK kernels
