@@ -436,15 +436,15 @@ def _count_primitive(jaxpr, name):
 def test_the_w_method_takes_the_field_at_its_start_from_its_jacobian_pass():
     """A ROS34PW2 step takes the field at its start from the value of its Jacobian's forward-mode pass
     (with the field's tangents where it is differentiated: the sensitivity and adjoint tests check
-    those) instead of evaluating it once more: counted by the primitives of a field that calls ``sin``
-    once, its program holds the field three times (the Jacobian's pass, the stages' loop body, the
-    step's end)."""
+    those) instead of evaluating it once more, and the field at its end in the stages' loop: counted by
+    the primitives of a field that calls ``sin`` once, its program holds the field twice (the
+    Jacobian's pass, the loop's body)."""
     term = diffrax.ODETerm(lambda t, y, k: -k * (y - jnp.sin(t)))
 
     def step(y, k):
         return Ros34pw2().step(term, 0.0, 0.1, y, k, None, False)[0]
 
-    assert _count_primitive(jax.make_jaxpr(step)(jnp.ones(3), jnp.asarray(2.0)).jaxpr, "sin") == 3
+    assert _count_primitive(jax.make_jaxpr(step)(jnp.ones(3), jnp.asarray(2.0)).jaxpr, "sin") == 2
 
 
 # --------------------------------------------------------------------------------------------------

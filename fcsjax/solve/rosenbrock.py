@@ -124,6 +124,8 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
     # + 3-column Jacobian 148-152 against 167-170 ms, the forward run unchanged (57-60 ms), but the
     # cond made the compile slower (the Jacobian's first call 31.6-37.5 s against 29.7-30.2 s, the
     # example fit's 42.4 s against 38.0 s) and, vmapped, it is a select that evaluates the field anyway.
+    # (The W-method takes that value from its Jacobian's pass, and the tangents from the step before
+    # with or without this flag: see :meth:`_step`.)
     fsal: bool = eqx.field(static=True, default=False)
 
     def order(self, terms):
@@ -133,9 +135,9 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
         return 3  # the embedded solution is second order: local error O(h^3)
 
     def init(self, terms, t0, t1, y0, args):
-        # With fsal, the state is the field at the step's start, which the step before evaluated at
-        # its end (for the dense output) and the step then reuses.
-        return ravel_pytree(terms.vf(t0, y0, args))[0] if self.fsal else None
+        # The state is the field at the step's start, which the step before evaluated at its end (for
+        # the dense output): with fsal the step reuses it; the W-method reuses its tangents.
+        return ravel_pytree(terms.vf(t0, y0, args))[0] if (self.fsal or self.w_method) else None
 
     def approximate_jacobian(self, jac):
         """The matrix in W, given the exact Jacobian (a W-method would take any; tests perturb it)."""
@@ -169,8 +171,9 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
             lin = self.linearise(f, t0, h, v0, args)
             if not fsal:
                 # The field at the step's start: the value of the Jacobian's forward-mode pass (one
-                # evaluation of the field a step fewer), with the field's tangents where differentiated.
-                f0 = _with_tangents(terms, unravel, t0, v0, args, lin.f0)
+                # evaluation of the field a step fewer), with the field's tangents where differentiated:
+                # those of the step before's end, the same point (solver_state), except after a jump.
+                f0 = _with_tangents(terms, unravel, t0, v0, args, lin.f0, solver_state, made_jump)
             ok = lin.ok
             solve = lin.solve
             dfdt = lin.dfdt
@@ -190,7 +193,11 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
 
         s = tb.stages
         if self.scan_stages:
-            U = self.stages(f, solve, t0, h, v0, f0, dfdt)
+            # The field at the step's end (for the dense output and the next step's tangents) as the
+            # loop's last pass: one copy of the field in the program fewer, and under forward mode its
+            # tangents cost as a stage's do (the trajectory + 3-column Jacobian of the peer benchmark's
+            # rig: 56.2 against 59.6 ms; its forward run 24.0 against 23.3 ms, 2026-12-24).
+            U, f1 = self.stages(f, solve, t0, h, v0, f0, dfdt, t1)
         else:
             # Unrolled, each stage with only its nonzero coefficients, and f0 reused where a stage
             # sits at (t0, v0).
@@ -209,10 +216,11 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
         err = jnp.asarray(tb.e, v0.dtype) @ U
         if ok is not None:
             err = jnp.where(ok, err, jnp.inf)
-        f1 = f(t1, v1)
+        if not self.scan_stages:
+            f1 = f(t1, v1)
         y1 = unravel(v1)
         dense_info = dict(y0=y0, y1=y1, k0=unravel(h * f0), k1=unravel(h * f1))
-        return y1, unravel(err), dense_info, f1 if self.fsal else None, diffrax.RESULTS.successful
+        return y1, unravel(err), dense_info, f1 if (self.fsal or self.w_method) else None, diffrax.RESULTS.successful
 
     def func(self, terms, t0, y0, args):
         return terms.vf(t0, y0, args)
@@ -239,21 +247,30 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
         return Linearisation(jac=jax.lax.stop_gradient(jac), dfdt=jax.lax.stop_gradient(dfdt), plan=plan,
                              lu=jax.lax.stop_gradient(lu), ok=ok, f0=jax.lax.stop_gradient(f0))
 
-    def stages(self, f, solve, t0, h, v0, f0, dfdt):
+    def stages(self, f, solve, t0, h, v0, f0, dfdt, t1=None):
         """The stage increments U (stages x n) as one loop, the field traced once: stage i sits at
         (t0 + alpha_i h, v0 + sum_j a_ij u_j); stage 0 at (t0, v0), whose field ``f0`` is given.
-        ``solve(b)`` is W^-1 b. The stage points are ``v0 + a @ U`` (:meth:`coefficients`)."""
-        tb = self.tableau
-        A, C, alpha, gsum, _ = self.coefficients(v0.dtype)
-        s, n = tb.stages, v0.size
-        U0 = jnp.zeros((s, n), v0.dtype).at[0].set(solve(f0 + (h * tb.gamma_sum[0]) * dfdt))
+        ``solve(b)`` is W^-1 b. The stage points are ``v0 + a @ U`` (:meth:`coefficients`). Given the
+        step's end ``t1``, ``(U, f1)`` with f1 the field at (t1, v0 + m @ U), from the loop's last pass.
+        Each pass solves for one stage and evaluates the field at the next stage's point."""
+        A, C, alpha, gsum, m = self.coefficients(v0.dtype)
+        s, n = self.tableau.stages, v0.size
+        end = t1 is not None
+        points = jnp.concatenate([A, m[None]]) if end else A
+        times = t0 + alpha * h
+        if end:
+            times = jnp.concatenate([times, jnp.asarray(t1, times.dtype)[None]])
 
-        def stage(U, i):
-            fi = f(t0 + alpha[i] * h, v0 + A[i] @ U)
-            return U.at[i].set(solve(fi + (C[i] @ U) / h + (h * gsum[i]) * dfdt)), None
+        def solve_stage(U, fi, i):
+            return U.at[i].set(solve(fi + (C[i] @ U) / h + (h * gsum[i]) * dfdt))
 
-        U, _ = jax.lax.scan(stage, U0, jnp.arange(1, s))
-        return U
+        def stage(carry, i):
+            U, fi = carry
+            U = solve_stage(U, fi, i - 1)
+            return (U, f(times[i], v0 + points[i] @ U)), None
+
+        (U, fl), _ = jax.lax.scan(stage, (jnp.zeros((s, n), v0.dtype), f0), jnp.arange(1, s + end))
+        return (U, fl) if end else solve_stage(U, fl, s - 1)
 
     def coefficients(self, dtype):
         """The tableau as arrays: a and c (stages x stages, strictly lower), alpha, gamma_sum, m."""
@@ -281,17 +298,25 @@ class Linearisation(eqx.Module):
         return _lin(self.plan, self.lu, b, trans)
 
 
-def _with_tangents(terms, unravel, t, v, args, value):
+def _with_tangents(terms, unravel, t, v, args, value, previous=None, made_jump=None):
     """The flat field at ``(t, v)``, whose ``value`` is known (held fixed): that value, with the field's
-    tangents. Its arrays, those of the terms and those it closes over, go in as arguments, so that none
-    is captured from this trace into the derivative's."""
+    tangents: a jvp of the field, or, given ``previous`` (the field at the same point, evaluated by the
+    step before at its end), its tangents, except where ``made_jump`` (the inputs jumped in between),
+    which a ``cond`` decides. The field's arrays, those of the terms and those it closes over, go in as
+    arguments, so that none is captured from this trace into the derivative's."""
     dyn, static = eqx.partition(terms, eqx.is_array)
 
     def field(t, v, args, dyn):
         return ravel_pytree(eqx.combine(dyn, static).vf(t, unravel(v), args))[0]
 
     fn, consts = jax.closure_convert(field, t, v, args, dyn)
-    return _given_value(fn, t, v, args, dyn, tuple(consts), value)
+    if previous is None:
+        return _given_value(fn, t, v, args, dyn, tuple(consts), value)
+    return _given_value_or_previous(fn, t, v, args, dyn, tuple(consts), value, previous, made_jump)
+
+
+def _field_jvp(fn, x, dx):
+    return jax.jvp(lambda t, v, a, d, c: fn(t, v, a, d, *c), tuple(x), tuple(dx))[1]
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
@@ -303,7 +328,19 @@ def _given_value(fn, t, v, args, dyn, consts, value):
 def _given_value_jvp(fn, primals, tangents):
     *x, value = primals
     *dx, _ = tangents
-    return value, jax.jvp(lambda t, v, a, d, c: fn(t, v, a, d, *c), tuple(x), tuple(dx))[1]
+    return value, _field_jvp(fn, x, dx)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _given_value_or_previous(fn, t, v, args, dyn, consts, value, previous, made_jump):
+    return value
+
+
+@_given_value_or_previous.defjvp
+def _given_value_or_previous_jvp(fn, primals, tangents):
+    *x, value, _, made_jump = primals
+    *dx, _, dprevious, _ = tangents
+    return value, jax.lax.cond(made_jump, lambda: _field_jvp(fn, x, dx), lambda: dprevious)
 
 
 def _factor(sparse, pat, w):
