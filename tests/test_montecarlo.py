@@ -425,6 +425,37 @@ def test_sharded_over_two_host_devices_equals_unsharded(tmp_path):
     np.testing.assert_allclose(sharded["grad"], ref["merged"]["grad"], rtol=1e-8, atol=1e-3)
 
 
+_PER_DEVICE = r"""
+import fcsjax, jax, jax.numpy as jnp, numpy as np
+from fcsjax.montecarlo.programs import _per_device, _shard, _sharding
+
+def local(x, k):  # a vmapped loop whose rows end after different counts of iterations, as the samples do
+    def one(xi):
+        return jax.lax.while_loop(lambda c: c[0] < xi, lambda c: (c[0] + k, c[1] + 1), (0.0, 0))[1]
+    return jax.vmap(one)(x)
+
+x, k = _shard(np.arange(1.0, 9.0)), jnp.asarray(1.0)
+ours = jax.jit(_per_device(local))
+xla = jax.jit(local, out_shardings=_sharding())
+count = [f.lower(x, k).compile().as_text().count("all-reduce") for f in (ours, xla)]
+print(count[0], count[1], np.asarray(ours(x, k)).tolist() == np.asarray(xla(x, k)).tolist() == list(range(1, 9)))
+"""
+
+
+def test_each_host_device_runs_its_own_loop():
+    """The Monte Carlo's programs run every device's rows by itself (fcsjax.montecarlo.programs._per_device):
+    no collective in the compiled program, where a jit of the vmapped loop that XLA partitions
+    all-reduces the batched loop's condition across the devices at every iteration (measured on the
+    Monte Carlo's 1000 samples on 2 host devices: 0.70-0.75 of one device's time, against 0.66-0.68).
+    Checked on a toy loop in a fresh process with two host devices: the same results either way."""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    env.pop("NPROC", None)
+    p = subprocess.run([sys.executable, "-c", _PER_DEVICE], env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    ours, xla, same = p.stdout.split()
+    assert ours == "0" and int(xla) > 0 and same == "True"
+
+
 def test_host_devices_get_a_thread_pool_that_cannot_hang():
     """Two CPU host devices on a pool of one thread per core hung inside jaxlib's batched LAPACK kernels
     (fcsjax.montecarlo.programs): importing fcsjax first sets NPROC to devices + 1, and where JAX

@@ -4,9 +4,9 @@ the static force fight at the trim.
 
 A chunk's parameter trees are stacked along a sample axis and put on the devices as global arrays
 sharded along it (``NamedSharding(Mesh(jax.devices(), ("samples",)), PartitionSpec("samples"))``).
-Each program is one SPMD program over that mesh: a ``jit`` of the ``vmap`` of the loop, which XLA
-partitions so that every device runs the loop on its own rows, all at once; its results are sharded
-the same way. Across processes (``jax.distributed``) the mesh spans every process's devices and the
+Each program is one SPMD program over that mesh: a ``jit`` of a ``shard_map`` of the ``vmap`` of the
+loop, so that every device runs the loop on its own rows, all at once and with no collective between
+them; its results are sharded the same way. Across processes (``jax.distributed``) the mesh spans every process's devices and the
 results are gathered with ``multihost_utils.process_allgather``.
 
 The CPU's host devices (``XLA_FLAGS=--xla_force_host_platform_device_count=N``) run their shares on
@@ -242,8 +242,27 @@ def program(name: str, loop, n=None, config=None, kind=None, duration=None, targ
         # fcsjax's XLA options for the chunk (the closed loop: compiled in about half the time, running
         # as fast; fcsjax.files.cache); the derivative programs keep XLA's defaults (unmeasured).
         options = compiler_options() if name == "chunk" else {}
-        _PROGRAMS[key] = jax.jit(local, out_shardings=_sharding(), compiler_options=options)
+        _PROGRAMS[key] = jax.jit(_per_device(local), compiler_options=options)
     return _PROGRAMS[key]
+
+
+def _per_device(local):
+    """``local`` (its first argument's rows the samples, the others the same for all) as one SPMD
+    program in which every device runs it on its own rows (``shard_map``), the results sharded the same
+    way. A ``jit`` of the vmapped loop, partitioned by XLA instead, all-reduces the batched loop's
+    condition (whether any row still runs) across the devices at every iteration, which holds them in
+    step: on 2 host devices the Monte Carlo's 1000 samples then took 0.70-0.75 of one device's time."""
+    jax = _jax()
+    from jax.sharding import PartitionSpec
+
+    def specs(*args):
+        return (PartitionSpec("samples"),) + (PartitionSpec(),) * (len(args) - 1)
+
+    def run(*args):
+        return jax.shard_map(local, mesh=_sharding().mesh, in_specs=specs(*args), out_specs=PartitionSpec("samples"),
+                             check_vma=False)(*args)
+
+    return run
 
 
 def check_host_threads() -> None:
