@@ -1,6 +1,6 @@
 """Benchmark of the Monte Carlo of actuator tolerances (:mod:`fcsjax.montecarlo`).
 
-    python benchmarks/montecarlo.py [--n 1000] [--chunk-size K] [--json PATH] [--host-devices 1,2]
+    python benchmarks/montecarlo.py [--n 1000] [--chunk-size K] [--json PATH] [--host-devices 1,2 [--processes 2]]
 
 ``montecarlo_section()`` runs ``n`` samples (default 1000) of the 1.5 s closed-loop +15 deg step with the
 built-in tolerances (no output folder, no gradients: the force-fight statistics only) and returns:
@@ -24,6 +24,12 @@ device, so one SPMD program runs every device's 64 at once) and writes ``mc1000_
 ``mc_compile_s_host_devices_K``, ``mc_per_sample_s_host_devices_K`` and
 ``mc_force_fight_peak_p99_N_host_devices_K`` for each, and ``mc_host_devices_ratio``: the last count's
 ``mc1000_s`` over the first's (the issue asks two host devices for at most 0.65x one).
+
+``--processes P`` (with ``--host-devices``) runs the section once more as P ``jax.distributed`` processes
+on this machine (coordinator on localhost, one host device and one XLA thread each: the multi-host
+path, each process a host) and writes ``mc1000_s_processes_P``, ``mc_compile_s_processes_P``,
+``mc_per_sample_s_processes_P``, ``mc_force_fight_peak_p99_N_processes_P`` and ``mc_processes_ratio``
+(over the first host-device count's ``mc1000_s``).
 """
 
 from __future__ import annotations
@@ -120,13 +126,44 @@ def host_devices_section(counts, n: int = 1000) -> dict:
                 res = json.load(fh)
         if res["mc_devices"] != k:
             raise RuntimeError(f"asked for {k} host devices, the run saw {res['mc_devices']}")
-        out[f"mc1000_s_host_devices_{k}"] = res["mc1000_s"]
-        out[f"mc_compile_s_host_devices_{k}"] = res["mc_compile_s"]
-        out[f"mc_per_sample_s_host_devices_{k}"] = res["mc_per_sample_s"]
-        out[f"mc_force_fight_peak_p99_N_host_devices_{k}"] = res["mc_force_fight_peak_p99_N"]
+        out.update(_keys(res, f"host_devices_{k}"))
     first, last = out[f"mc1000_s_host_devices_{counts[0]}"], out[f"mc1000_s_host_devices_{counts[-1]}"]
     out["mc_host_devices_ratio"] = last / first
     return out
+
+
+def _keys(res: dict, suffix: str) -> dict:
+    return {f"mc1000_s_{suffix}": res["mc1000_s"], f"mc_compile_s_{suffix}": res["mc_compile_s"],
+            f"mc_per_sample_s_{suffix}": res["mc_per_sample_s"],
+            f"mc_force_fight_peak_p99_N_{suffix}": res["mc_force_fight_peak_p99_N"]}
+
+
+def processes_section(p: int, n: int = 1000) -> dict:
+    """:func:`montecarlo_section` as ``p`` ``jax.distributed`` processes on this machine, one host device
+    each (the first process's figures; every process runs the same chunks' programs on its rows)."""
+    import os
+    import socket
+    import subprocess
+    import sys
+    import tempfile
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "NPROC", "_FCSJAX_NPROC")}
+    env["JAX_PLATFORMS"] = "cpu"
+    with tempfile.TemporaryDirectory() as d:
+        path = os.path.join(d, "mc.json")
+        procs = [subprocess.Popen([sys.executable, os.path.abspath(__file__), "--n", str(n), "--json", path,
+                                   "--worker", f"{port},{i},{p}"], env=env) for i in range(p)]
+        codes = [q.wait() for q in procs]
+        if any(codes):
+            raise RuntimeError(f"a jax.distributed process failed (exit codes {codes})")
+        with open(path) as fh:
+            res = json.load(fh)
+    if res["mc_devices"] != p:
+        raise RuntimeError(f"asked for {p} processes, the run saw {res['mc_devices']} devices")
+    return _keys(res, f"processes_{p}")
 
 
 def main() -> None:
@@ -136,9 +173,27 @@ def main() -> None:
     ap.add_argument("--json", default=None)
     ap.add_argument("--host-devices", default=None, metavar="K,K",
                     help="run once per count of CPU host devices, each in a fresh process (e.g. 1,2)")
+    ap.add_argument("--processes", type=int, default=None, metavar="P",
+                    help="with --host-devices: also run as P jax.distributed processes on this machine")
+    ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)  # port,process_id,num_processes
     args = ap.parse_args()
-    if args.host_devices:
-        out = host_devices_section([int(k) for k in args.host_devices.split(",")], args.n)
+    if args.processes is not None and not args.host_devices:
+        ap.error("--processes needs --host-devices (its ratio is over the first count's time)")
+    if args.worker:
+        port, pid, p = (int(x) for x in args.worker.split(","))
+        import fcsjax  # noqa: F401  (before JAX starts: its thread pool, fcsjax._host_device_threads)
+
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+        jax.distributed.initialize(coordinator_address=f"127.0.0.1:{port}", num_processes=p, process_id=pid)
+        out = montecarlo_section(args.n)
+        if pid != 0:
+            return
+    elif args.host_devices:
+        counts = [int(k) for k in args.host_devices.split(",")]
+        out = host_devices_section(counts, args.n)
+        if args.processes is not None:
+            out.update(processes_section(args.processes, args.n))
+            out["mc_processes_ratio"] = out[f"mc1000_s_processes_{args.processes}"] / out[f"mc1000_s_host_devices_{counts[0]}"]
     else:
         out = montecarlo_section(args.n, args.chunk_size,
                                  progress=__import__("fcsjax.montecarlo").montecarlo.progress_bar)
