@@ -193,7 +193,8 @@ def main() -> None:
         out = host_devices_section(counts, args.n)
         if args.processes is not None:
             out.update(processes_section(args.processes, args.n))
-            out["mc_processes_ratio"] = out[f"mc1000_s_processes_{args.processes}"] / out[f"mc1000_s_host_devices_{counts[0]}"]
+            out["mc_processes_ratio"] = (out[f"mc1000_s_processes_{args.processes}"]
+                                         / out[f"mc1000_s_host_devices_{counts[0]}"])
     else:
         out = montecarlo_section(args.n, args.chunk_size,
                                  progress=__import__("fcsjax.montecarlo").montecarlo.progress_bar)

@@ -446,7 +446,7 @@ def test_each_host_device_runs_its_own_loop():
     """The Monte Carlo's programs run every device's rows by itself (fcsjax.montecarlo.programs._per_device):
     no collective in the compiled program, where a jit of the vmapped loop that XLA partitions
     all-reduces the batched loop's condition across the devices at every iteration (measured on the
-    Monte Carlo's 1000 samples on 2 host devices: 0.70-0.75 of one device's time, against 0.66-0.68).
+    Monte Carlo's 1000 samples on 2 host devices: 0.70-0.74 of one device's time, against 0.59-0.68).
     Checked on a toy loop in a fresh process with two host devices: the same results either way."""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
     env.pop("NPROC", None)

@@ -6,8 +6,8 @@ A chunk's parameter trees are stacked along a sample axis and put on the devices
 sharded along it (``NamedSharding(Mesh(jax.devices(), ("samples",)), PartitionSpec("samples"))``).
 Each program is one SPMD program over that mesh: a ``jit`` of a ``shard_map`` of the ``vmap`` of the
 loop, so that every device runs the loop on its own rows, all at once and with no collective between
-them; its results are sharded the same way. Across processes (``jax.distributed``) the mesh spans every process's devices and the
-results are gathered with ``multihost_utils.process_allgather``.
+them; its results are sharded the same way. Across processes (``jax.distributed``) the mesh spans
+every process's devices and the results are gathered with ``multihost_utils.process_allgather``.
 
 The CPU's host devices (``XLA_FLAGS=--xla_force_host_platform_device_count=N``) run their shares on
 XLA's intra-op thread pool, one thread per device. jaxlib's batched SVD (the trim's least-squares
@@ -251,7 +251,7 @@ def _per_device(local):
     program in which every device runs it on its own rows (``shard_map``), the results sharded the same
     way. A ``jit`` of the vmapped loop, partitioned by XLA instead, all-reduces the batched loop's
     condition (whether any row still runs) across the devices at every iteration, which holds them in
-    step: on 2 host devices the Monte Carlo's 1000 samples then took 0.70-0.75 of one device's time."""
+    step: on 2 host devices the Monte Carlo's 1000 samples then took 0.70-0.74 of one device's time (0.59-0.68 so)."""
     jax = _jax()
     from jax.sharding import PartitionSpec
 
