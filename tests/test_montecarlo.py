@@ -626,3 +626,49 @@ def test_the_solver_tolerance_is_converged():
     np.testing.assert_allclose(ours["surface_error_peak_deg"], ref["surface_error_peak_deg"], rtol=0, atol=1e-4)
     for k in ours:  # the measured agreement, for the record
         print(f"{k}: max relative difference {np.max(np.abs(ours[k] / ref[k] - 1)):.2e}")
+
+
+def test_processes_refuse_bad_input_with_one_line(tmp_path, capsys):
+    """``--processes P``: a count below one is refused before anything starts; a chunk size that is not
+    a multiple of the P devices is refused by process 0 (started, joined by jax.distributed, stopped
+    before compiling), its one error line the command's, the others stopped, exit status 2."""
+    from fcsjax.cli import main
+
+    tol = tmp_path / "tol.toml"
+    tol.write_text(TEST_TOML)
+    assert main(["montecarlo", str(tol), "--n", "4", "--out", str(tmp_path / "a"), "--processes", "0"]) == 2
+    assert capsys.readouterr().err.strip() == "fcsjax: error: --processes 0: at least one process"
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    p = subprocess.run([sys.executable, "-m", "fcsjax", "montecarlo", str(tol), "--n", "4", "--chunk-size", "3",
+                        "--out", str(tmp_path / "b"), "--processes", "2"], env=env, capture_output=True, text=True,
+                       timeout=300)
+    assert p.returncode == 2, p.stderr[-2000:]
+    errors = [ln for ln in p.stderr.splitlines() if ln.startswith("fcsjax: error:")]
+    assert errors == ["fcsjax: error: chunk size 3: must be a positive multiple of the 2 device(s)"]
+    assert "2 device(s)" in p.stdout
+    assert not (tmp_path / "b" / "summary.json").exists()
+
+
+@pytest.mark.slow  # ~3 min: two processes compile the batched loop and gradient
+def test_the_command_as_two_processes_equals_one(tmp_path):
+    """``fcsjax montecarlo --processes 2`` (two jax.distributed processes on this machine, one CPU device
+    each) writes the table one process writes."""
+    tol = tmp_path / "tol.toml"
+    tol.write_text(TEST_TOML)
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    tables = []
+    for name, extra in (("two", ["--processes", "2"]), ("one", [])):
+        out = tmp_path / name
+        p = subprocess.run([sys.executable, "-m", "fcsjax", "montecarlo", str(tol), "--n", "6", "--chunk-size", "4",
+                            "--out", str(out)] + extra, env=env, capture_output=True, text=True, timeout=900)
+        assert p.returncode == 0, p.stderr[-3000:]
+        tables.append(mc.read_table(out / "samples.csv"))
+    two, one = tables
+    assert json.loads((tmp_path / "two" / "summary.json").read_text())["devices"] == 2
+    assert set(two) == set(one) and len(one["sample"]) == 6
+    for k in one:
+        a, b = np.asarray(two[k]), np.asarray(one[k])
+        if a.dtype.kind == "f":
+            np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-9, err_msg=k)
+        else:
+            assert (a == b).all(), k

@@ -7,7 +7,7 @@
     fcsjax fit-fleet FLEET.toml --out DIR                             # fcsjax.cli.fit_fleet
     fcsjax design-test SPACE.toml --out DIR [--verify N]              # fcsjax.cli.design_test
     fcsjax fit-valve [--flow-gain F.csv ...] --supply-psi P --rated-current-ma I --out DIR   # fcsjax.cli.fit_valve
-    fcsjax montecarlo [TOLERANCES.toml] --n N --scenario NAME --out DIR                      # fcsjax.cli.montecarlo
+    fcsjax montecarlo [TOLERANCES.toml] --n N --scenario NAME --out DIR [--processes P]      # fcsjax.cli.montecarlo
     fcsjax allocate [TOLERANCES.toml] --limit "FIGURE pP <= VALUE" --out DIR [--n N]        # fcsjax.cli.allocate
 
 Every command takes ``--traceback``. Every expected failure (a wrong scenario, parameter or unit, an

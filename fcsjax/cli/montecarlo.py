@@ -4,6 +4,7 @@ tolerances (:mod:`fcsjax.montecarlo`): draws, runs and resumable chunks, then ``
 
 from __future__ import annotations
 
+import argparse
 import sys
 
 from fcsjax.files.cache import cacheable_error_checks, enable_compilation_cache
@@ -28,8 +29,70 @@ def add_parser(sub, common) -> None:
                    help=f"samples per chunk, a multiple of the device count (default {DEFAULT_CHUNK} per device)")
     p.add_argument("--no-gradients", action="store_true", help="skip the gradient sensitivities")
     p.add_argument("--restart", action="store_true", help="discard chunks of an earlier, different run in DIR")
+    p.add_argument("--processes", type=int, default=None, metavar="P",
+                   help="run as P jax.distributed processes on this machine, one CPU device each (on CPUs "
+                        "faster than P host devices in one process, which share one thread pool)")
     p.add_argument("--print-default", action="store_true", help="print the built-in tolerance file and exit")
+    p.add_argument("--worker", default=None, help=argparse.SUPPRESS)  # PORT,ID,P: one of --processes' processes
     p.set_defaults(func=run)
+
+
+def _child_argv(args, port: int, i: int) -> list[str]:
+    """The command line of process ``i`` of ``--processes``: this one's, with ``--worker`` instead."""
+    argv = ["montecarlo"] + ([args.tolerances] if args.tolerances else [])
+    argv += ["--n", str(args.n), "--scenario", args.scenario, "--out", str(args.out)]
+    if args.chunk_size is not None:
+        argv += ["--chunk-size", str(args.chunk_size)]
+    argv += ["--no-gradients"] * args.no_gradients + ["--restart"] * args.restart + ["--traceback"] * args.traceback
+    return argv + ["--worker", f"{port},{i},{args.processes}"]
+
+
+def _launch(args) -> int:
+    """``--processes P``: P processes of this command on this machine, joined by ``jax.distributed``
+    (coordinator on localhost, gloo collectives between them), one CPU device each; process 0 prints
+    and writes, the others' output is kept back unless one fails. Where one fails, the rest are
+    stopped and its last line is the error."""
+    import os
+    import socket
+    import subprocess
+    import tempfile
+    import time
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["JAX_PLATFORMS"] = "cpu"
+    with tempfile.TemporaryDirectory() as d:
+        logs = [open(os.path.join(d, f"process_{i}.log"), "w+") for i in range(args.processes)]
+        procs = []
+        try:
+            for i, log in enumerate(logs):
+                out = None if i == 0 else subprocess.DEVNULL
+                err = None if i == 0 else log
+                procs.append(subprocess.Popen([sys.executable, "-m", "fcsjax"] + _child_argv(args, port, i), env=env,
+                                              stdout=out, stderr=err))
+            while any(q.poll() is None for q in procs) and not any(q.poll() for q in procs):
+                time.sleep(0.2)
+        finally:
+            for q in procs:
+                if q.poll() is None:
+                    q.terminate()
+            for q in procs:
+                q.wait()
+        codes = [q.returncode for q in procs]
+        failed = [i for i, c in enumerate(codes) if c]
+        if not failed:
+            return 0
+        i = failed[0]
+        if i == 0:  # its error line is printed already
+            return codes[0]
+        logs[i].seek(0)
+        lines = [ln.strip() for ln in logs[i].read().splitlines() if ln.strip()]
+        for log in logs:
+            log.close()
+        raise MonteCarloError(f"process {i} of {args.processes} failed (exit {codes[i]})"
+                              + (f": {lines[-1]}" if lines else ""))
 
 
 def run(args) -> int:
@@ -41,9 +104,20 @@ def run(args) -> int:
         raise MonteCarloError("montecarlo: --n and --out are required")
     if args.n < 1:
         raise MonteCarloError(f"--n {args.n}: at least one sample")
+    if args.processes is not None and args.processes < 1:
+        raise MonteCarloError(f"--processes {args.processes}: at least one process")
+    if args.worker:
+        port, i, count = (int(x) for x in args.worker.split(","))
+        import jax
+
+        # Before anything starts JAX's backend.
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+        jax.distributed.initialize(coordinator_address=f"127.0.0.1:{port}", num_processes=count, process_id=i)
     out = check_output_folder(args.out)
     spec = load_tolerances(args.tolerances)
     spec.scenario(args.scenario)
+    if args.processes is not None and args.processes > 1 and not args.worker:
+        return _launch(args)
     enable_compilation_cache()
     import jax
 
