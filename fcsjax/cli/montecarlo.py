@@ -52,6 +52,7 @@ def _launch(args) -> int:
     (coordinator on localhost, gloo collectives between them), one CPU device each; process 0 prints
     and writes, the others' output is kept back unless one fails. Where one fails, the rest are
     stopped and its last line is the error."""
+    import contextlib
     import os
     import socket
     import subprocess
@@ -63,8 +64,8 @@ def _launch(args) -> int:
         port = sock.getsockname()[1]
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     env["JAX_PLATFORMS"] = "cpu"
-    with tempfile.TemporaryDirectory() as d:
-        logs = [open(os.path.join(d, f"process_{i}.log"), "w+") for i in range(args.processes)]
+    with tempfile.TemporaryDirectory() as d, contextlib.ExitStack() as stack:
+        logs = [stack.enter_context(open(os.path.join(d, f"process_{i}.log"), "w+")) for i in range(args.processes)]
         procs = []
         try:
             for i, log in enumerate(logs):
@@ -89,8 +90,6 @@ def _launch(args) -> int:
             return codes[0]
         logs[i].seek(0)
         lines = [ln.strip() for ln in logs[i].read().splitlines() if ln.strip()]
-        for log in logs:
-            log.close()
         raise MonteCarloError(f"process {i} of {args.processes} failed (exit {codes[i]})"
                               + (f": {lines[-1]}" if lines else ""))
 
