@@ -150,8 +150,9 @@ def processes_section(p: int, n: int = 1000) -> dict:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "NPROC", "_FCSJAX_NPROC")}
-    env["JAX_PLATFORMS"] = "cpu"
+    from fcsjax.cli.montecarlo import one_device_env
+
+    env = {k: v for k, v in one_device_env(os.environ).items() if k not in ("NPROC", "_FCSJAX_NPROC")}
     with tempfile.TemporaryDirectory() as d:
         path = os.path.join(d, "mc.json")
         procs = [subprocess.Popen([sys.executable, os.path.abspath(__file__), "--n", str(n), "--json", path,

@@ -649,6 +649,15 @@ def test_processes_refuse_bad_input_with_one_line(tmp_path, capsys):
     assert not (tmp_path / "b" / "summary.json").exists()
 
 
+def test_each_process_gets_one_device_and_keeps_the_users_other_xla_flags():
+    from fcsjax.cli.montecarlo import one_device_env
+
+    env = one_device_env({"XLA_FLAGS": "--xla_dump_to=/tmp/d --xla_force_host_platform_device_count=4",
+                          "JAX_NUM_CPU_DEVICES": "4", "HOME": "/h"})
+    assert env == {"XLA_FLAGS": "--xla_dump_to=/tmp/d", "JAX_PLATFORMS": "cpu", "HOME": "/h"}
+    assert "XLA_FLAGS" not in one_device_env({"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+
+
 @pytest.mark.slow  # ~3 min: two processes compile the batched loop and gradient
 def test_the_command_as_two_processes_equals_one(tmp_path):
     """``fcsjax montecarlo --processes 2`` (two jax.distributed processes on this machine, one CPU device

@@ -47,6 +47,21 @@ def _child_argv(args, port: int, i: int) -> list[str]:
     return argv + ["--worker", f"{port},{i},{args.processes}"]
 
 
+def one_device_env(environ) -> dict:
+    """``environ`` for one of ``--processes``' processes: one CPU device each (a host-device count in
+    ``XLA_FLAGS`` or ``JAX_NUM_CPU_DEVICES`` taken out, the user's other XLA flags kept)."""
+    import re
+
+    env = {k: v for k, v in environ.items() if k != "JAX_NUM_CPU_DEVICES"}
+    flags = re.sub(r"--xla_force_host_platform_device_count=\d+", "", env.get("XLA_FLAGS", "")).strip()
+    if flags:
+        env["XLA_FLAGS"] = flags
+    else:
+        env.pop("XLA_FLAGS", None)
+    env["JAX_PLATFORMS"] = "cpu"
+    return env
+
+
 def _launch(args) -> int:
     """``--processes P``: P processes of this command on this machine, joined by ``jax.distributed``
     (coordinator on localhost, gloo collectives between them), one CPU device each; process 0 prints
@@ -62,8 +77,7 @@ def _launch(args) -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    env["JAX_PLATFORMS"] = "cpu"
+    env = one_device_env(os.environ)
     with tempfile.TemporaryDirectory() as d, contextlib.ExitStack() as stack:
         logs = [stack.enter_context(open(os.path.join(d, f"process_{i}.log"), "w+")) for i in range(args.processes)]
         procs = []
