@@ -35,10 +35,11 @@ from fcsjax.physics.signals import Constant, Sampled
 from fcsjax.solve.closed_loop import ClosedLoopInputs, RigClosedLoopInputs
 from fcsjax.physics.system import PlantInputs, RigInputs, RigParams
 
-from identification.fit import Experiment, FitParameter
+from identification.fit import GLOBAL_SEARCH, Experiment, FitParameter
 from identification.shooting import MAX_SEGMENTS, check_segments
 
 METHODS = ("lm", "lbfgs", "adam")
+MAX_GLOBAL_POINTS = 200  # scan points per parameter in the global step, at most
 INTERPOLATIONS = ("cubic", "linear")
 MIN_SAMPLES = 10
 
@@ -74,6 +75,8 @@ class FitOptions:
     rtol: float = 1e-9
     shooting_segments: int = 1  # 1: single shooting; more: multiple shooting (identification.shooting)
     coarse_factor: float | None = None  # LM's loosened first iterations (None: identification.fit.COARSE_FACTOR)
+    global_search: str = "auto"  # the global step: "auto", "always" or "off" (identification.fit.fit)
+    global_points: int | None = None  # scan points per parameter (None: identification.fit.GLOBAL_POINTS)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -103,6 +106,21 @@ class Setup:
         for e, keys in zip(self.experiments, self.local_keys):
             out += [f"{k}@{e.name}" for k in keys]
         return out
+
+    def fit(self, *, progress=None, stop=None, state=None, log=None):
+        """Fit the file's experiments as its ``[fit]`` table says (:func:`identification.fit.fit`, or
+        :func:`identification.shooting.fit_multiple_shooting` with ``shooting_segments`` above 1): what
+        ``fcsjax fit`` and each unit of ``fcsjax fit-fleet`` run. ``progress``, ``stop``, ``state`` and
+        ``log`` are :func:`identification.fit.fit`'s."""
+        from identification.fit import fit
+        from identification.shooting import fit_multiple_shooting
+
+        o = self.options
+        common = dict(max_iterations=o.max_iterations, rtol=o.rtol, progress=progress, stop=stop, state=state,
+                      global_search=o.global_search, global_points=o.global_points, log=log)
+        if o.shooting_segments > 1:  # the file's reader has refused any method but lm with shooting segments
+            return fit_multiple_shooting(self.experiments, self.shared, o.shooting_segments, **common)
+        return fit(self.experiments, self.shared, method=o.method, coarse_factor=o.coarse_factor, **common)
 
     def fitted(self) -> list:
         """All fitted parameters in the fit's order."""
@@ -434,7 +452,8 @@ def _refuse_duplicates(r: _Reader, shared, shared_keys, experiments, local_keys)
 def _options(r: _Reader, raw, experiments=None) -> FitOptions:
     """The ``[fit]`` table; ``shooting_segments`` is checked against the ``experiments`` when given
     (open loop, enough samples in each segment)."""
-    r.table("fit", raw, ("method", "max_iterations", "rtol", "shooting_segments", "coarse_factor"))
+    r.table("fit", raw, ("method", "max_iterations", "rtol", "shooting_segments", "coarse_factor", "global_search",
+                         "global_points"))
     kw = {}
     if "method" in raw:
         kw["method"] = r.string("fit.method", raw["method"], METHODS)
@@ -447,6 +466,16 @@ def _options(r: _Reader, raw, experiments=None) -> FitOptions:
         if k < 1:
             raise r.error("fit.coarse_factor", f"{k!r} must be at least 1 (1: no loosened iterations)")
         kw["coarse_factor"] = float(k)
+    if "global_search" in raw:
+        kw["global_search"] = r.string("fit.global_search", raw["global_search"], GLOBAL_SEARCH)
+        if kw["global_search"] != "off" and kw.get("method", FitOptions.method) != "lm":
+            raise r.error("fit.global_search", f"the global step refines by Levenberg-Marquardt (fit.method = "
+                                               f"\"lm\"), not {kw['method']!r}: give \"off\" with it")
+    if "global_points" in raw:
+        n = r.positive_integer("fit.global_points", raw["global_points"])
+        if not 2 <= n <= MAX_GLOBAL_POINTS:
+            raise r.error("fit.global_points", f"{n} points: give 2 to {MAX_GLOBAL_POINTS} per parameter")
+        kw["global_points"] = n
     if "shooting_segments" in raw:
         key, n = "fit.shooting_segments", r.positive_integer("fit.shooting_segments", raw["shooting_segments"])
         if n > MAX_SEGMENTS:

@@ -39,6 +39,97 @@ from fcsjax.solve.closed_loop import ClosedLoop
 from fcsjax.physics.params import as_arrays, field_meta, get, replace
 from fcsjax.solve.simulate import SolverConfig, Trajectory, simulate_arrays
 
+# Why an optimiser's iterations ended (Stop.kind): what the code branches on, never the message.
+STATIONARY = "stationary"  # at a minimum to the solver's accuracy (or the gradient or the cost stopped moving)
+BUDGET = "budget"  # the iteration budget spent first
+INTERRUPTED = "interrupted"  # Ctrl-C, or the stop event set
+FAILED = "failed"  # the simulation failed at the point reached
+
+
+@dataclasses.dataclass(frozen=True)
+class Stop:
+    """Why an optimiser's iterations ended: ``kind`` (:data:`STATIONARY`, :data:`BUDGET`,
+    :data:`INTERRUPTED` or :data:`FAILED`) and ``message``, for people."""
+
+    kind: str
+    message: str
+
+    def __post_init__(self):
+        if self.kind not in (STATIONARY, BUDGET, INTERRUPTED, FAILED):
+            raise ValueError(f"unknown stop kind {self.kind!r}")
+
+    def said(self, more: str) -> "Stop":
+        """The same stop with ``more`` added to its message."""
+        return Stop(self.kind, self.message + more)
+
+
+# The verdict of a fit (FitResult.status): a small fixed vocabulary.
+CONVERGED = "converged"  # at a minimum, residuals consistent with the stated noise (chi-squared test)
+LOCAL_MINIMUM = "local_minimum_suspected"  # at a minimum the data do not support, no global step run
+MODEL_ERROR = "model_error_suspected"  # the same after the global step found no lower minimum
+BUDGET_EXHAUSTED = "budget_exhausted"
+INTERRUPTED_STATUS = "interrupted"
+SIMULATION_FAILED = "simulation_failed"
+STATUSES = (CONVERGED, LOCAL_MINIMUM, MODEL_ERROR, BUDGET_EXHAUSTED, INTERRUPTED_STATUS, SIMULATION_FAILED)
+
+CHI2_ALPHA = 1e-3
+"""The residuals are consistent with the stated noise unless ``sum r^2`` exceeds the chi-squared
+quantile ``1 - CHI2_ALPHA`` on ``n - p`` degrees of freedom: with 3000 residuals a residual variance
+above 1.08 fails, with 9000 above 1.05 (the right model with the right noise fails one fit in a
+thousand)."""
+
+
+def noise_test(r, n_params: int) -> dict:
+    """The chi-squared test of the normalised residuals ``r`` (``p`` parameters fitted) against the
+    stated noise: statistic ``sum r^2`` on ``n - p`` degrees of freedom, its upper-tail p-value, the
+    residual variance and the largest one the test accepts."""
+    from scipy import stats
+
+    r = np.asarray(r, dtype=float)
+    dof = max(r.size - n_params, 1)
+    stat = float(r @ r) if np.all(np.isfinite(r)) else math.inf
+    p_value = float(stats.chi2.sf(stat, dof)) if math.isfinite(stat) else 0.0
+    return dict(statistic=stat, dof=dof, p_value=p_value, residual_variance=stat / dof,
+                variance_limit=float(stats.chi2.isf(CHI2_ALPHA, dof)) / dof,
+                consistent=bool(p_value >= CHI2_ALPHA), alpha=CHI2_ALPHA)
+
+
+def verdict(stop: Stop, test: dict, searched: dict | None) -> dict:
+    """The fit's status (one of :data:`STATUSES`) from why its iterations ended, the noise test at its
+    end (:func:`noise_test`) and its global step (None where none ran): ``status``, ``reason`` (the
+    figures behind it) and ``next`` (what to try, empty when converged)."""
+    s2, limit = test["residual_variance"], test["variance_limit"]
+    figures = f"residual variance {s2:.3g} where the stated noise allows up to {limit:.3g} (chi-squared p = " \
+              f"{test['p_value']:.2g} on {test['dof']} dof)"
+    if stop.kind == INTERRUPTED:
+        return dict(status=INTERRUPTED_STATUS, reason=stop.message, next="run it again to finish")
+    if stop.kind == FAILED:
+        return dict(status=SIMULATION_FAILED, reason=stop.message,
+                    next="check the initial values, the bounds, the inputs and the window")
+    if stop.kind == BUDGET:
+        return dict(status=BUDGET_EXHAUSTED, reason=f"{stop.message} before a minimum, at {figures}",
+                    next="raise [fit] max_iterations, or start nearer the minimum")
+    scanned = "" if searched is None else (
+        f"; the global step ({searched['evaluations']} scan points over the bounds, {searched['refinements']} "
+        "descent(s) from them) found no lower minimum")
+    if test["consistent"]:
+        if searched and searched.get("improved"):
+            scanned = (f"; the first minimum reached (cost {searched['first_cost']:.4g}) was a local one: the global "
+                       f"step ({searched['evaluations']} scan points over the bounds, {searched['refinements']} "
+                       "descent(s) from them) went on to this one")
+        return dict(status=CONVERGED, reason=f"at a minimum with {figures}{scanned}", next="")
+    if searched is None:
+        return dict(status=LOCAL_MINIMUM, reason=f"at a minimum the data do not support: {figures}; it may be a "
+                    "local minimum (no global step ran)",
+                    next='let the global step run ([fit] global_search = "auto", the default with method "lm"), '
+                         "try multiple shooting ([fit] shooting_segments = 4), or start nearer")
+    return dict(status=MODEL_ERROR, reason=f"at the lowest minimum found, {figures}{scanned}: the model lacks "
+                f"something the records hold, or the noise levels are understated (by {math.sqrt(s2):.2g}x if "
+                "the model is right)",
+                next="compare the noise levels with a quiet stretch of a record; read the residual plots and the "
+                     "whiteness and consistency notes; fit what could differ (entrained air, an experiment's own "
+                     "bulk modulus or offsets, friction)")
+
 
 @dataclasses.dataclass(frozen=True)
 class FitParameter:
@@ -296,7 +387,13 @@ def residual_function(experiments, shared, config: SolverConfig) -> Callable:
         loosened = dataclasses.replace(config, tolerance_factor=jnp.asarray(tolerance_factor, dtype=float))
         return _residuals_and_jacobian(u, groups, shared, loosened, len(experiments))
 
+    def loosened(u, tolerance_factor=1.0):
+        """The residuals alone (no Jacobian) at tolerances loosened by ``tolerance_factor``."""
+        loose = dataclasses.replace(config, tolerance_factor=jnp.asarray(tolerance_factor, dtype=float))
+        return _residuals(u, groups, shared, loose, len(experiments))
+
     residuals.with_jacobian = residuals_and_jacobian
+    residuals.loosened = loosened
     residuals.data = (groups, shared, len(experiments))  # for a caller that jits around them (optax path)
     return residuals, everything
 
@@ -317,12 +414,17 @@ class FitResult:
     rms_residual: dict  # "experiment/channel" -> rms of (simulated - measured), SI
     residual_variance: float
     n_residuals: int
-    stopped: str  # why the iterations ended
+    stopped: str  # why the last iterations ended, for people (Stop.message); the code branches on status
     identifiability: list  # lines naming strongly correlated or poorly determined parameters, and model-error flags
     fitted_outputs: list = dataclasses.field(default_factory=list)  # per experiment {channel: simulated at the estimate, SI}
     initial_outputs: list = dataclasses.field(default_factory=list)  # per experiment {channel: simulated at the initial values}
     diagnostics: dict = dataclasses.field(default_factory=dict)  # consistency of the experiments, whiteness per channel
     coarse_iterations: int = 0  # leading entries of history at loosened solver tolerances (levenberg_marquardt)
+    status: str = CONVERGED  # one of STATUSES (verdict)
+    reason: str = ""  # the figures behind the status
+    next: str = ""  # what to try where the status is not converged
+    noise: dict = dataclasses.field(default_factory=dict)  # noise_test at the estimate
+    global_search: dict | None = None  # what the global step did (None: it did not run)
 
     def parameters(self) -> dict:
         return {n: dict(estimate=float(x), std_error=float(s), initial=float(i))
@@ -371,25 +473,38 @@ def _check_stop(stop) -> None:
 def fit(experiments, shared, *, method: str = "lm", max_iterations: int = 100, rtol: float = 1e-9,
         gtol: float = 1e-8, learning_rate: float = 0.05, patience: int = 5, config: SolverConfig = SolverConfig(),
         progress: Callable | None = None, stop=None, state: FitState | None = None,
-        coarse_factor: float | None = None) -> FitResult:
+        coarse_factor: float | None = None, global_search: str = "auto", global_points: int | None = None,
+        log: Callable | None = None) -> FitResult:
     """Fit the ``shared`` :class:`FitParameter` list (and each experiment's ``local`` ones) to the records.
 
     Stops when the cost changes by less than ``rtol`` of itself for ``patience`` iterations, when the
     gradient's norm (in u) falls below ``gtol``, or after ``max_iterations``; Ctrl-C stops it too,
     keeping the best parameters found so far, and so does ``stop`` (a ``threading.Event``) once set,
-    at the next evaluation. ``progress(iteration, cost)`` is called every iteration; ``state`` (a
-    :class:`FitState`) is kept up to date with the best point, for a caller in another thread.
+    at the next evaluation. ``progress(iteration, cost)`` is called every iteration of the first
+    descent; ``log(line)`` gets a line per stage of the global step; ``state`` (a :class:`FitState`) is
+    kept up to date with the best point, for a caller in another thread.
     The fitted and initial simulations of the result are the residuals' own (``data + sigma r``): no
     further solve. Experiments with their own ``config`` are solved with it (forward adjoint).
     :func:`identification.shooting.fit_multiple_shooting` is the same fit by multiple shooting.
     Levenberg-Marquardt runs its first iterations at tolerances loosened by ``coarse_factor``
     (:data:`COARSE_FACTOR` by default, 1 for none; :func:`levenberg_marquardt`) and ends at the given
     ones; its result's ``coarse_iterations`` counts the loosened iterations.
+
+    ``global_search`` (Levenberg-Marquardt only): ``"auto"`` runs the global step
+    (:func:`global_step`) where the first descent ends at a minimum whose residuals the stated noise
+    does not explain (:func:`noise_test`), ``"always"`` after every descent that ends at a minimum,
+    ``"off"`` never. The result's ``status`` (:func:`verdict`) says whether the minimum is one the data
+    support.
     """
     experiments = list(experiments)
     coarse_factor = COARSE_FACTOR if coarse_factor is None else float(coarse_factor)
     if not coarse_factor >= 1.0:
         raise ValueError(f"coarse_factor must be at least 1, got {coarse_factor}")
+    if global_search not in GLOBAL_SEARCH:
+        raise ValueError(f"global_search must be one of {', '.join(GLOBAL_SEARCH)}, got {global_search!r}")
+    points = GLOBAL_POINTS if global_points is None else int(global_points)
+    if points < 2:
+        raise ValueError(f"global_points must be at least 2, got {global_points!r}")
     state = FitState() if state is None else state
     # Forward mode through the solver: jacfwd with one tangent per parameter.
     config = dataclasses.replace(config, adjoint="forward")
@@ -404,8 +519,11 @@ def fit(experiments, shared, *, method: str = "lm", max_iterations: int = 100, r
         # loosened ones had solved.
         u, history, stopped, t0 = levenberg_marquardt(value_jac, u0, max_iterations, rtol, gtol, progress, state=state,
                                                       stop=stop, coarse_factor=coarse_factor)
+        u, stopped, searched = search_if_needed(residuals, u, stopped, everything, global_search, state=state,
+                                                stop=stop, log=log, points=points, max_iterations=max_iterations,
+                                                rtol=rtol, gtol=gtol, coarse_factor=coarse_factor)
         res = finish(experiments, shared, everything, value_jac, u, history, stopped, t0, config=config, failed_u=u,
-                     state=state)
+                     state=state, searched=searched)
         return dataclasses.replace(res, coarse_iterations=state.coarse_iterations)
     if method == "lbfgs":
         # optax's default line search for L-BFGS: zoom, to the strong Wolfe conditions (a backtracking
@@ -444,7 +562,7 @@ def fit(experiments, shared, *, method: str = "lm", max_iterations: int = 100, r
     # info) comes back strongly typed from update, and the step would compile a second time.
     opt_state = jax.tree.map(lambda x: jnp.array(x, dtype=jnp.result_type(x)), opt.init(u0))
     u, best_u, best = u0, u0, math.inf
-    history, stopped, quiet = state.history, f"{max_iterations} iterations", 0
+    history, stopped, quiet = state.history, Stop(BUDGET, f"{max_iterations} iterations"), 0
     try:
         for it in range(max_iterations):
             u_next, opt_state, value, g, at_u = step(u, opt_state)
@@ -460,19 +578,164 @@ def fit(experiments, shared, *, method: str = "lm", max_iterations: int = 100, r
             else:
                 quiet += 1
             if not math.isfinite(value):
-                stopped = f"the simulation failed at the {'initial' if it == 0 else 'current'} parameters"
+                stopped = Stop(FAILED, f"the simulation failed at the {'initial' if it == 0 else 'current'} parameters")
                 break
             if float(jnp.linalg.norm(g)) < gtol:
-                stopped = "gradient below gtol"
+                stopped = Stop(STATIONARY, "gradient below gtol")
                 break
             if quiet >= patience:
-                stopped = f"cost changed less than rtol for {patience} iterations"
+                stopped = Stop(STATIONARY, f"cost changed less than rtol for {patience} iterations")
                 break
             u = u_next
     except KeyboardInterrupt:
-        stopped = "interrupted (best parameters so far kept)"
+        stopped = Stop(INTERRUPTED, "interrupted (best parameters so far kept)")
     return finish(experiments, shared, everything, value_jac, best_u, history, stopped, t0, config=config, failed_u=u,
                    state=state)
+
+
+def _at(state: FitState, u, value_jac):
+    """``(r, ok, jac)`` at ``u``: the state's own where it holds that point, else evaluated."""
+    if state.u is not None and np.array_equal(np.asarray(state.u), np.asarray(u)):
+        return state.r, state.ok, state.jac
+    r, ok, jac = value_jac(u)
+    return np.asarray(r), bool(ok), np.asarray(jac)
+
+
+def search_if_needed(residuals, u, stopped: Stop, everything, global_search: str, **kw):
+    """:func:`global_step` from a descent's end ``u`` where ``global_search`` asks for it: ``"always"``
+    after a descent that reached a minimum, ``"auto"`` where that minimum's residuals also fail the
+    noise test (:func:`noise_test`), ``"off"`` never. Returns ``(u, stopped, searched)``, ``searched``
+    None where no global step ran."""
+    if stopped.kind != STATIONARY or global_search == "off":
+        return u, stopped, None
+    at_u = _at(kw["state"], u, residuals.with_jacobian)
+    if global_search == "auto" and noise_test(at_u[0], len(everything))["consistent"]:
+        return u, stopped, None
+    return global_step(residuals, u, at_u, everything, first=stopped, exhaustive=global_search == "always", **kw)
+
+
+GLOBAL_SEARCH = ("auto", "always", "off")
+
+GLOBAL_POINTS = 20
+"""Scan points per fitted parameter in each round of the global step, evenly spread over its bounds in
+the fit's transformed coordinate (log-even for positive bounds): over 0.3-5 GPa of bulk modulus a
+ratio of 1.15 between neighbours."""
+
+GLOBAL_ROUNDS = 3  # rounds of the global step at most (each after a lower minimum was found)
+GLOBAL_REFINE = 3  # refinements per round at most (from the lowest of the lines' other minima)
+GLOBAL_BETTER = 0.5
+"""A minimum is lower only by more than this much cost: half the change that one standard error of a
+parameter makes, below which two minima fit the records equally well."""
+
+
+def scan_points(u, points: int) -> np.ndarray:
+    """Rows of ``u`` with one coordinate at a time moved to ``points`` places evenly spread over its
+    bounds (the midpoints of ``points`` equal parts of the logistic's range), parameter by parameter."""
+    u = np.asarray(u, dtype=float)
+    s = (np.arange(points) + 0.5) / points
+    line = np.log(s / (1.0 - s))
+    rows = np.repeat(u[None, :], u.size * points, axis=0)
+    for j in range(u.size):
+        rows[j * points:(j + 1) * points, j] = line
+    return rows
+
+
+def line_minima(costs, u, points: int) -> list:
+    """The scan points (indices into :func:`scan_points`' rows) that are local minima of their
+    parameter's line, other than the one of the basin ``u`` is in (the line's minimum nearest ``u``'s
+    own coordinate), lowest cost first. A valley of the cost that runs askew to the lines (the bulk
+    modulus's with the valve's area gradient) leaves its line minimum well above the minimum ``u``
+    stands at: what counts is a separate dip along the line, which a descent from it then follows."""
+    u = np.asarray(u, dtype=float)
+    s = (np.arange(points) + 0.5) / points
+    line = np.log(s / (1.0 - s))
+    found = []
+    for j in range(u.size):
+        c = np.asarray(costs[j * points:(j + 1) * points])
+        padded = np.concatenate([[np.inf], c, [np.inf]])
+        dips = [i for i in range(points) if np.isfinite(c[i]) and c[i] <= padded[i] and c[i] <= padded[i + 2]]
+        if not dips:
+            continue
+        own = min(dips, key=lambda i: abs(line[i] - u[j]))
+        found += [j * points + i for i in dips if i != own]
+    return sorted(found, key=lambda k: costs[k])
+
+
+def global_step(residuals, u, at_u, everything, *, state: FitState, stop, log, points: int, max_iterations: int,
+                rtol: float, gtol: float, coarse_factor: float, first: Stop, exhaustive: bool = False):
+    """From the minimum ``u`` (its ``(r, ok, jac)`` in ``at_u``) of a descent that stopped with
+    ``first``: scan each fitted parameter across its bounds with the others held (:func:`scan_points`,
+    residuals only, at the loosened tolerances of the descent's first iterations), descend again by
+    Levenberg-Marquardt from the lowest scan points of up to :data:`GLOBAL_REFINE` parameters, and go on
+    from the first minimum lower by more than :data:`GLOBAL_BETTER`; at most :data:`GLOBAL_ROUNDS`
+    rounds, ending at a round that finds no lower minimum, or (unless ``exhaustive``) at a lower minimum
+    whose residuals pass the noise test (:func:`noise_test`).
+
+    Returns ``(u, stop, searched)``: the lowest minimum, why its descent ended, and a summary
+    (``evaluations``, ``refinements``, ``rounds``, ``improved``, ``first_cost``, ``minima``: each
+    refinement's start, end and cost in SI). ``state`` moves to each lower minimum (with the lower
+    descent's costs added to its history), so that Ctrl-C keeps the best point. Why lines, one
+    parameter at a time: the records' multimodality is along the wave speed's (the lines' quarter-wave
+    modes move through the band with the bulk modulus), and a line costs ``points`` forward runs per
+    parameter where a grid over all of them would cost ``points ** p``."""
+    value_jac = residuals.with_jacobian
+    r, _, _ = at_u
+    value = 0.5 * float(np.asarray(r) @ np.asarray(r))
+
+    def x_of(v):
+        return [float(fp.to_x(v[j])) for j, fp in enumerate(everything)]
+
+    searched = dict(points_per_parameter=points, evaluations=0, refinements=0, rounds=0, improved=False,
+                    first_cost=value, minima=[])
+    say = log if log is not None else (lambda line: None)
+    stopped = first
+    try:
+        for _ in range(GLOBAL_ROUNDS):
+            searched["rounds"] += 1
+            rows = scan_points(u, points)
+            costs = np.full(rows.shape[0], math.inf)
+            say(f"global step: scanning {rows.shape[0]} points ({points} per parameter across its bounds) about "
+                f"the minimum at cost {value:.4g}")
+            for k, row in enumerate(rows):
+                _check_stop(stop)
+                rk, ok = residuals.loosened(jnp.asarray(row), coarse_factor)
+                rk = np.asarray(rk)
+                if bool(ok) and np.all(np.isfinite(rk)):
+                    costs[k] = 0.5 * float(rk @ rk)
+                searched["evaluations"] += 1
+            starts = line_minima(costs, u, points)
+            lower = None
+            for k in starts[:GLOBAL_REFINE]:
+                j = k // points
+                inner = FitState()
+                v, hist, why, _ = levenberg_marquardt(value_jac, jnp.asarray(rows[k]), max_iterations, rtol, gtol, None,
+                                                      state=inner, stop=stop, coarse_factor=coarse_factor)
+                searched["refinements"] += 1
+                cost = hist[-1] if hist else math.inf
+                if inner.u is not None and inner.r is not None:
+                    cost = 0.5 * float(inner.r @ inner.r) if inner.ok else math.inf
+                searched["minima"].append(dict(start=x_of(rows[k]), estimate=x_of(v), cost=cost,
+                                               iterations=len(hist), stopped=why.message))
+                say(f"global step: from {everything[j].name} = {float(everything[j].to_x(rows[k][j])):.4g} (scan cost "
+                    f"{costs[k]:.4g}): a minimum at cost {cost:.4g} after {len(hist)} iterations")
+                if why.kind == INTERRUPTED:
+                    raise KeyboardInterrupt
+                if why.kind == STATIONARY and cost < value - GLOBAL_BETTER and inner.u is not None:
+                    lower = (v, why, inner, hist, cost)
+                    break
+            if lower is None:
+                break
+            u, stopped, inner, hist, value = lower
+            state.reached(inner.u, inner.r, inner.ok, inner.jac)
+            state.history.extend(hist)
+            searched["improved"] = True
+            if not exhaustive and noise_test(inner.r, len(everything))["consistent"]:
+                break  # a minimum the data support: no further round needed
+    except KeyboardInterrupt:
+        stopped = Stop(INTERRUPTED, "interrupted in the global step (the lowest minimum so far kept)")
+        u = state.u if state.u is not None else u
+    searched["final_cost"] = value
+    return u, stopped, searched
 
 
 COST_ATOL = 1e-3
@@ -513,7 +776,8 @@ def levenberg_marquardt(value_jac, u0, max_iterations, rtol, gtol, progress, *, 
     evaluated again at the given tolerances before the damping grows. ``state.coarse_iterations``
     counts the loosened iterations at the start of the history."""
     t0 = time.perf_counter()
-    u, history, lam, stopped = u0, [] if state is None else state.history, 1e-3, f"{max_iterations} iterations"
+    u, history, lam = u0, [] if state is None else state.history, 1e-3
+    stopped = Stop(BUDGET, f"{max_iterations} iterations")
     factor = float(coarse_factor)
     coarse_iterations = 0
 
@@ -555,14 +819,14 @@ def levenberg_marquardt(value_jac, u0, max_iterations, rtol, gtol, progress, *, 
                 progress(it, value)
             it += 1
             if not math.isfinite(value):
-                stopped = ("the simulation failed at the initial parameters" if it == 1 else
-                           "the simulation failed at the given tolerances where the loosened one solved")
+                stopped = Stop(FAILED, "the simulation failed at the initial parameters" if it == 1 else
+                               "the simulation failed at the given tolerances where the loosened one solved")
                 break
             if factor != 1.0 and value < COARSE_ABOVE * 0.5 * r.size:
                 factor, stale = 1.0, True
             g = jac.T @ r
             if np.linalg.norm(g) < gtol and factor == 1.0 and not stale:
-                stopped = "gradient below gtol"
+                stopped = Stop(STATIONARY, "gradient below gtol")
                 break
             h = jac.T @ jac
             d = np.diag(h).copy()
@@ -599,13 +863,14 @@ def levenberg_marquardt(value_jac, u0, max_iterations, rtol, gtol, progress, *, 
                 lam *= 4.0
             else:
                 if factor == 1.0:
-                    stopped = "no step lowers the cost (at a minimum to the solver's accuracy)"
+                    stopped = Stop(STATIONARY, "no step lowers the cost (at a minimum to the solver's accuracy)")
                     break
                 refresh = True  # the loosened fit is stuck: on at the given tolerances
             if at_minimum and factor != 1.0:
                 at_minimum, refresh = False, True
             if at_minimum:
-                stopped = "no step lowers the cost, nor could one by the model (at a minimum to the solver's accuracy)"
+                stopped = Stop(STATIONARY, "no step lowers the cost, nor could one by the model (at a minimum to "
+                                           "the solver's accuracy)")
                 break
             if refresh:
                 stale = False
@@ -620,10 +885,10 @@ def levenberg_marquardt(value_jac, u0, max_iterations, rtol, gtol, progress, *, 
                     r, jac, value = at_given_tolerances(u)
                     continue
                 history.append(value)
-                stopped = "cost changed less than rtol"
+                stopped = Stop(STATIONARY, "cost changed less than rtol")
                 break
     except KeyboardInterrupt:
-        stopped = "interrupted (best parameters so far kept)"
+        stopped = Stop(INTERRUPTED, "interrupted (best parameters so far kept)")
     return u, history, stopped, t0
 
 
@@ -646,23 +911,28 @@ def diagnose(experiments, fit_params, values, config: SolverConfig) -> list[str]
     return lines
 
 
-def finish(experiments, shared, everything, value_jac, best_u, history, stopped, t0, config=None, failed_u=None,
-            state: FitState | None = None):
-    if stopped.startswith("the simulation failed") and config is not None:
+def finish(experiments, shared, everything, value_jac, best_u, history, stopped: Stop, t0, config=None, failed_u=None,
+            state: FitState | None = None, searched: dict | None = None):
+    """The :class:`FitResult` at ``best_u`` (its residuals and Jacobian from ``state`` where it holds
+    that point), with a failed simulation's diagnosis added to ``stopped``'s message."""
+    if stopped.kind == FAILED and config is not None:
         why = diagnose(experiments, everything, [float(fp.to_x(failed_u[j])) for j, fp in enumerate(everything)], config)
-        stopped += (": " + "; ".join(why)) if why else " (every experiment solves alone: check the records' lengths)"
+        stopped = stopped.said((": " + "; ".join(why)) if why else
+                               " (every experiment solves alone: check the records' lengths)")
     if state is not None and state.u is not None and np.array_equal(np.asarray(state.u), np.asarray(best_u)):
         at_best = (state.r, state.ok, state.jac)
-    elif stopped.startswith("interrupted"):
+    elif stopped.kind == INTERRUPTED:
         raise KeyboardInterrupt  # stopped before the first evaluation: nothing to report
     else:
         at_best = value_jac(best_u)
     r_initial = None if state is None else state.r_initial
     with np.errstate(all="ignore"):  # a failed fit's infinite cost: its statistics are NaN, said once above
-        return statistics(experiments, shared, everything, at_best, best_u, history, stopped, t0, r_initial)
+        return statistics(experiments, shared, everything, at_best, best_u, history, stopped, t0, r_initial,
+                          searched=searched)
 
 
-def result_from_state(experiments, shared, state: FitState, stopped: str = "interrupted (best parameters so far kept)"):
+def result_from_state(experiments, shared, state: FitState,
+                      stopped: Stop = Stop(INTERRUPTED, "interrupted (best parameters so far kept)")):
     """The :class:`FitResult` of a fit stopped from outside at ``state``'s best point (numpy only, no solve);
     None if the fit had not finished its first evaluation."""
     if state.u is None:
@@ -688,7 +958,10 @@ def _outputs_from_residuals(experiments, r) -> list:
     return out
 
 
-def statistics(experiments, shared, everything, at_best, best_u, history, stopped, t0, r_initial=None):
+def statistics(experiments, shared, everything, at_best, best_u, history, stopped: Stop, t0, r_initial=None,
+               searched: dict | None = None):
+    """The :class:`FitResult` at ``best_u`` from its ``(r, ok, jac)``: estimates, the Gauss-Newton
+    covariance, the residuals per channel, the diagnostics and the verdict (:func:`verdict`)."""
     r, ok, jac = (np.asarray(a) for a in at_best)
     x = np.asarray([float(fp.to_x(best_u[j])) for j, fp in enumerate(everything)])
     dxdu = np.asarray([float(jax.grad(fp.to_x)(best_u[j])) for j, fp in enumerate(everything)])
@@ -706,21 +979,23 @@ def statistics(experiments, shared, everything, at_best, best_u, history, stoppe
             offset += m
     names = [fp.name if j < len(shared) else f"{fp.name}@{_owner(experiments, j - len(shared))}"
              for j, fp in enumerate(everything)]
-    converged = stopped.startswith(("gradient", "cost changed", "no step"))
-    diag = _diagnostics(experiments, shared, names, jac_x, r, x, s2, converged)
+    test = noise_test(r, p)
+    said = verdict(stopped, test, searched)
+    diag = _diagnostics(experiments, shared, names, jac_x, r, x, s2, stopped.kind == STATIONARY, said["status"])
     return FitResult(
         names=names, estimates=x, initial=np.asarray([fp.initial for fp in everything]), std_errors=se,
         correlation=corr, cost_initial=history[0] if history else float("nan"), cost_final=0.5 * float(r @ r),
-        iterations=len(history), converged=converged, wall_s=time.perf_counter() - t0, history=history,
-        rms_residual=rms, residual_variance=s2, n_residuals=n, stopped=stopped,
+        iterations=len(history), converged=said["status"] == CONVERGED, wall_s=time.perf_counter() - t0,
+        history=history, rms_residual=rms, residual_variance=s2, n_residuals=n, stopped=stopped.message,
         identifiability=identifiability_report(names, x, se, corr) + diag.pop("notes"),
         fitted_outputs=_outputs_from_residuals(experiments, r),
         initial_outputs=[] if r_initial is None else _outputs_from_residuals(experiments, r_initial),
-        diagnostics=diag,
+        diagnostics=diag, status=said["status"], reason=said["reason"], next=said["next"], noise=test,
+        global_search=searched,
     )
 
 
-def _diagnostics(experiments, shared, names, jac_x, r, x, s2, converged) -> dict:
+def _diagnostics(experiments, shared, names, jac_x, r, x, s2, converged, status=CONVERGED) -> dict:
     """:mod:`identification.diagnostics` of a fit: the experiments' consistency, each channel's
     whiteness, and the notes (lines) naming what they flag."""
     from identification import diagnostics
@@ -754,8 +1029,11 @@ def _diagnostics(experiments, shared, names, jac_x, r, x, s2, converged) -> dict
         notes.append(f"the experiments disagree (chi-squared {cons['statistic']:.4g} on {cons['dof']} dof, p = "
                      f"{cons['p_value']:.2g}): {w['experiment']} alone puts {w['parameter']} at {own['estimate']:.6g} "
                      f"+- {own['std_error']:.3g}, the joint fit at {joint['estimate']:.6g} +- {joint['std_error']:.3g} "
-                     f"({w['z']:+.1f} standard errors); the model lacks something that differs between the records "
-                     "(entrained air, temperature, a sensor), so a shared estimate is an average of unlike values")
+                     f"({w['z']:+.1f} standard errors); " + (
+                         "the model lacks something that differs between the records (entrained air, temperature, "
+                         "a sensor), so a shared estimate is an average of unlike values" if status == MODEL_ERROR else
+                         "the joint fit may sit in a local minimum (see its status), or the model lacks something "
+                         "that differs between the records (entrained air, temperature, a sensor)"))
     return dict(consistency=cons, whiteness=white, notes=notes)
 
 

@@ -314,7 +314,7 @@ def _unit_summary(fleet: Fleet, unit: Unit, res):
     se = np.asarray(res.std_errors, dtype=float)[idx]
     corr = np.asarray(res.correlation, dtype=float)[np.ix_(idx, idx)]
     if not res.converged:
-        return None, f"its fit did not converge ({res.stopped})"
+        return None, f"its fit ended {res.status}: {res.reason}"
     if not (np.all(np.isfinite(x)) and np.all(np.isfinite(se)) and np.all(np.isfinite(corr))):
         bad = [p for p, s in zip(fleet.paths, se) if not np.isfinite(s)]
         return None, f"its records do not determine {', '.join(bad) or 'the parameters'} (no finite standard error)"
@@ -323,22 +323,22 @@ def _unit_summary(fleet: Fleet, unit: Unit, res):
     return (z, z_covariance(x, cov, fleet.distributions)), None
 
 
-def fit_fleet(fleet: Fleet, *, progress=None, unit_done=None, stop=None) -> FleetResult:
-    """Fit every unit alone (:func:`identification.fit.fit` with its file's options), then the population
-    (:func:`population`). ``progress(unit_index, iteration, cost)`` per iteration, ``unit_done(index,
+def fit_fleet(fleet: Fleet, *, progress=None, unit_done=None, stop=None, log=None) -> FleetResult:
+    """Fit every unit alone (its experiment file's :meth:`identification.experiment.Setup.fit`, as
+    ``fcsjax fit`` does), then the population (:func:`population`). ``progress(unit_index, iteration,
+    cost)`` per iteration, ``log(unit_index, line)`` per stage of a unit's global step, ``unit_done(index,
     result)`` per unit; ``stop`` (an Event) interrupts (KeyboardInterrupt, nothing kept)."""
     import time
 
-    from identification.fit import fit
+    from identification.fit import INTERRUPTED_STATUS
 
     t0 = time.perf_counter()
     fits, used, excluded, zs, cs = [], [], {}, [], []
     for i, unit in enumerate(fleet.units):
         s = unit.setup
-        res = fit(s.experiments, s.shared, stop=stop,
-                  progress=None if progress is None else (lambda it, c, i=i: progress(i, it, c)),
-                  **dataclasses.asdict(s.options))
-        if res.stopped.startswith("interrupted"):
+        res = s.fit(stop=stop, progress=None if progress is None else (lambda it, c, i=i: progress(i, it, c)),
+                    log=None if log is None else (lambda line, i=i: log(i, line)))
+        if res.status == INTERRUPTED_STATUS:
             raise KeyboardInterrupt
         fits.append(res)
         summary, why = _unit_summary(fleet, unit, res)
@@ -399,7 +399,8 @@ def fleet_json(res: FleetResult) -> dict:
             own[p] = e
         others = {nm: dict(estimate=fr.estimates[m], std_error=fr.std_errors[m]) for m, nm in enumerate(names)
                   if nm not in f.paths}
-        units_doc[unit.serial] = dict(experiments=unit.path, converged=fr.converged, iterations=fr.iterations,
+        units_doc[unit.serial] = dict(experiments=unit.path, converged=fr.converged, status=fr.status,
+                                      reason=fr.reason, iterations=fr.iterations,
                                       stopped=fr.stopped, cost_final=fr.cost_final,
                                       residual_variance=fr.residual_variance, parameters=own, other_parameters=others,
                                       consistency=(fr.diagnostics or {}).get("consistency"),

@@ -324,7 +324,8 @@ class _Problem:
 
 def fit_multiple_shooting(experiments, shared, segments: int, *, max_iterations: int = 100, rtol: float = 1e-9,
                           gtol: float = 1e-8, config: SolverConfig = SolverConfig(), progress=None, stop=None,
-                          state: _fit.FitState | None = None, continuity_sigma: float = CONTINUITY_SIGMA
+                          state: _fit.FitState | None = None, continuity_sigma: float = CONTINUITY_SIGMA,
+                          global_search: str = "auto", global_points: int | None = None, log=None
                           ) -> _fit.FitResult:
     """:func:`identification.fit.fit` by multiple shooting with ``segments`` segments per record
     (Levenberg-Marquardt), finished by single shooting from its estimate; one segment is
@@ -334,13 +335,15 @@ def fit_multiple_shooting(experiments, shared, segments: int, *, max_iterations:
     FINISH_ITERATIONS. The result is the finish's (estimates, standard errors, fitted outputs and
     residual statistics of single shooting at its minimum), with ``cost_initial`` and
     ``initial_outputs`` single shooting's at the initial values; ``history`` holds the shooting
-    stage's costs (data and continuity), then the finish's.
+    stage's costs (data and continuity), then the finish's. ``global_search``, ``global_points`` and
+    ``log`` are :func:`identification.fit.fit`'s, applied to the finish.
     """
     experiments = list(experiments)
     check_segments(experiments, segments)
     if segments == 1:
         return _fit.fit(experiments, shared, method="lm", max_iterations=max_iterations, rtol=rtol, gtol=gtol,
-                        config=config, progress=progress, stop=stop, state=state)
+                        config=config, progress=progress, stop=stop, state=state, global_search=global_search,
+                        global_points=global_points, log=log)
     if not (math.isfinite(continuity_sigma) and continuity_sigma > 0):
         raise ValueError(f"continuity_sigma must be positive, got {continuity_sigma!r}")
     state = _fit.FitState() if state is None else state
@@ -361,7 +364,7 @@ def fit_multiple_shooting(experiments, shared, segments: int, *, max_iterations:
     w, used = np.asarray(w), len(history)
     if inner.u is not None and np.array_equal(np.asarray(inner.u), w):
         r, ok, jac = inner.r, inner.ok, inner.jac
-    elif stopped.startswith("interrupted"):
+    elif stopped.kind == _fit.INTERRUPTED:
         raise KeyboardInterrupt  # stopped before the first evaluation: nothing to report
     else:
         r, ok, jac = problem.value_jac(w)
@@ -369,15 +372,16 @@ def fit_multiple_shooting(experiments, shared, segments: int, *, max_iterations:
     shooting = (f"multiple shooting ({segments} segments, {used} iterations, largest continuity defect "
                 f"{continuity_defect(r, layout, continuity_sigma):.2g} of a state's scale)")
 
-    if stopped.startswith(("the simulation failed", "interrupted")):
-        if stopped.startswith("the simulation failed"):
+    if stopped.kind in (_fit.FAILED, _fit.INTERRUPTED):
+        if stopped.kind == _fit.FAILED:
             why = _fit.diagnose(experiments, everything, [float(fp.to_x(u[j])) for j, fp in enumerate(everything)],
                                 config)
-            stopped += (": " + "; ".join(why)) if why else " (in a segment; the whole records solve at these values)"
+            stopped = stopped.said((": " + "; ".join(why)) if why else
+                                   " (in a segment; the whole records solve at these values)")
         rd, jd = reduce(np.asarray(r), np.asarray(jac), layout)
         with np.errstate(all="ignore"):
             res = _fit.statistics(experiments, shared, everything, (rd, ok, jd), jnp.asarray(u), history,
-                                   f"{stopped} in {shooting}", t_start, state.r_initial)
+                                   stopped.said(f" in {shooting}"), t_start, state.r_initial)
         return dataclasses.replace(res, cost_initial=0.5 * float(r_initial @ r_initial))
 
     # The finish: single shooting from the shooting estimate. On the tests' ringing rig record a
@@ -393,6 +397,11 @@ def fit_multiple_shooting(experiments, shared, segments: int, *, max_iterations:
     budget = max(max_iterations - used, FINISH_ITERATIONS)
     u, history, stopped, _ = _fit.levenberg_marquardt(finish, jnp.asarray(u), budget, rtol, gtol, shown, state=state,
                                                       stop=stop)
+    u, stopped, searched = _fit.search_if_needed(
+        residuals, u, stopped, everything, global_search, state=state, stop=stop, log=log,
+        points=_fit.GLOBAL_POINTS if global_points is None else int(global_points), max_iterations=max_iterations,
+        rtol=rtol, gtol=gtol, coarse_factor=_fit.COARSE_FACTOR)
     res = _fit.finish(experiments, shared, everything, finish, u, history,
-                       f"{stopped} (single shooting from {shooting})", t_start, config=config, failed_u=u, state=state)
+                       stopped.said(f" (single shooting from {shooting})"), t_start, config=config, failed_u=u,
+                       state=state, searched=searched)
     return dataclasses.replace(res, cost_initial=0.5 * float(r_initial @ r_initial))

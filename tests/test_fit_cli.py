@@ -19,6 +19,7 @@ from fcsjax.cli import main
 from fcsjax.physics.signals import Constant, Sampled
 from fcsjax.physics.system import ActiveActive, Rig, RigParams
 from identification.experiment import ExperimentError, load_experiments, load_rig_params
+from standins import stand_in
 
 PSI = 6894.757293168361
 
@@ -438,7 +439,7 @@ def stand_ins(monkeypatch):
 
     import identification.fit
 
-    monkeypatch.setattr(identification.fit, "fit", _fake_fit)
+    stand_in(monkeypatch, identification.fit, "fit", _fake_fit)
     # nothing is simulated after the fit (its outputs are the residuals' own): a simulation would fail here
     monkeypatch.setattr(sys.modules["fcsjax.solve.simulate"], "simulate_arrays", None)
     monkeypatch.setenv("FCSJAX_CACHE_DIR", "")
@@ -522,7 +523,7 @@ def test_ctrl_c_writes_the_best_point_and_exits_130_at_once(capsys, folder, monk
             time.sleep(0.01)
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(identification.fit, "fit", busy_fit)
+    stand_in(monkeypatch, identification.fit, "fit", busy_fit)
     monkeypatch.setenv("FCSJAX_CACHE_DIR", "")
     threading.Thread(target=lambda: (reached.wait(30), _thread.interrupt_main()), daemon=True).start()
     toml = _write(folder, GOOD)
@@ -544,7 +545,7 @@ def test_ctrl_c_before_the_first_evaluation_writes_nothing(capsys, folder, monke
     def interrupted_fit(experiments, shared, **kw):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(identification.fit, "fit", interrupted_fit)
+    stand_in(monkeypatch, identification.fit, "fit", interrupted_fit)
     toml = _write(folder, GOOD)
     assert main(["fit", str(toml), "--out", str(folder / "results")]) == 130
     assert "nothing written" in capsys.readouterr().err

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from fcsjax.cli import main
+from standins import stand_in
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "identification" / "example_fleet"
@@ -110,7 +111,7 @@ def test_writes_the_population_and_a_tolerance_file_the_monte_carlo_reads(capsys
     from fcsjax import montecarlo
     from fcsjax.files import parameters
 
-    monkeypatch.setattr(identification.fit, "fit", _stand_in(0.01))
+    stand_in(monkeypatch, identification.fit, "fit", _stand_in(0.01))
     out = fleet_dir / "out"
     assert main(["fit-fleet", str(fleet_dir / "fleet.toml"), "--out", str(out)]) == 0, capsys.readouterr().err
     printed = capsys.readouterr().out

@@ -290,7 +290,7 @@ def test_loosened_first_iterations_end_at_the_minimum_of_the_given_tolerances():
     coarse = problem.factors
     plain = _Loosenable()
     u_plain, _, stopped_plain, _ = levenberg_marquardt(plain, u0, 50, 1e-9, 1e-10, None, coarse_factor=1.0)
-    assert stopped.startswith(("cost changed", "no step")) and stopped_plain.startswith(("cost changed", "no step"))
+    assert stopped.kind == stopped_plain.kind == "stationary", (stopped, stopped_plain)
     assert np.all(np.abs(np.asarray(u) - best) < 0.05 * se), (np.asarray(u) - best) / se
     assert np.all(np.abs(np.asarray(u_plain) - best) < 0.05 * se)
     # Loosened, then the given tolerances only: one switch, and the history's loosened entries counted.
@@ -314,7 +314,7 @@ def test_a_failing_loosened_simulation_goes_on_at_the_given_tolerances():
         state = FitState()
         u, _, stopped, _ = levenberg_marquardt(problem, jnp.asarray([3.0, 1.2]), 50, 1e-9, 1e-10, None, state=state,
                                                coarse_factor=10.0)
-        assert stopped.startswith(("cost changed", "no step")), stopped
+        assert stopped.kind == "stationary", stopped
         assert np.all(np.abs(np.asarray(u) - best) < 0.05 * se)
         assert problem.factors[:len(first)] == first, problem.factors
         k = problem.factors.index(1.0)
@@ -331,7 +331,8 @@ def test_the_given_tolerances_failing_where_the_loosened_solved_is_said_and_kept
     u0 = jnp.asarray([3.0, 1.2])
     state = FitState()
     u, history, stopped, _ = levenberg_marquardt(problem, u0, 50, 1e-9, 1e-10, None, state=state, coarse_factor=10.0)
-    assert stopped == "the simulation failed at the given tolerances where the loosened one solved", stopped
+    assert stopped.kind == "failed", stopped
+    assert stopped.message == "the simulation failed at the given tolerances where the loosened one solved", stopped
     assert not math.isfinite(history[-1]) and state.coarse_iterations >= 1
     assert not np.array_equal(np.asarray(u), np.asarray(u0))
     assert problem.factors[-1] == 1.0 and 0.5 * float(problem.exact(u)[0] @ problem.exact(u)[0]) < 5e3

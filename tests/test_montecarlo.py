@@ -22,6 +22,7 @@ import pytest
 
 from fcsjax import montecarlo as mc
 from fcsjax.physics.params import as_arrays, replace
+from standins import stand_in
 
 CHUNK = 4
 TEST_TOML = """\
@@ -277,7 +278,7 @@ def test_a_sample_whose_program_raises_is_isolated_and_flagged(monkeypatch):
             raise RuntimeError("CpuCallback error: EqxRuntimeError: a linear solve met a singular matrix\nmore")
         return real(spec_, sc, vals, gradients=gradients)
 
-    monkeypatch.setattr(run_module, "simulate_chunk", chunk)
+    stand_in(monkeypatch, run_module, "simulate_chunk", chunk)
     v = np.tile(spec.nominal_values(), (4, 1))
     v[:, col] = [1e-5, 2e-5, poison, 4e-5]
     res = run(spec, 4, values=v)

@@ -19,6 +19,7 @@ import pytest
 
 from fcsjax.cli import main
 from fcsjax.files import output
+from standins import stand_in
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -107,7 +108,7 @@ def _paper(monkeypatch):
     from fcsjax.paper import job
 
     results = dict(_results(), metrics={"gain_margin_db": 15.5})
-    monkeypatch.setattr(job, "compute", lambda params, quick, progress: results)
+    stand_in(monkeypatch, job, "compute", lambda params, quick, progress: results)
     return lambda out: job.run(out), "fcsjax.paper.report.write_report"
 
 
@@ -115,7 +116,7 @@ def _montecarlo(monkeypatch):
     from fcsjax import montecarlo
 
     res = dict(summary={"n": 2, "failed": 0}, table={"sample": np.arange(2), "force_fight_peak_N": np.ones(2)})
-    monkeypatch.setattr("fcsjax.montecarlo.output.plot_results", lambda res, folder: [])
+    stand_in(monkeypatch, "fcsjax.montecarlo.output.plot_results", lambda res, folder: [])
     return lambda out: montecarlo.write_results(res, out), "fcsjax.montecarlo.output.write_table"
 
 
@@ -132,8 +133,8 @@ def _fit(monkeypatch):
                     wall_s=0.1, history=[2.0, 1.0], rms_residual={}, residual_variance=1.0, n_residuals=10,
                     stopped="test", identifiability=[])
     fitted = [{c: np.zeros(len(e.ts)) for c in e.channels()} for e in setup.experiments]
-    monkeypatch.setattr("identification.report.plot_experiment", lambda path, e, fo, title, **kw: path.write_bytes(b"png"))
-    monkeypatch.setattr("identification.report.plot_residuals", lambda path, e, fo, title: path.write_bytes(b"png"))
+    stand_in(monkeypatch, "identification.report.plot_experiment", lambda path, e, fo, title, **kw: path.write_bytes(b"png"))
+    stand_in(monkeypatch, "identification.report.plot_residuals", lambda path, e, fo, title: path.write_bytes(b"png"))
     return lambda out: write_fit_outputs(out, setup, res, fitted), "identification.report.plot_cost"
 
 
@@ -141,10 +142,10 @@ def _fit_valve(monkeypatch):
     from identification.valve import output as valve_output
 
     res = types.SimpleNamespace(curves={"flow_gain": None})
-    monkeypatch.setattr(valve_output, "result_json", lambda res: {"n_points": 0})
-    monkeypatch.setattr(valve_output, "parameter_file_text", lambda res, base: "# parameters\n")
-    monkeypatch.setattr(valve_output, "plot_curve", lambda path, res, kind: path.write_bytes(b"png"))
-    monkeypatch.setattr(valve_output, "write_model_csv", lambda path, res, kind: path.write_text("x [1]\n"))
+    stand_in(monkeypatch, valve_output, "result_json", lambda res: {"n_points": 0})
+    stand_in(monkeypatch, valve_output, "parameter_file_text", lambda res, base: "# parameters\n")
+    stand_in(monkeypatch, valve_output, "plot_curve", lambda path, res, kind: path.write_bytes(b"png"))
+    stand_in(monkeypatch, valve_output, "write_model_csv", lambda path, res, kind: path.write_text("x [1]\n"))
     return lambda out: valve_output.write_outputs(out, res), "identification.valve.output.plot_curve"
 
 
@@ -155,9 +156,9 @@ def _design(monkeypatch):
         (folder / "input.png").write_bytes(b"png")
         return ["input.png"]
 
-    monkeypatch.setattr(design, "design_json", lambda res: {"criterion": "D"})
-    monkeypatch.setattr(design, "scenario_toml", lambda res: "# the designed test\n")
-    monkeypatch.setattr(design, "plot_design", figures)
+    stand_in(monkeypatch, design, "design_json", lambda res: {"criterion": "D"})
+    stand_in(monkeypatch, design, "scenario_toml", lambda res: "# the designed test\n")
+    stand_in(monkeypatch, design, "plot_design", figures)
     return lambda out: design.write_design_outputs(out, None), "identification.design.plot_design"
 
 
@@ -168,9 +169,9 @@ def _allocate(monkeypatch):
         (folder / "allocation.png").write_bytes(b"png")
         return ["allocation.png"]
 
-    monkeypatch.setattr(allocation, "allocation_json", lambda a, v=None, c=None: {"limit": {}})
-    monkeypatch.setattr(allocation, "allocated_text", lambda a, v=None: "# allocated\n")
-    monkeypatch.setattr(allocation, "plot_allocation", figures)
+    stand_in(monkeypatch, allocation, "allocation_json", lambda a, v=None, c=None: {"limit": {}})
+    stand_in(monkeypatch, allocation, "allocated_text", lambda a, v=None: "# allocated\n")
+    stand_in(monkeypatch, allocation, "plot_allocation", figures)
     return lambda out: allocation.write_allocation(out, None), "fcsjax.montecarlo.allocation.plot_allocation"
 
 

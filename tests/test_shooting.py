@@ -25,6 +25,7 @@ from fcsjax.solve.simulate import SolverConfig
 from identification import shooting
 from identification.experiment import ExperimentError, load_experiments
 from identification.fit import Experiment, FitParameter, fit, residual_function, simulate_experiment
+from standins import stand_in
 
 # --------------------------------------------------------------------------------------------------
 # A small system: a mass on a spring and damper driven by a force, its position read with an offset
@@ -220,10 +221,11 @@ def test_multiple_shooting_escapes_the_local_minimum_of_a_ringing_record():
     e = _oscillator_record()
     # Single shooting at the given tolerances throughout, as multiple shooting's last stage is.
     reference = fit([e], [_stiffness(1.05)], max_iterations=30, coarse_factor=1.0)
-    stuck = fit([e], [_stiffness(3.0)], max_iterations=60, coarse_factor=1.0)
-    multi = shooting.fit_multiple_shooting([e], [_stiffness(3.0)], 10, max_iterations=60)
+    stuck = fit([e], [_stiffness(3.0)], max_iterations=60, coarse_factor=1.0, global_search="off")
+    multi = shooting.fit_multiple_shooting([e], [_stiffness(3.0)], 10, max_iterations=60, global_search="off")
     assert reference.converged and abs(reference.estimates[0] / K - 1) < 3 * reference.std_errors[0] / K
     assert stuck.estimates[0] > 2.5 * K and stuck.cost_final > 100 * reference.cost_final  # stalled far off
+    assert stuck.status == "local_minimum_suspected" and not stuck.converged, stuck.reason  # and says so
     assert multi.converged, multi.stopped
     assert multi.estimates[0] == pytest.approx(reference.estimates[0], abs=1e-3 * reference.std_errors[0])
     assert multi.cost_final == pytest.approx(reference.cost_final, rel=1e-6)
@@ -256,8 +258,8 @@ def test_multiple_shooting_escapes_the_local_minimum_of_the_rigs_resonance():
         return [FitParameter("actuator.fluid.bulk_modulus", factor * beta, 0.2e9, 7e9)]
 
     reference = fit([e], start(1.05), max_iterations=30, coarse_factor=1.0)  # as multiple shooting's last stage
-    stuck = fit([e], start(3.0), max_iterations=60, coarse_factor=1.0)
-    multi = shooting.fit_multiple_shooting([e], start(3.0), 4, max_iterations=60)
+    stuck = fit([e], start(3.0), max_iterations=60, coarse_factor=1.0, global_search="off")
+    multi = shooting.fit_multiple_shooting([e], start(3.0), 4, max_iterations=60, global_search="off")
     for name, res in (("from 1.05x", reference), ("from 3x, single", stuck), ("from 3x, 4 segments", multi)):
         print(f"{name}: {res.estimates[0] / 1e9:.5f} GPa +- {res.std_errors[0] / 1e6:.2f} MPa, cost "
               f"{res.cost_final:.6g}, {res.stopped}")
@@ -333,14 +335,14 @@ def test_the_command_passes_the_option_to_the_fit(folder, monkeypatch, capsys):
 
     seen = {}
 
-    def stand_in(name):
+    def fake(name):
         def run(experiments, shared, *args, **kw):
             seen[name] = args
             raise KeyboardInterrupt  # before any evaluation: the command writes nothing and exits 130
         return run
 
-    monkeypatch.setattr(identification.fit, "fit", stand_in("single"))
-    monkeypatch.setattr(shooting, "fit_multiple_shooting", stand_in("multiple"))
+    stand_in(monkeypatch, identification.fit, "fit", fake("single"))
+    stand_in(monkeypatch, shooting, "fit_multiple_shooting", fake("multiple"))
     monkeypatch.setenv("FCSJAX_CACHE_DIR", "")
     _load(folder, "shooting_segments = 3")
     assert main(["fit", str(folder / "exp.toml"), "--out", str(folder / "out")]) == 130

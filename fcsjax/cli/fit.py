@@ -47,12 +47,14 @@ def run(args) -> int:
     print(f"{PROG}: fit: {setup.source}: {setup.rig}, {len(setup.experiments)} experiment(s), {n_data} samples, "
           f"{len(names)} parameter(s) by {setup.options.method}", flush=True)
 
-    from identification.fit import FitState, fit
-    from identification.shooting import fit_multiple_shooting
+    from identification.fit import INTERRUPTED_STATUS, SIMULATION_FAILED, FitState
     from identification.report import write_fit_outputs
 
     enable_compilation_cache()
     first = []
+
+    def log(line):
+        print(f"{PROG}: fit: {line}", flush=True)
 
     def progress(it, cost):
         first.append(cost)
@@ -66,34 +68,25 @@ def run(args) -> int:
     with cacheable_error_checks():
         state, stop = FitState(), threading.Event()
         try:
-            opts, segments = setup.options, setup.options.shooting_segments
-            if segments == 1:
-                def job():
-                    return fit(setup.experiments, setup.shared, method=opts.method, max_iterations=opts.max_iterations,
-                               rtol=opts.rtol, progress=progress, stop=stop, state=state,
-                               coarse_factor=opts.coarse_factor)
-            else:  # the file's reader has refused any method but lm with shooting segments
-                def job():
-                    return fit_multiple_shooting(setup.experiments, setup.shared, segments,
-                                                 max_iterations=opts.max_iterations, rtol=opts.rtol,
-                                                 progress=progress, stop=stop, state=state)
-            res = in_worker(job, stop)
+            res = in_worker(lambda: setup.fit(progress=progress, stop=stop, state=state, log=log), stop)
         except KeyboardInterrupt:
             return _interrupted(out, setup, state)
-    if not (np.all(np.isfinite(res.estimates)) and np.isfinite(res.cost_final)):
+    if res.status == SIMULATION_FAILED or not (np.all(np.isfinite(res.estimates)) and np.isfinite(res.cost_final)):
         raise SimulationError(f"the fit failed: {res.stopped} (final cost {res.cost_final:g}); check the initial "
                               "values, the inputs and the window")
 
-    if res.stopped.startswith("interrupted"):  # Ctrl-C reached the fit itself (no worker thread)
+    if res.status == INTERRUPTED_STATUS:  # Ctrl-C reached the fit itself (no worker thread)
         return _interrupted(out, setup, state, res)
     report, written = write_fit_outputs(out, setup, res)
     for name, unit, entry in zip(names, unit_list, report["parameters"].values()):
         se = entry["std_error"]
         se_text = f"{se:.3g}" if se is not None else "inf"
         print(f"{PROG}: fit: {name} = {entry['estimate']:.6g} +- {se_text} {unit} (initial {entry['initial']:.6g})")
-    state = "converged" if res.converged else "NOT converged"
-    print(f"{PROG}: fit: {state} after {res.iterations} iterations ({res.stopped}); cost {res.cost_initial:.4g} -> "
-          f"{res.cost_final:.4g}, residual variance {res.residual_variance:.3g}, {res.wall_s:.1f} s")
+    print(f"{PROG}: fit: {res.status} after {res.iterations} iterations ({res.stopped}); cost {res.cost_initial:.4g} "
+          f"-> {res.cost_final:.4g}, residual variance {res.residual_variance:.3g}, {res.wall_s:.1f} s")
+    print(f"{PROG}: fit: {res.status}: {res.reason}")
+    if res.next:
+        print(f"{PROG}: fit: next: {res.next}")
     for line in res.identifiability:
         print(f"{PROG}: fit: identifiability: {line}")
     print(f"{PROG}: wrote {out}/{', '.join(written)}")

@@ -46,16 +46,20 @@ def run(args) -> int:
 
     def unit_done(i, res):
         u = fleet.units[i]
-        state = "converged" if res.converged else "NOT converged"
-        print(f"{PROG}: fit-fleet: unit {i + 1}/{n} {u.serial}: {state} after {res.iterations} iterations, cost "
+        print(f"{PROG}: fit-fleet: unit {i + 1}/{n} {u.serial}: {res.status} after {res.iterations} iterations, cost "
               f"{res.cost_final:.4g}, residual variance {res.residual_variance:.3g}, {res.wall_s:.1f} s", flush=True)
+        if not res.converged:
+            print(f"{PROG}: fit-fleet: unit {u.serial}: {res.reason}", flush=True)
         for line in res.identifiability:
             print(f"{PROG}: fit-fleet: unit {u.serial}: {line}", flush=True)
+
+    def log(i, line):
+        print(f"{PROG}: fit-fleet: unit {fleet.units[i].serial}: {line}", flush=True)
 
     stop = threading.Event()
     with cacheable_error_checks():
         try:
-            res = in_worker(lambda: fleets.fit_fleet(fleet, unit_done=unit_done, stop=stop), stop)
+            res = in_worker(lambda: fleets.fit_fleet(fleet, unit_done=unit_done, stop=stop, log=log), stop)
         except KeyboardInterrupt:
             print(f"{PROG}: fit-fleet: interrupted; nothing written", file=sys.stderr)
             print(f"{PROG}: interrupted", file=sys.stderr)

@@ -334,7 +334,7 @@ def _fit_parameters(curves: dict, cond: Conditions, start: dict, hyst: dict, e0)
 
 
 def _lm(value_jac, u0, max_iterations, rtol, progress):
-    """identification.fit's Levenberg-Marquardt. Returns ``(u, history, stopped)``."""
+    """identification.fit's Levenberg-Marquardt. Returns ``(u, history, stopped)`` (an identification.fit.Stop)."""
     from identification.fit import levenberg_marquardt
 
     u, history, stopped, _ = levenberg_marquardt(value_jac, u0, max_iterations, rtol, 1e-10, progress)
@@ -451,7 +451,9 @@ def fit_valve(curves: dict, cond: Conditions, *, ehsv=None, fluid=None, max_iter
     unfitted = {f: v for f, v in unfitted.items() if v}
     figures = {f: (None if f in not_determined else float(v)) for f, v in zip(FIGURES, fig)}
     figure_se = {f: (None if f in not_determined else float(v)) for f, v in zip(FIGURES, fig_se)}
-    converged = stopped.startswith(("gradient", "cost changed", "no step"))
+    from identification.fit import STATIONARY
+
+    converged = stopped.kind == STATIONARY
     return ValveFit(
         names=names, estimates=x, initial=np.asarray([fp.initial for fp in fitted]),
         lower=np.asarray([fp.lower for fp in fitted]), upper=np.asarray([fp.upper for fp in fitted]),
@@ -459,7 +461,7 @@ def fit_valve(curves: dict, cond: Conditions, *, ehsv=None, fluid=None, max_iter
         sigma=dict(zip(kinds, map(float, sigma))),
         polarity=pol, hysteresis_measured=hyst, null_current_measured=i_null, model=model, mid_curve=mid, ehsv=e_fit,
         fixed=fixed, spec=spec, curves=curves, cost_initial=float(cost_initial), cost_final=0.5 * float(r @ r),
-        iterations=iterations, converged=converged, stopped=stopped,
+        iterations=iterations, converged=converged, stopped=stopped.message,
         identifiability=identifiability_report(names, x, se, corr), wall_s=time.perf_counter() - t0,
         fvd_current=float(fvd_current), unfitted=unfitted, not_determined=not_determined, warnings=warnings,
         one_sided=one_sided,
