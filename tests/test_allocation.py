@@ -416,7 +416,6 @@ def test_the_closed_loop_figure_gradient_matches_differences_through_the_monte_c
         assert e.gradient[t] == pytest.approx(qd, rel=1e-3, abs=1e-3 * abs(e.quantile)), t
 
 
-@pytest.mark.slow
 def test_the_command_allocates_a_short_step_end_to_end(tmp_path, capsys):
     tol = tmp_path / "short.toml"
     tol.write_text(SHORT)

@@ -504,3 +504,31 @@ def test_solver_failure_exit_2_no_output(tmp_path, capsys):
     assert err.strip().splitlines() == ["fcsjax: error: " + err.strip().split("fcsjax: error: ", 1)[1]]
     assert "the solver failed after 10 steps" in err and "max_steps" in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s.toml"]
+
+
+def test_a_worker_still_busy_after_ctrl_c_is_known_as_abandoned():
+    """Ctrl-C while the worker ignores the stop (as one inside an XLA compile does): in_worker raises
+    KeyboardInterrupt and says the worker is still busy, so that the command ends the process at once
+    (exit_now) instead of returning into an interpreter shutdown under the running worker. On CPython
+    3.11 Thread.is_alive() is False after an interrupted join() (bpo-45274): asking it said 'done'."""
+    import _thread
+    import threading
+
+    from fcsjax.cli.common import in_worker
+
+    release, started = threading.Event(), threading.Event()
+
+    def busy():
+        started.set()
+        release.wait(30)  # deaf to the stop event, like a solve inside XLA
+        return "late"
+
+    threading.Thread(target=lambda: (started.wait(10), _thread.interrupt_main()), daemon=True).start()
+    stop = threading.Event()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            in_worker(busy, stop)
+        assert stop.is_set() and in_worker.abandoned
+    finally:
+        release.set()
+    assert in_worker(lambda: "quick", threading.Event()) == "quick" and not in_worker.abandoned

@@ -10,6 +10,7 @@ rig is the slow test.
 from __future__ import annotations
 
 import json
+import math
 from types import SimpleNamespace
 
 import equinox as eqx
@@ -442,3 +443,44 @@ def test_the_shipped_example_design_halves_the_baseline_errors_on_every_paramete
     assert all(v["margin"] >= 0 for v in doc["limits"].values())
     for path, ratio in doc["std_error_ratio"].items():
         assert ratio <= 0.5, (path, ratio)
+
+
+def _shortened_example_space(tmp_path):
+    """The shipped design space (identification/example/design_space.toml, the README's command) with
+    its record cut to 0.3 s and its search shortened: one start, 8 tones and 4 levels, 2 tones refined
+    for one iteration. Same file, same code path (parse, small-signal search, refinement through the
+    solver, outputs); only the sizes differ."""
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "identification" / "example" / "design_space.toml").read_text()
+    for old, new in (('duration = "1 s"', 'duration = "0.3 s"'), ('duration = "0.8 s"', 'duration = "0.2 s"'),
+                     ("starts = 6", "starts = 1"), ("refine_tones = 8", "refine_tones = 2"),
+                     ("refine_iterations = 16", "refine_iterations = 1"), ("steps = 18", "steps = 4"),
+                     ("tones = 32", "tones = 8")):
+        assert text.count(old) == 1, old  # the shipped file still says what this shortening changes
+        text = text.replace(old, new)
+    space = tmp_path / "design_space.toml"
+    space.write_text(text)
+    return space
+
+
+def test_the_shipped_design_space_runs_end_to_end_shortened(tmp_path, capsys):
+    """The README's `fcsjax design-test identification/example/design_space.toml` on the shortened
+    space (_shortened_example_space): every output written, every limit kept, a finite predicted
+    standard error for each parameter of both tests. (So short a search need not beat the baseline:
+    one start refined once on 0.3 s ended at 1.49x the baseline's worst ratio when this was written;
+    the full space's figures are benchmarks/headlines.py's.)"""
+    from fcsjax.cli import main
+
+    out = tmp_path / "out"
+    assert main(["design-test", str(_shortened_example_space(tmp_path)), "--out", str(out)]) == 0, \
+        capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["design.json", "information.png", "input.png", "record.png",
+                                                     "scenario.toml"]
+    doc = json.loads((out / "design.json").read_text())
+    assert set(doc["std_error_ratio"]) == {"actuator.fluid.bulk_modulus", "actuator.cylinder.internal_leak_area",
+                                           "actuator.ehsv.area_gradient"}
+    assert all(v["margin"] >= 0 for v in doc["limits"].values())
+    for test in ("designed", "baseline"):
+        assert all(0 < v < math.inf for v in doc[test]["predicted_std_error"].values()), doc[test]
+    assert all(0 < r < math.inf for r in doc["std_error_ratio"].values())

@@ -30,9 +30,20 @@ RUN_BY = {
     "fit-valve": "test_valve_fit.py",
     "simulate": "test_cli.py",
     "scenario": "test_docs.py",  # run below
-    "fit-fleet": "test_fleet_cli.py",  # the shipped example fleet end to end (slow), stand-in fits by default
-    "design-test": "test_design.py",  # the shipped design space end to end (slow), refusals by default
-    "allocate": "test_allocation.py",  # a short step end to end (slow), analytic figures and refusals by default
+    "fit-fleet": "test_fleet_cli.py",  # the shipped example fleet end to end
+    "design-test": "test_design.py",  # the shipped design space end to end, shortened (fewer starts, tones, samples)
+    "allocate": "test_allocation.py",  # a short step end to end (fewer tolerances and samples)
+}
+
+# The default-suite test (not marked slow) that runs each command of the README's example block, and
+# the shipped input it runs it on ("" where the command takes none).
+README_RUNS = {
+    "paper": ("test_paper.py", "job", ""),
+    "fit": ("test_fit_example.py", "test_fit_of_the_example_recovers_the_truth", "experiment.toml"),
+    "fit-fleet": ("test_fleet_cli.py", "test_the_example_fleet_end_to_end", "fleet.toml"),
+    "design-test": ("test_design.py", "_shortened_example_space", "design_space.toml"),
+    "montecarlo": ("test_montecarlo.py", "test_cli_writes_summary_table_and_plots", ""),
+    "allocate": ("test_allocation.py", "test_the_command_allocates_a_short_step_end_to_end", ""),
 }
 
 
@@ -172,3 +183,39 @@ def test_the_python_examples_run_as_written(path, capsys):
     assert blocks
     for code in blocks:
         exec(compile(code, str(path), "exec"), {"__name__": "__docs__"})  # noqa: S102 - our own docs
+
+
+def _function(path: Path, name: str):
+    import ast
+
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.FunctionDef) and node.name == name:
+            return node
+    return None
+
+
+def _slow(node) -> bool:
+    import ast
+
+    return any("slow" in ast.unparse(d) for d in node.decorator_list)
+
+
+def test_every_readme_command_is_run_by_the_default_suite():
+    """Each command of the README (its example block and its main job) is run, on its shipped input,
+    by a test the default run includes: README_RUNS names it, and that test is not marked slow."""
+    documented = {fcsjax_argv(t)[0] for w, t in COMMANDS if w.startswith("README.md") and fcsjax_argv(t)
+                  and len(fcsjax_argv(t)) > 1 and not any(a.startswith("[") or a == "..." for a in fcsjax_argv(t))}
+    assert documented <= set(README_RUNS), f"README commands with no default-suite runner: {documented - set(README_RUNS)}"
+    for command, (file, name, shipped) in README_RUNS.items():
+        node = _function(TESTS / file, name)
+        assert node is not None, f"{file} has no {name}"
+        assert not _slow(node), f"{file}::{name} (the README's `fcsjax {command}`) is marked slow"
+        source = (TESTS / file).read_text()
+        assert f'"{command}"' in source, f"{file} does not run `fcsjax {command}`"
+        if shipped:
+            import ast
+
+            assert shipped in ast.unparse(node) or shipped in source, f"{file}::{name} does not use {shipped}"
+    # the shortened design runs through a default test as well
+    runner = _function(TESTS / "test_design.py", "test_the_shipped_design_space_runs_end_to_end_shortened")
+    assert runner is not None and not _slow(runner)

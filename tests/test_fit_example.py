@@ -63,7 +63,8 @@ def test_fit_of_the_example_recovers_the_truth(tmp_path, capsys):
     assert main(["fit", str(EXAMPLE / "experiment.toml"), "--out", str(out)]) == 0, capsys.readouterr().err
     rep = json.loads((out / "fit.json").read_text())
     truth = load_scenario(EXAMPLE / "step_3000psi.toml").params
-    assert rep["converged"]
+    assert rep["converged"] and rep["status"] == "converged", rep["reason"]
+    assert rep["noise_test"]["consistent"] and rep["global_search"] is None  # its first minimum passes: no search
     for p in FITTED:
         entry, tv = rep["parameters"][p], float(get(truth, p))
         assert abs(entry["estimate"] - tv) <= 0.03 * tv, (p, entry, tv)

@@ -146,7 +146,6 @@ def test_writes_the_population_and_a_tolerance_file_the_monte_carlo_reads(capsys
     assert math.isclose(float(nominal.actuator_2.ehsv.area_gradient), ag["mean"], rel_tol=1e-12)
 
 
-@pytest.mark.slow
 def test_the_example_fleet_end_to_end(tmp_path, capsys, monkeypatch):
     """`fcsjax fit-fleet` on the shipped example (eight units drawn from a known population, one short
     noisy bench record each): every unit converges; each population centre is within two of its
@@ -156,8 +155,11 @@ def test_the_example_fleet_end_to_end(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("FCSJAX_CACHE_DIR", "")
     out = tmp_path / "fleet"
     assert main(["fit-fleet", str(EXAMPLE / "fleet.toml"), "--out", str(out)]) == 0, capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["fleet.json", "fleet.png", "population.toml",
+                                                     "population_parameters.toml"]
     doc = json.loads((out / "fleet.json").read_text())
     assert doc["converged"] and doc["n_used"] == 8
+    assert {u["status"] for u in doc["units"].values()} == {"converged"}
     for path, true in TRUTH["population"].items():
         e = doc["population"][path]
         if true["distribution"] == "lognormal":  # in the log: the median's and the log spread's

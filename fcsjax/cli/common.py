@@ -32,22 +32,32 @@ def in_worker(fn, stop: threading.Event):
     (``in_worker.abandoned`` says whether the worker was still busy)."""
     box = {}
     in_worker.abandoned = False
+    # The worker's own "done" flag, not Thread.is_alive(): on CPython 3.11 a join() that Ctrl-C
+    # interrupts marks the thread as stopped while it still runs (the bpo-45274 workaround), so the
+    # caller took a worker inside XLA for finished, returned, and the interpreter's shutdown aborted
+    # ("FATAL: exception not rethrown", SIGABRT) or crashed under it.
+    done = threading.Event()
 
     def target():
         try:
             box["value"] = fn()
         except BaseException as e:  # noqa: BLE001 - handed to the main thread
             box["error"] = e
+        finally:
+            done.set()
 
     worker = threading.Thread(target=target, name="fcsjax-worker", daemon=True)
     worker.start()
     try:
-        while worker.is_alive():
-            worker.join(0.1)
+        while not done.wait(0.1):
+            pass
     except KeyboardInterrupt:
         stop.set()
-        worker.join(GRACE_S)
-        in_worker.abandoned = worker.is_alive()
+        try:
+            done.wait(GRACE_S)
+        except KeyboardInterrupt:  # a second Ctrl-C: stop waiting for the worker
+            pass
+        in_worker.abandoned = not done.is_set()
         raise
     if "error" in box:
         raise box["error"]
