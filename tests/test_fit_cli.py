@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 
 import jax.numpy as jnp
 import numpy as np
@@ -821,8 +822,66 @@ load.stiffness = "2e6 N/m"
     assert clean["consistency"]["applicable"] and clean["consistency"]["consistent"], clean["consistency"]
     assert "the experiments disagree" not in printed
     aerated, printed = reports[0.05]
+    # no start removes the disagreement: the verdict blames the model only after the global step
+    assert aerated["status"] == "model_error_suspected" and not aerated["converged"], aerated["reason"]
+    assert aerated["global_search"] is not None and "model_error_suspected" in printed
     cons = aerated["consistency"]
     assert not cons["consistent"] and cons["p_value"] < 1e-6, cons
     own = {k: v["actuator.fluid.bulk_modulus"] for k, v in cons["experiments"].items()}
     assert own["open"]["estimate"] < own["loop"]["estimate"]  # softer at 2000 psi than at 3000
     assert "identifiability: the experiments disagree" in printed
+
+
+def _signalled(folder, sig, when, out):
+    """``python -m fcsjax fit`` in a subprocess, sent ``sig`` once ``when(lines)`` holds for its output
+    so far (or at once where ``when`` is a number of seconds); its exit status, the seconds from the
+    signal to the exit, and its output."""
+    import os
+    import signal
+    import subprocess
+    import threading
+    import time
+
+    env = dict(os.environ, FCSJAX_CACHE_DIR="")
+    p = subprocess.Popen([sys.executable, "-m", "fcsjax", "fit", str(folder / "exp.toml"), "--out", str(out)],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    lines, seen = [], threading.Event()
+
+    def read():
+        for line in p.stdout:
+            lines.append(line)
+            if not isinstance(when, (int, float)) and when(lines):
+                seen.set()
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    if isinstance(when, (int, float)):
+        time.sleep(when)
+    else:
+        assert seen.wait(240), "".join(lines)
+    t0 = time.monotonic()
+    p.send_signal(sig)
+    rc = p.wait(60)
+    waited = time.monotonic() - t0
+    reader.join(5)
+    return rc, waited, "".join(lines)
+
+
+def test_a_signal_at_any_moment_ends_the_fit_with_130_at_once(folder):
+    """SIGINT during the compile and SIGTERM after the first iteration, to a real `fcsjax fit` in its
+    own process: exit 130 within 5 s each time, nothing written before the first evaluation, the best
+    point (status interrupted) after it. (A Ctrl-C during a compile once ended in SIGABRT: the worker
+    thread inside XLA was taken for finished, and the interpreter shut down under it.)"""
+    import signal
+
+    _write(folder, GOOD)
+    rc, waited, text = _signalled(folder, signal.SIGINT, 4.0, folder / "early")
+    assert rc == 130 and waited < 5, (rc, waited, text)
+    assert "interrupted" in text and not (folder / "early").exists()
+    rc, waited, text = _signalled(folder, signal.SIGTERM, lambda lines: any("iteration 0 cost" in ln for ln in lines),
+                                  folder / "late")
+    assert rc == 130 and waited < 5, (rc, waited, text)
+    rep = json.loads((folder / "late" / "fit.json").read_text())
+    assert rep["status"] == "interrupted" and not rep["converged"]
+    assert (folder / "late" / "fitted_parameters.toml").exists()

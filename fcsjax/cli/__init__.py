@@ -13,7 +13,7 @@
 Every command takes ``--traceback``. Every expected failure (a wrong scenario, parameter or unit, an
 unreadable or unwritable file, a solver failure) prints one line ``fcsjax: error: ...`` to stderr and
 exits with status 2; output files are written only after the computation succeeded, and atomically
-(:mod:`fcsjax.files.output`), so none is left half-written. Ctrl-C exits with status 130.
+(:mod:`fcsjax.files.output`), so none is left half-written. Ctrl-C (or SIGTERM) exits with status 130.
 
 This package is the only place in fcsjax where argparse is used, and the only one that reaches into
 ``identification``.
@@ -22,7 +22,10 @@ This package is the only place in fcsjax where argparse is used, and the only on
 from __future__ import annotations
 
 import argparse
+import contextlib
+import signal
 import sys
+import threading
 
 from fcsjax.cli import allocate, design_test, fit, fit_fleet, fit_valve, montecarlo, paper, scenario, simulate
 from fcsjax.cli.common import PROG, one_line
@@ -46,6 +49,25 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+@contextlib.contextmanager
+def _terminate_as_interrupt():
+    """SIGTERM handled as Ctrl-C while a command runs (from the main thread only, where Python runs
+    signal handlers): the same exit 130, with the best point written where the command keeps one,
+    instead of the process dying where it stands."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def main(argv=None) -> int:
     """Run the command line with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
     p = parser()
@@ -57,7 +79,8 @@ def main(argv=None) -> int:
         p.print_help(sys.stderr)
         return 2
     try:
-        return args.func(args)
+        with _terminate_as_interrupt():
+            return args.func(args)
     except (ValueError, OSError, RuntimeError) as e:
         # ScenarioError, ParameterError, UnitError, CsvError are ValueErrors; solver failures RuntimeErrors.
         if args.traceback:
