@@ -513,6 +513,7 @@ def test_a_worker_still_busy_after_ctrl_c_is_known_as_abandoned():
     3.11 Thread.is_alive() is False after an interrupted join() (bpo-45274): asking it said 'done'."""
     import _thread
     import threading
+    import time
 
     from fcsjax.cli.common import in_worker
 
@@ -523,7 +524,7 @@ def test_a_worker_still_busy_after_ctrl_c_is_known_as_abandoned():
         release.wait(30)  # deaf to the stop event, like a solve inside XLA
         return "late"
 
-    threading.Thread(target=lambda: (started.wait(10), _thread.interrupt_main()), daemon=True).start()
+    threading.Thread(target=lambda: (started.wait(10), time.sleep(0.3), _thread.interrupt_main()), daemon=True).start()
     stop = threading.Event()
     try:
         with pytest.raises(KeyboardInterrupt):

@@ -47,8 +47,8 @@ def in_worker(fn, stop: threading.Event):
             done.set()
 
     worker = threading.Thread(target=target, name="fcsjax-worker", daemon=True)
-    worker.start()
     try:
+        worker.start()  # inside: a Ctrl-C while start() waits for the thread to run is handled alike
         while not done.wait(0.1):
             pass
     except KeyboardInterrupt:
