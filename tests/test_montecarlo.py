@@ -343,6 +343,45 @@ def test_seed_resume_and_sensitivities(tmp_path):
     with pytest.raises(mc.MonteCarloError, match="chunks of another run"):
         run(other, n, out=tmp_path / "c")
 
+    # A damaged or foreign chunk is computed again, saying which and why; the results are the run's own.
+    folder = tmp_path / "c" / "chunks"
+    names = sorted(p.name for p in folder.glob("chunk_*.npz"))
+    raw = (folder / names[1]).read_bytes()
+    (folder / names[0]).write_bytes(raw[: len(raw) // 2])  # truncated
+    (folder / names[1]).write_bytes(b"")  # empty
+    (folder / names[2]).write_bytes(np.random.default_rng(0).bytes(2000))  # random bytes
+    np.savez(folder / names[3], failure=np.zeros(4))  # arrays missing, no fingerprint
+    with np.load(folder / names[4]) as z:
+        short = {k: (z[k][:2] if z[k].ndim else z[k]) for k in z.files}
+    np.savez(folder / names[4], **short)  # fewer rows
+    with np.load(folder / names[5]) as z:
+        moved = {k: z[k] for k in z.files}
+    np.savez(folder / names[6], **moved)  # chunk 5's file in chunk 6's place
+    notes = []
+    d = run(spec, n, out=tmp_path / "c", notice=notes.append)
+    assert d["summary"]["chunks_computed"] == 6 and len(notes) == 6, "\n".join(notes)
+    why = d["summary"]["chunks_recomputed"]
+    assert sorted(why) == names[:5] + names[6:]  # chunk 5's own file is kept
+    assert why[names[0]].startswith("unreadable") and why[names[1]].startswith("unreadable")
+    assert why[names[2]] == "unreadable (not an npz file of arrays)" and why[names[3]].startswith("not this run's")
+    assert "without its 4 rows" in why[names[4]] and why[names[6]].startswith("not this run's")
+    assert all(name in note and "computing it again" in note for name, note in zip(names[:5] + names[6:], notes))
+    for k in mc.METRICS:
+        assert np.array_equal(a["table"][k], d["table"][k], equal_nan=True), k
+    # Chunks without their manifest cannot be told from another run's: refused, whatever run asks.
+    (folder / "manifest.json").unlink()
+    for asking in (spec, other):
+        with pytest.raises(mc.MonteCarloError, match="chunks without their manifest.json"):
+            run(asking, n, out=tmp_path / "c")
+    (folder / "manifest.json").write_text("[1, 2]")
+    with pytest.raises(mc.MonteCarloError, match="not a Monte Carlo manifest"):
+        run(spec, n, out=tmp_path / "c")
+    (folder / "manifest.json").write_text("{")
+    with pytest.raises(mc.MonteCarloError, match="manifest.json is unreadable"):
+        run(spec, n, out=tmp_path / "c")
+    e = run(other, n, out=tmp_path / "c", restart=True)  # --restart: the folder is the new run's
+    assert e["summary"]["chunks_computed"] == 7 and not e["summary"]["chunks_recomputed"]
+
     # Sensitivities: the gradient and the regression rank the tolerances alike.
     s = a["summary"]
     ranked = s["sensitivity"]

@@ -16,6 +16,7 @@ import json
 import shutil
 import sys
 import time
+import zipfile
 from pathlib import Path
 
 import jax
@@ -31,12 +32,78 @@ from fcsjax.physics import params as params_tree
 
 
 def _fingerprint(spec: Spec, scenario: Scenario, n: int, chunk_size: int, gradients: bool) -> str:
+    """What a run's chunks were made from: the tolerances (variables, correlation, sampling method and
+    seed, the nominal tree, the fatigue curve), the scenario, ``n``, the chunk size, whether gradients
+    were taken, and the code's version."""
+    from fcsjax import __version__
+
     nominal = [float(v) for _, v, _ in params_tree.leaves_with_meta(spec.nominal)]
     doc = dict(variables=[dataclasses.asdict(v) for v in spec.variables], correlation=spec.correlation.tolist(),
                method=spec.method, seed=spec.seed, scenario=dataclasses.asdict(scenario), n=n, chunk_size=chunk_size,
                gradients=gradients, nominal=nominal,
-               curve=None if spec.curve is None else dataclasses.asdict(spec.curve), occurrences=spec.occurrences)
+               curve=None if spec.curve is None else dataclasses.asdict(spec.curve), occurrences=spec.occurrences,
+               version=__version__)
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _check_folder(chunk_dir: Path, fp: str, restart: bool) -> None:
+    """Refuse (one line) a chunk folder that is not this run's: a manifest of another run, one that is
+    not a manifest, or chunks without a manifest (nothing tells whose they are); with ``restart``
+    discard it instead."""
+    if not chunk_dir.exists():
+        return
+    manifest = chunk_dir / "manifest.json"
+    why = None
+    if manifest.exists():
+        try:
+            doc = json.loads(manifest.read_text())
+        except (ValueError, OSError) as e:
+            doc, why = None, f"its manifest.json is unreadable ({_error_line(e)})"
+        if why is None and not (isinstance(doc, dict) and isinstance(doc.get("fingerprint"), str)):
+            why = "its manifest.json is not a Monte Carlo manifest"
+        elif why is None and doc["fingerprint"] != fp:
+            why = "chunks of another run (other tolerances, seed, n, scenario, chunk size or fcsjax version)"
+    elif any(chunk_dir.glob("chunk_*.npz")):
+        why = "chunks without their manifest.json (nothing says which run made them)"
+    if why is None:
+        return
+    if not restart:
+        raise MonteCarloError(f"{chunk_dir}: {why}: pass --restart to discard them, or use another --out")
+    shutil.rmtree(chunk_dir)
+
+
+def _chunk_keys(gradients: bool) -> set:
+    keys = {"chunk_s", "failure", "num_steps", "reason", "fingerprint", "index"} | {f"m_{k}" for k in METRICS}
+    return keys | ({"static_ff", "grad_ok", "grad"} if gradients else set())
+
+
+def _load_chunk(path: Path, fp: str, index: int, rows: int, gradients: bool):
+    """A finished chunk's arrays, or ``(None, why)`` where the file is not this run's chunk ``index`` of
+    ``rows`` samples: unreadable (truncated, empty, not an npz: the zip's CRC-32 checks every array as
+    it is read), without the run's fingerprint, with arrays missing, or with another row count."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, EOFError, ValueError, OSError, KeyError) as e:
+        # numpy takes a file that is no zip for a pickle, which allow_pickle=False refuses at length
+        return None, "unreadable (not an npz file of arrays)" if "pickle" in str(e) else f"unreadable ({_error_line(e)})"
+    if str(arrays.get("fingerprint", "")) != fp or int(arrays.get("index", -1)) != index:
+        return None, "not this run's chunk (another fingerprint or place, or an older fcsjax)"
+    missing = sorted(_chunk_keys(gradients) - set(arrays))
+    if missing:
+        return None, f"arrays missing ({', '.join(missing)})"
+    bad = [k for k in _chunk_keys(gradients) - {"chunk_s", "fingerprint", "index"} if np.shape(arrays[k])[:1] != (rows,)]
+    if bad:
+        bad = sorted(bad)
+        more = f" and {len(bad) - 2} more" if len(bad) > 2 else ""
+        return None, f"{', '.join(bad[:2])}{more} without its {rows} rows"
+    return arrays, None
+
+
+def _version() -> str:
+    from fcsjax import __version__
+
+    return __version__
 
 
 def _damage(histories: np.ndarray, curve) -> np.ndarray:
@@ -140,13 +207,19 @@ def progress_bar(done_chunks, total_chunks, done_samples, failed, elapsed, strea
 
 def run_montecarlo(spec: Spec, n: int, scenario: str, out: str | Path | None = None, *, chunk_size: int | None = None,
                    values: np.ndarray | None = None, gradients: bool = True, restart: bool = False,
-                   progress=progress_bar) -> dict:
+                   progress=progress_bar, notice=None) -> dict:
     """Draw ``n`` samples (or take ``values``, ``(n, k)`` SI), run ``scenario`` on them in chunks and
     return the results (``table`` per sample, statistics, envelopes, sensitivities).
 
     With ``out``, finished chunks go to ``out/chunks`` as they complete and a run with the same inputs
-    resumes from them; :func:`write_results` writes the summary, table and plots.
+    resumes from them; :func:`write_results` writes the summary, table and plots. A chunk file that is
+    not this run's (damaged, truncated, another run's) is computed again, ``notice(line)`` saying which
+    and why (default: a line on stderr); a folder of another run, or chunks without their manifest, is
+    refused (:class:`MonteCarloError`) unless ``restart``.
     """
+    if notice is None:
+        def notice(line):
+            print(f"fcsjax: montecarlo: {line}", file=sys.stderr, flush=True)
     sc = spec.scenario(scenario)
     t_start = time.perf_counter()
     if values is None:
@@ -166,30 +239,29 @@ def run_montecarlo(spec: Spec, n: int, scenario: str, out: str | Path | None = N
         chunk_dir = Path(out) / "chunks"
         fp = _fingerprint(spec, sc, n, chunk_size, gradients)
         manifest = chunk_dir / "manifest.json"
-        if chunk_dir.exists() and manifest.exists():
-            old = json.loads(manifest.read_text()).get("fingerprint")
-            if old != fp:
-                if not restart:
-                    raise MonteCarloError(f"{chunk_dir}: chunks of another run (other tolerances, n, scenario or "
-                                          "chunk size): pass --restart to discard them, or use another --out")
-                shutil.rmtree(chunk_dir)
-        elif restart and chunk_dir.exists():
+        _check_folder(chunk_dir, fp, restart)
+        if restart and chunk_dir.exists():  # --restart: start afresh, whoever made the chunks
             shutil.rmtree(chunk_dir)
         if writer:
             chunk_dir.mkdir(parents=True, exist_ok=True)
             if not manifest.exists():
-                manifest.write_text(json.dumps(dict(fingerprint=fp, n=n, scenario=scenario, chunk_size=chunk_size,
-                                                    variables=spec.names, source=spec.source), indent=2) + "\n")
+                output.write_text(manifest, json.dumps(dict(
+                    fingerprint=fp, n=n, scenario=scenario, chunk_size=chunk_size, seed=spec.seed,
+                    variables=spec.names, source=spec.source, gradients=gradients,
+                    fcsjax_version=_version()), indent=2) + "\n")
     nominal_row = spec.nominal_values()
-    parts, times, computed = [], [], 0
+    parts, times, computed, recomputed = [], [], 0, {}
     failed = 0
     for c in range(n_chunks):
         lo, hi = c * chunk_size, min(n, (c + 1) * chunk_size)
         path = None if chunk_dir is None else chunk_dir / f"chunk_{c:05d}.npz"
+        arrays = None
         if path is not None and path.exists():
-            with np.load(path) as z:
-                arrays = {k: z[k] for k in z.files}
-        else:
+            arrays, why = _load_chunk(path, fp, c, hi - lo, gradients)
+            if arrays is None:
+                recomputed[path.name] = why
+                notice(f"{path}: {why}: computing it again")
+        if arrays is None:
             t0 = time.perf_counter()
             vals = values[lo:hi]
             if hi - lo < chunk_size:  # pad the last chunk with nominal samples (dropped below)
@@ -198,17 +270,18 @@ def run_montecarlo(spec: Spec, n: int, scenario: str, out: str | Path | None = N
             arrays["chunk_s"] = np.asarray(time.perf_counter() - t0)
             computed += 1
             if path is not None and writer:
-                output.save_npz(path, **arrays)
+                output.save_npz(path, **arrays, fingerprint=np.asarray(fp), index=np.asarray(c))
         times.append(float(arrays["chunk_s"]))
         parts.append(arrays)
         failed += int(np.sum(arrays["failure"] != 0))
         if progress is not None:
             progress(c + 1, n_chunks, hi, failed, time.perf_counter() - t_start)
     wall = time.perf_counter() - t_start
-    for p in parts:  # chunks written before the reasons were recorded
-        p.setdefault("reason", np.full(np.shape(p["failure"]), ""))
-    merged = {k: np.concatenate([np.atleast_1d(p[k]) for p in parts]) for k in parts[0] if k != "chunk_s"}
+    merged = {k: np.concatenate([np.atleast_1d(p[k]) for p in parts]) for k in parts[0]
+              if k not in ("chunk_s", "fingerprint", "index")}
     later = times[1:] if len(times) > 1 else times
     per_sample = float(np.median(later)) / chunk_size
-    return summarise(spec, sc, values, merged, n=n, wall=wall, per_sample=per_sample, chunk_size=chunk_size,
+    res = summarise(spec, sc, values, merged, n=n, wall=wall, per_sample=per_sample, chunk_size=chunk_size,
                     chunk_times=times, computed=computed, n_devices=nd, gradients=gradients)
+    res["summary"]["chunks_recomputed"] = recomputed  # file name -> why it was not kept
+    return res
