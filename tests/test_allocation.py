@@ -110,11 +110,26 @@ def test_limits_read_in_the_figures_unit():
     ("force_fight_peak_N p99 <= 15", "has no unit"),
     ("force_fight_peak_N p99 <= 15 MPa", "expected a force"),
     ("force_fight_peak_N p99 <= 0 kN", "a limit of zero"),
+    ("force_fight_peak_N p99 <= -15 kN", "is a magnitude (never negative)"),
+    ("surface_error_final_abs_deg p95 <= -1 deg", "is a magnitude"),
 ])
 def test_bad_limits_are_refused_in_one_line(text, message):
     with pytest.raises(al.AllocationError) as e:
         al.parse_limit(text)
     assert message in str(e.value) and "\n" not in str(e.value)
+
+
+def test_a_negative_limit_on_a_signed_figure_is_kept():
+    assert al.parse_limit("pressure_min_Pa p1 >= -50 kPa").value == pytest.approx(-5e4)
+
+
+def test_sample_counts_no_machine_can_hold_are_refused_before_anything_runs(tmp_path, capsys):
+    out = tmp_path / "out"
+    for argv in (["--n", "1000000000000"], ["--n", "100", "--verify", "1000000000000"]):
+        assert main(["allocate", "--limit", "force_fight_peak_N p99 <= 15 kN", *argv, "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "would need about" in err[0] and "samples fit" in err[0], err
+    assert not out.exists()
 
 
 # --- the tolerance file's allocation keys --------------------------------------------------------

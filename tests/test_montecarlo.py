@@ -104,6 +104,8 @@ def test_default_tolerances_read_and_each_is_justified():
      "correlation[0].coefficient"),
     (lambda t: t.replace('method = "lhs"', 'method = "halton"'), "sampling.method"),
     (lambda t: t.replace("seed = 7", "sead = 7"), "sampling.sead: unknown key"),
+    (lambda t: t.replace("seed = 7", "seed = 18446744073709551616"), "sampling.seed: 18446744073709551616 is outside"),
+    (lambda t: t + '[scenario.sweep]\ncount = 1000000000000\n', "scenario.sweep.count: 1000000000000 frequencies"),
     (lambda t: t + "[[tolerance]]\npath = \"actuator_2.lvdt.offset\"\ndistribution = \"normal\"\nsigma = \"1 um\"\n",
      "already has a tolerance"),
 ])
@@ -112,6 +114,20 @@ def test_tolerance_errors_are_one_line_naming_file_and_key(edit, message):
         spec_of(edit(TEST_TOML))
     text = str(e.value)
     assert text.startswith("<test>: ") and message in text and "\n" not in text
+
+
+def test_a_sample_count_beyond_the_machine_is_refused_before_anything_runs(tmp_path, capsys):
+    from fcsjax.cli import main
+    from fcsjax.cli.montecarlo import BYTES_PER_SAMPLE, check_sample_count
+
+    out = tmp_path / "mc"
+    assert main(["montecarlo", "--n", "1000000000000", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("fcsjax: error: --n 1000000000000: ") and "samples fit" in err[0]
+    assert not out.exists()
+    check_sample_count(1000, memory=2 * 1000 * BYTES_PER_SAMPLE)  # exactly what fits
+    with pytest.raises(mc.MonteCarloError, match="at most 1000 samples fit"):
+        check_sample_count(1001, memory=2 * 1000 * BYTES_PER_SAMPLE)
 
 
 def test_missing_file_and_not_positive_definite(tmp_path):

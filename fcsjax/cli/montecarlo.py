@@ -108,6 +108,28 @@ def _launch(args) -> int:
                               + (f": {lines[-1]}" if lines else ""))
 
 
+BYTES_PER_SAMPLE = 64 * 1024
+"""What one sample of a run holds in memory, generously: its drawn values, its row of the table (about
+40 figures), its gradient and sweep amplitudes, and its share of the merged chunks and the plots."""
+
+
+def check_sample_count(n: int, memory: int | None = None, what: str = "--n") -> None:
+    """Refuse (one line, before anything is drawn or compiled) a sample count whose results cannot fit
+    in half this machine's memory (``memory`` bytes, default the physical memory)."""
+    import os
+
+    if memory is None:
+        try:
+            memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+        except (ValueError, OSError, AttributeError):  # no sysconf: nothing to check against
+            return
+    fits = memory // 2 // BYTES_PER_SAMPLE
+    if n > fits:
+        raise MonteCarloError(f"{what} {n}: its results would need about {n * BYTES_PER_SAMPLE / 2 ** 30:.3g} GiB, "
+                              f"more than half of this machine's {memory / 2 ** 30:.3g} GiB: at most {fits} samples "
+                              "fit (run several seeds into separate folders for more)")
+
+
 def run(args) -> int:
     """``fcsjax montecarlo``: returns the exit status (errors raise ValueError / OSError / RuntimeError)."""
     if args.print_default:
@@ -117,6 +139,7 @@ def run(args) -> int:
         raise MonteCarloError("montecarlo: --n and --out are required")
     if args.n < 1:
         raise MonteCarloError(f"--n {args.n}: at least one sample")
+    check_sample_count(args.n)
     if args.processes is not None and args.processes < 1:
         raise MonteCarloError(f"--processes {args.processes}: at least one process")
     if args.worker:

@@ -57,6 +57,10 @@ from fcsjax.montecarlo.spec import Spec, loads
 from fcsjax.physics import params as params_tree
 from fcsjax.physics import units
 
+MAGNITUDES = ("force_fight_peak_N", "force_fight_rms_N", "force_fight_initial_abs_N", "force_fight_final_abs_N",
+              "lug_1_peak_N", "lug_2_peak_N", "lug_load_peak_N", "surface_error_peak_deg", "surface_error_final_abs_deg")
+"""The figures that are magnitudes (peaks, rms, absolute values): none can be kept below a negative limit."""
+
 FIGURES = {
     "force_fight_peak_N": ("force_fight_peak_N", False, "N"),
     "force_fight_rms_N": ("force_fight_rms_N", False, "N"),
@@ -152,6 +156,9 @@ def parse_limit(text: str) -> Limit:
         value = math.degrees(value)
     if value == 0.0:
         raise AllocationError(f"--limit {text!r}: a limit of zero (the relative tolerances need a nonzero one)")
+    if figure in MAGNITUDES and value < 0.0 and bound == "<=":
+        raise AllocationError(f"--limit {text!r}: {figure} is a magnitude (never negative): no widths can keep "
+                              "it below a negative value")
     return Limit(figure=figure, percentile=p, bound=bound, value=value, text=str(text).strip())
 
 

@@ -24,6 +24,7 @@ DEFAULT_SOURCE = "<default tolerances>"
 DISTRIBUTIONS = ("normal", "uniform", "truncnormal", "lognormal")
 METHODS = ("random", "lhs", "sobol")
 SCENARIOS = ("step", "sine", "sweep")
+MAX_SWEEP_POINTS = 1000  # frequencies of a sweep scenario, at most
 T_STEP = 0.1  # s, as fcsjax.paper.T_STEP
 DEFAULT_TOLERANCES_TOML = """\
 # fcsjax montecarlo: the built-in tolerance set, typical manufacturing and rigging spreads of two
@@ -426,6 +427,9 @@ def _scenarios(r: _Reader, table: dict) -> dict:
         for key, (default, si) in keys.items():
             if key == "count":
                 vals[key] = int(r.count(t, key, where, default, positive=True, integer=True))
+                if vals[key] > MAX_SWEEP_POINTS:
+                    r.fail(f"{where}.{key}", f"{vals[key]} frequencies: at most {MAX_SWEEP_POINTS} (each is a "
+                                             "sine run per sample)")
             elif key == "load":
                 vals[key] = float(r.count(t, key, where, default))
             else:
@@ -470,8 +474,8 @@ def loads(text: str, source: str = DEFAULT_SOURCE, base_dir: Path | None = None)
     if method not in METHODS:
         r.fail("sampling.method", f"{method!r}: choose from {', '.join(METHODS)}")
     seed = int(r.count(s, "seed", "sampling", 0, integer=True))
-    if seed < 0:
-        r.fail("sampling.seed", "must be >= 0")
+    if not 0 <= seed < 2 ** 64:
+        r.fail("sampling.seed", f"{seed} is outside 0 to 2^64 - 1 (a 64-bit seed)")
     tolerances: list[Tolerance] = []
     variables = _variables(r, doc.get("tolerance", []), nominal, tolerances)
     corr = _correlation(r, doc.get("correlation"), [v.name for v in variables])
