@@ -628,12 +628,18 @@ GLOBAL_BETTER = 0.5
 parameter makes, below which two minima fit the records equally well."""
 
 
-def scan_points(u, points: int) -> np.ndarray:
-    """Rows of ``u`` with one coordinate at a time moved to ``points`` places evenly spread over its
-    bounds (the midpoints of ``points`` equal parts of the logistic's range), parameter by parameter."""
-    u = np.asarray(u, dtype=float)
+def _scan_line(points: int) -> np.ndarray:
+    """The transformed coordinates of ``points`` places evenly spread over a parameter's bounds: the
+    midpoints of ``points`` equal parts of the logistic's range."""
     s = (np.arange(points) + 0.5) / points
-    line = np.log(s / (1.0 - s))
+    return np.log(s / (1.0 - s))
+
+
+def scan_points(u, points: int) -> np.ndarray:
+    """Rows of ``u`` with one coordinate at a time moved to each of :func:`_scan_line`'s ``points``
+    places, parameter by parameter."""
+    u = np.asarray(u, dtype=float)
+    line = _scan_line(points)
     rows = np.repeat(u[None, :], u.size * points, axis=0)
     for j in range(u.size):
         rows[j * points:(j + 1) * points, j] = line
@@ -647,8 +653,7 @@ def line_minima(costs, u, points: int) -> list:
     modulus's with the valve's area gradient) leaves its line minimum well above the minimum ``u``
     stands at: what counts is a separate dip along the line, which a descent from it then follows."""
     u = np.asarray(u, dtype=float)
-    s = (np.arange(points) + 0.5) / points
-    line = np.log(s / (1.0 - s))
+    line = _scan_line(points)
     found = []
     for j in range(u.size):
         c = np.asarray(costs[j * points:(j + 1) * points])
@@ -666,10 +671,12 @@ def global_step(residuals, u, at_u, everything, *, state: FitState, stop, log, p
     """From the minimum ``u`` (its ``(r, ok, jac)`` in ``at_u``) of a descent that stopped with
     ``first``: scan each fitted parameter across its bounds with the others held (:func:`scan_points`,
     residuals only, at the loosened tolerances of the descent's first iterations), descend again by
-    Levenberg-Marquardt from the lowest scan points of up to :data:`GLOBAL_REFINE` parameters, and go on
-    from the first minimum lower by more than :data:`GLOBAL_BETTER`; at most :data:`GLOBAL_ROUNDS`
-    rounds, ending at a round that finds no lower minimum, or (unless ``exhaustive``) at a lower minimum
-    whose residuals pass the noise test (:func:`noise_test`).
+    Levenberg-Marquardt from the lowest of the lines' other minima (:func:`line_minima`, up to
+    :data:`GLOBAL_REFINE` of them), and go on from the first minimum lower by more than
+    :data:`GLOBAL_BETTER`; at most :data:`GLOBAL_ROUNDS` rounds, ending at a round that finds no lower
+    minimum, or (unless ``exhaustive``) at a lower minimum whose residuals pass the noise test
+    (:func:`noise_test`). A descent that spends its ``max_iterations`` at a lower cost than the
+    minimum's ends the step there, its stop the budget's (the fit's status then says so).
 
     Returns ``(u, stop, searched)``: the lowest minimum, why its descent ended, and a summary
     (``evaluations``, ``refinements``, ``rounds``, ``improved``, ``first_cost``, ``minima``: each
@@ -711,16 +718,14 @@ def global_step(residuals, u, at_u, everything, *, state: FitState, stop, log, p
                 v, hist, why, _ = levenberg_marquardt(value_jac, jnp.asarray(rows[k]), max_iterations, rtol, gtol, None,
                                                       state=inner, stop=stop, coarse_factor=coarse_factor)
                 searched["refinements"] += 1
-                cost = hist[-1] if hist else math.inf
-                if inner.u is not None and inner.r is not None:
-                    cost = 0.5 * float(inner.r @ inner.r) if inner.ok else math.inf
+                cost = 0.5 * float(inner.r @ inner.r) if inner.u is not None and inner.ok else math.inf
                 searched["minima"].append(dict(start=x_of(rows[k]), estimate=x_of(v), cost=cost,
                                                iterations=len(hist), stopped=why.message))
                 say(f"global step: from {everything[j].name} = {float(everything[j].to_x(rows[k][j])):.4g} (scan cost "
                     f"{costs[k]:.4g}): a minimum at cost {cost:.4g} after {len(hist)} iterations")
                 if why.kind == INTERRUPTED:
                     raise KeyboardInterrupt
-                if why.kind == STATIONARY and cost < value - GLOBAL_BETTER and inner.u is not None:
+                if why.kind in (STATIONARY, BUDGET) and cost < value - GLOBAL_BETTER:
                     lower = (v, why, inner, hist, cost)
                     break
             if lower is None:
@@ -729,6 +734,8 @@ def global_step(residuals, u, at_u, everything, *, state: FitState, stop, log, p
             state.reached(inner.u, inner.r, inner.ok, inner.jac)
             state.history.extend(hist)
             searched["improved"] = True
+            if stopped.kind == BUDGET:
+                break  # lower, but not yet a minimum: the status says the budget ran out
             if not exhaustive and noise_test(inner.r, len(everything))["consistent"]:
                 break  # a minimum the data support: no further round needed
     except KeyboardInterrupt:
