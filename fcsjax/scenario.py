@@ -151,6 +151,23 @@ _KINDS = {
 }
 
 
+LIMITS = {"current": 1.0}
+"""The largest magnitude (SI) an input of a kind may take: 1 A of valve current, 100 times the rated
+current of the largest flight servovalves (a larger value is a typo or a unit slip, and would only
+run the solver to its step budget)."""
+
+MAX_SUM_DEPTH = 16  # sums within sums, at most
+
+
+def _signal_value(r: _toml.Reader, key: str, raw, kind: str) -> float:
+    """A value of a signal of ``kind`` (its unit required), within :data:`LIMITS`."""
+    v = r.quantity(key, raw, *_KINDS[kind])
+    if kind in LIMITS and not abs(v) <= LIMITS[kind]:
+        raise r.error(key, f"{raw!r} is beyond any servovalve's range (at most {LIMITS[kind]:g} {_KINDS[kind][0]} "
+                           "in magnitude)")
+    return v
+
+
 class _Reader(_toml.Reader):
     def __init__(self, source: str, base_dir: Path | None):
         super().__init__(source, ScenarioError)
@@ -206,7 +223,7 @@ def read_signal(r: _toml.Reader, key: str, raw, kind: str, base_dir: str | Path 
     :class:`fcsjax.files.toml.Reader` works; every problem is its ``error``, one line naming ``key``."""
     if kind not in _KINDS:
         raise ValueError(f"unknown signal kind {kind!r} (one of {', '.join(_KINDS)})")
-    q = lambda k, v, kd: r.quantity(k, v, *_KINDS[kd])  # noqa: E731
+    q = lambda k, v, kd: _signal_value(r, k, v, kd)  # noqa: E731
     if isinstance(raw, str):  # shorthand for a constant
         return Constant(q(key, raw, kind))
     if not isinstance(raw, dict):
@@ -248,7 +265,7 @@ def _sequence(r: _toml.Reader, key: str, raw, kind: str) -> Sequence:
     r.table(key, raw, ("type", "initial", "steps"), ("steps",))
     skey = _join(key, "steps")
     entries = _tables(r, skey, raw["steps"], "steps such as {time = '0.1 s', value = '2 mA'}")
-    initial = r.quantity(_join(key, "initial"), raw["initial"], *_KINDS[kind]) if "initial" in raw else 0.0
+    initial = _signal_value(r, _join(key, "initial"), raw["initial"], kind) if "initial" in raw else 0.0
     times, values, ramps = [], [], []
     for i, e in enumerate(entries):
         ekey = f"{skey}[{i + 1}]"
@@ -261,7 +278,7 @@ def _sequence(r: _toml.Reader, key: str, raw, kind: str) -> Sequence:
         if ramp < 0:
             raise r.error(_join(ekey, "ramp"), f"{e['ramp']!r}: must not be negative")
         times.append(t)
-        values.append(r.quantity(_join(ekey, "value"), e["value"], *_KINDS[kind]))
+        values.append(_signal_value(r, _join(ekey, "value"), e["value"], kind))
         ramps.append(ramp)
     for i in range(len(times) - 1):
         if times[i] + ramps[i] - times[i + 1] > 1e-12 * max(1.0, abs(times[i + 1])):
@@ -272,6 +289,8 @@ def _sequence(r: _toml.Reader, key: str, raw, kind: str) -> Sequence:
 
 def _sum(r: _toml.Reader, key: str, raw, kind: str, base_dir) -> Sum:
     r.table(key, raw, ("type", "terms"), ("terms",))
+    if key.count(".terms[") >= MAX_SUM_DEPTH:
+        raise r.error(key, f"a sum nested more than {MAX_SUM_DEPTH} deep: write its terms into one sum")
     tkey = _join(key, "terms")
     terms = _tables(r, tkey, raw["terms"], "signal tables")
     return Sum(tuple(read_signal(r, f"{tkey}[{i + 1}]", t, kind, base_dir) for i, t in enumerate(terms)))
@@ -600,7 +619,7 @@ def from_table(table: dict, source: str = "<scenario>", base_dir: str | Path | N
 def loads(text: str, source: str = "<scenario>", base_dir: str | Path | None = None) -> Scenario:
     """A scenario from TOML text."""
     try:
-        table = tomllib.loads(text)
+        table = _toml.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError(f"{source}: malformed TOML: {' '.join(str(e).split())}") from None
     return from_table(table, source, base_dir)

@@ -153,7 +153,7 @@ def load_space(path: str | Path) -> Space:
     path = Path(path)
     text = _toml.read_text(path, DesignError, "a design-space file")
     try:
-        table = tomllib.loads(text)
+        table = _toml.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise DesignError(f"{path}: malformed TOML: {' '.join(str(e).split())}") from None
     return space_from_table(table, str(path), path.parent)
@@ -256,6 +256,12 @@ def space_from_table(table: dict, source: str = "<design space>", base_dir=None)
             raise r.error(f"design.limits.{k}", f"{lim[k]!r}: must be positive")
     if "pressure_min" in values and "pressure_max" in values and not values["pressure_min"] < values["pressure_max"]:
         raise r.error("design.limits", "pressure_min must be below pressure_max")
+    supply = float(sc.params.actuator.supply.pressure)
+    if values.get("pressure_min", -math.inf) >= supply:
+        raise r.error("design.limits.pressure_min", f"{lim['pressure_min']!r} is not below the supply's "
+                                                    f"{supply / 1e6:.4g} MPa: no chamber can stay above it")
+    if values.get("pressure_max", math.inf) <= 0:
+        raise r.error("design.limits.pressure_max", f"{lim['pressure_max']!r}: must be above zero (gauge)")
     limits = Limits(current=current, **values)
 
     criterion_name = r.string("design.criterion", d.get("criterion", "D"), CRITERIA)
@@ -289,7 +295,10 @@ def tone_grid(f0: float, f1: float, tones: int, spacing: str, length: float) -> 
     duplicates dropped)."""
     freqs = np.geomspace(f0, f1, tones) if spacing == "log" else np.linspace(f0, f1, tones)
     df = 1.0 / length
-    k = np.unique(np.clip(np.rint(freqs / df), math.ceil(f0 / df - 1e-9), math.floor(f1 / df + 1e-9)))
+    lo, hi = math.ceil(f0 / df - 1e-9), math.floor(f1 / df + 1e-9)
+    if lo > hi:  # no whole period in the band (np.clip would put every tone at hi, below f0)
+        return np.zeros(0)
+    k = np.unique(np.clip(np.rint(freqs / df), lo, hi))
     return k[k >= 1] * df
 
 

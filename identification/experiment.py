@@ -267,7 +267,7 @@ def load_rig_params(path) -> RigParams:
     """Single-actuator rig parameters from a TOML file (e.g. ``fitted_parameters.toml`` of a rig fit)."""
     path = Path(path)
     try:
-        table = tomllib.loads(path.read_text(encoding="utf-8"))
+        table = _toml.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ExperimentParameterError(f"{path}: no such file") from None
     except tomllib.TOMLDecodeError as e:
@@ -528,7 +528,7 @@ def from_table(table: dict, source: str = "<experiments>", base_dir: str | Path 
 def loads(text: str, source: str = "<experiments>", base_dir: str | Path = ".") -> Setup:
     """A :class:`Setup` from TOML text."""
     try:
-        table = tomllib.loads(text)
+        table = _toml.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ExperimentError(f"{source}: malformed TOML: {' '.join(str(e).split())}") from None
     return from_table(table, source, base_dir)

@@ -337,6 +337,8 @@ BAD = [
     ('budget = 3', "", r"design.budget: unknown key"),
     ("refine_iterations = -1", "", r"design.refine_iterations: expected a non-negative integer"),
     ('criterion = "MVV"', "", r"design.criterion: 'MVV' is not one of D, A, E, MV"),
+    ("", 'pressure_min = "250 bar"', r"design.limits.pressure_min: '250 bar' is not below the supply's 20.68 MPa"),
+    ("", 'pressure_max = "-1 bar"', r"design.limits.pressure_max: '-1 bar': must be above zero"),
 ]
 
 
@@ -358,6 +360,8 @@ BAD_FILES = [
     (_edit('"actuator.fluid.bulk_modulus"', '"actuator.fluid.bulk_modulos"'), r'design.identify."actuator.fluid.bulk_modulos"'),
     (_edit('f1 = "200 Hz"', 'f1 = "600 Hz"'), r"design.input.f1: 600 Hz is above the record's Nyquist frequency 500 Hz"),
     (_edit('f1 = "200 Hz"', 'f1 = "5 Hz"'), r"design.input: need 0 < f0 < f1"),
+    # 0.18 s after the start: whole periods at multiples of 5.56 Hz, none between 6 and 10 Hz
+    (_edit('f0 = "10 Hz"\nf1 = "200 Hz"', 'f0 = "6 Hz"\nf1 = "10 Hz"'), r"design.input: no whole number of periods"),
     (_edit('tones = 12', 'tones = 500'), r"design.input.tones: 500: at most 200"),
     (_edit('start = "20 ms"\n\n[design.limits]', 'start = "2 s"\n\n[design.limits]'), r"design.input.start: 2 s is outside"),
     (_edit('current = "1.5 mA"', ''), r"design.limits.current: missing"),

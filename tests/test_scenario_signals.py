@@ -208,6 +208,13 @@ INLINE = 'times = [0, 1]\ntime_unit = "s"\nvalues = [0, 1]\nunit = "mA"\n'
     ('[inputs.current_1]\ntype = "table"\ncolumns = "x"\n', r"inputs.current_1.columns: unknown key"),
     ('[inputs.current_1]\ntype = "sequence"\nsteps = [{time = "0.1 s", value = "1 mA"}]\nramp = "1 s"\n',
      r"inputs.current_1.ramp: unknown key \(allowed here: type, initial, steps\)"),
+    ('[inputs.current_1]\ntype = "step"\ntime = "0.1 s"\nafter = "1e300 mA"\n',
+     r"inputs.current_1.after: '1e300 mA' is beyond any servovalve's range \(at most 1 A in magnitude\)"),
+    (SEQUENCE.format(steps='{time = "0.1 s", value = "-2 A"}'), r"inputs.current_1.steps\[1\].value: '-2 A' is beyond"),
+    ('[inputs]\ncurrent_1 = "5 A"\n', r"inputs.current_1: '5 A' is beyond any servovalve's range"),
+    ('[inputs.current_1]\ntype = "sum"\nterms = [' + '{type = "sum", terms = [' * 20
+     + '{type = "step", time = "0.1 s", after = "1 mA"}' + "]}" * 20 + "]\n",
+     r"inputs.current_1(.terms\[1\]){16}: a sum nested more than 16 deep"),
     ('[inputs]\ncurrent_1 = ["1 mA"]\n',
      r"inputs.current_1: expected a signal table \(type = constant \| step \| sine \| chirp \| multisine \| "
      r"sequence \| sum \| table\) or a value such as '1 mA'"),
@@ -261,3 +268,12 @@ value = "-1 mA"
     xp = outputs["xp_1"]
     out_, back = xp[i[29]] - xp[i[10]], xp[i[50]] - xp[i[31]]
     assert abs(out_) > 1e-5 and out_ * back < 0  # the ram follows the programme: out, then back
+
+
+def test_a_file_nested_past_the_recursion_limit_is_malformed_toml(tmp_path):
+    """A sum nested 400 deep: Python's TOML reader runs out of recursion before any key is read; the
+    error is the file's one line, not 'maximum recursion depth exceeded'."""
+    deep = ('[inputs.current_1]\ntype = "sum"\nterms = [' + '{type = "sum", terms = [' * 400
+            + '{type = "step", time = "0.1 s", after = "1 mA"}' + "]}" * 400 + "]\n")
+    with pytest.raises(scenario.ScenarioError, match=r"^s.toml: malformed TOML: nested too deep$"):
+        load(deep, base_dir=tmp_path)

@@ -21,6 +21,7 @@ import tomllib
 from pathlib import Path
 
 from fcsjax.files import output
+from fcsjax.files import toml as _toml_files
 from fcsjax.files.toml import read_text
 from fcsjax.physics import units
 from fcsjax.physics.params import ParameterError, Params, check_value, field_meta, leaves_with_meta, replace, validate
@@ -79,7 +80,7 @@ def load(path: str | Path, base: Params | None = None) -> Params:
     path = Path(path)
     text = read_text(path, ParameterError, "a parameter file")
     try:
-        table = tomllib.loads(text)
+        table = _toml_files.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ParameterError(f"{path}: malformed TOML: {e}") from None
     return from_dict(table, base, source=str(path))

@@ -14,6 +14,18 @@ from fcsjax.physics import units
 describe = units.describe_toml
 
 
+def loads(text: str) -> dict:
+    """``tomllib.loads``, with a document nested past Python's recursion limit (tables or arrays
+    hundreds deep) refused as malformed TOML (``tomllib.TOMLDecodeError``) like any other, instead of
+    a RecursionError that names no file."""
+    import tomllib
+
+    try:
+        return tomllib.loads(text)
+    except RecursionError:
+        raise tomllib.TOMLDecodeError("nested too deep") from None
+
+
 def join(prefix: str, key: str) -> str:
     """``prefix.key`` (``key`` alone at the top level)."""
     return f"{prefix}.{key}" if prefix else key

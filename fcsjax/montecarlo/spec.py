@@ -455,7 +455,7 @@ def loads(text: str, source: str = DEFAULT_SOURCE, base_dir: Path | None = None)
     """A tolerance file's text read into a :class:`Spec` (raises ToleranceError, one line)."""
     r = _Reader(source)
     try:
-        doc = tomllib.loads(text)
+        doc = toml_files.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ToleranceError(f"{source}: malformed TOML: {e}") from None
     r.table("", doc, ("parameters", "sampling", "tolerance", "correlation", "scenario", "fatigue"))
