@@ -6,11 +6,14 @@ from __future__ import annotations
 
 import argparse
 import sys
+import threading
 
+from fcsjax.cli.common import exit_now, in_worker
 from fcsjax.files.cache import cacheable_error_checks, enable_compilation_cache
 from fcsjax.files.output import check_output_folder
 from fcsjax.montecarlo import (DEFAULT_CHUNK, DEFAULT_TOLERANCES_TOML, SCENARIOS, MonteCarloError, load_tolerances,
                                run_montecarlo, write_results)
+from fcsjax.montecarlo.run import progress_bar
 
 
 def add_parser(sub, common) -> None:
@@ -162,9 +165,25 @@ def run(args) -> int:
     # The runtime checks traced as NaN-returning conds (a tripped one flags its sample as non-finite
     # instead of raising), so that the programs go to the compilation cache: a resumed or repeated run
     # of the same structure starts at once instead of compiling again.
+    stop = threading.Event()
+
+    def progress(*state):
+        progress_bar(*state)
+        if stop.is_set():  # Ctrl-C: the finished chunks are on disk, the next is not started
+            raise KeyboardInterrupt
+
+    # In a worker thread, so that Ctrl-C (or SIGTERM) is seen at once even inside a compile; the
+    # finished chunks stay in DIR/chunks and a later run of the same command resumes from them.
     with cacheable_error_checks():
-        res = run_montecarlo(spec, args.n, args.scenario, out, chunk_size=args.chunk_size,
-                             gradients=not args.no_gradients, restart=args.restart)
+        try:
+            res = in_worker(lambda: run_montecarlo(spec, args.n, args.scenario, out, chunk_size=args.chunk_size,
+                                                   gradients=not args.no_gradients, restart=args.restart,
+                                                   progress=progress), stop)
+        except KeyboardInterrupt:
+            print(f"fcsjax: montecarlo: interrupted; the finished chunks are kept in {out}/chunks (the same command "
+                  "resumes from them)", file=sys.stderr)
+            print("fcsjax: interrupted", file=sys.stderr)
+            return exit_now(130) if in_worker.abandoned else 130
     if jax.process_index() == 0:
         names = write_results(res, out)
     else:  # pragma: no cover

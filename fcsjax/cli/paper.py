@@ -4,9 +4,11 @@ case, written as ``DIR/metrics.json``, ``DIR/report.md`` and the figures."""
 
 from __future__ import annotations
 
+import sys
+import threading
 import time
 
-from fcsjax.cli.common import PROG
+from fcsjax.cli.common import PROG, exit_now, in_worker
 from fcsjax.files.cache import cacheable_error_checks, enable_compilation_cache
 from fcsjax.files.output import check_output_folder
 from fcsjax.files.parameters import load
@@ -32,8 +34,17 @@ def run(args) -> int:
 
     enable_compilation_cache()
     t0 = time.perf_counter()
+    # In a worker thread, so that Ctrl-C (or SIGTERM) is seen at once even inside a compile; the outputs
+    # are written together at the end, so an interrupted run leaves none.
     with cacheable_error_checks():
-        results = job.run(out, params=params, quick=args.quick, progress=lambda m: print(f"{PROG}: {m}", flush=True))
+        try:
+            results = in_worker(lambda: job.run(out, params=params, quick=args.quick,
+                                                progress=lambda m: print(f"{PROG}: {m}", flush=True)),
+                                threading.Event())
+        except KeyboardInterrupt:
+            print(f"{PROG}: paper: interrupted; nothing written", file=sys.stderr)
+            print(f"{PROG}: interrupted", file=sys.stderr)
+            return exit_now(130) if in_worker.abandoned else 130
     m = results["metrics"]
     print(f"{PROG}: {m['acceptance_passed']} of {m['acceptance_total']} paper figures within tolerance; "
           f"GM {m['gain_margin_db']:.2f} dB, PM {m['phase_margin_deg']:.1f} deg, bandwidth {m['bandwidth_hz']:.2f} Hz")
