@@ -237,7 +237,7 @@ def load_fleet(path) -> Fleet:
     text = toml_files.read_text(path, FleetError, "a fleet file")
     r = toml_files.Reader(str(path), FleetError)
     try:
-        doc = tomllib.loads(text)
+        doc = toml_files.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise FleetError(f"{path}: malformed TOML: {' '.join(str(e).split())}") from None
     r.table("", doc, ("fleet", "population", "unit"), ("population", "unit"))
