@@ -490,6 +490,33 @@ def plot_fleet(path, res: FleetResult) -> None:
     fig.savefig(path, format="png", dpi=100)
 
 
+def units_json(fleet: Fleet, finished: dict) -> dict:
+    """``units.json`` of an interrupted fleet fit: each finished unit's (``finished``: index -> its
+    :class:`identification.fit.FitResult`) verdict and estimates with their standard errors, SI."""
+    from fcsjax.files import output
+
+    units = {}
+    for i, res in sorted(finished.items()):
+        unit = fleet.units[i]
+        units[unit.serial] = dict(
+            experiments=unit.path, status=res.status, reason=res.reason, converged=res.converged,
+            iterations=res.iterations, cost_final=res.cost_final,
+            parameters={n: dict(estimate=x, std_error=se, unit=u) for n, x, se, u in
+                        zip(unit.setup.names(), res.estimates, res.std_errors, unit.setup.units())})
+    return output.jsonable(dict(source=fleet.source, interrupted=True, n_units=len(fleet.units),
+                                n_finished=len(finished), units=units,
+                                note="the fleet fit was interrupted: no population; these units' own fits"))
+
+
+def write_units(out, fleet: Fleet, finished: dict) -> list[str]:
+    """``units.json`` (:func:`units_json`) alone, for a fleet fit interrupted after some units."""
+    from fcsjax.files import output
+
+    with output.output_folder(out) as tmp:
+        output.write_json(tmp / "units.json", units_json(fleet, finished))
+    return ["units.json"]
+
+
 def write_fleet_outputs(out, res: FleetResult) -> list[str]:
     """``fleet.json``, ``population.toml``, ``population_parameters.toml`` and ``fleet.png``, together."""
     from fcsjax.files import output

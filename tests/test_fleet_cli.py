@@ -183,3 +183,34 @@ def test_the_example_fleet_end_to_end(tmp_path, capsys, monkeypatch):
         capsys.readouterr().err
     summary = json.loads((mc / "summary.json").read_text())
     assert summary["n"] == 2 and summary["failed"] == 0
+
+
+def test_ctrl_c_writes_the_finished_units_and_exits_130(capsys, fleet_dir, monkeypatch):
+    """Ctrl-C while the third unit is fitted: exit 130, units.json with the two finished units' fits,
+    no population files."""
+    import _thread
+    import threading
+
+    import identification.fit
+
+    quick, calls, busy = _stand_in(0.01), [], threading.Event()
+
+    def fit(experiments, shared, **kw):
+        calls.append(1)
+        if len(calls) == 3:  # the third unit: a fit that ends only when told to stop
+            busy.set()
+            kw["stop"].wait(30)
+            raise KeyboardInterrupt
+        return quick(experiments, shared, **kw)
+
+    stand_in(monkeypatch, identification.fit, "fit", fit)
+    threading.Thread(target=lambda: (busy.wait(30), _thread.interrupt_main()), daemon=True).start()
+    out = fleet_dir / "out"
+    assert main(["fit-fleet", str(fleet_dir / "fleet.toml"), "--out", str(out)]) == 130
+    err = capsys.readouterr().err
+    assert "interrupted after 2 of 8 units" in err and err.endswith("interrupted\n")
+    assert sorted(p.name for p in out.iterdir()) == ["units.json"]
+    doc = json.loads((out / "units.json").read_text())
+    assert doc["interrupted"] and doc["n_finished"] == 2 and sorted(doc["units"]) == ["SN0001", "SN0002"]
+    bm = doc["units"]["SN0001"]["parameters"]["actuator.fluid.bulk_modulus"]
+    assert bm["unit"] == "Pa" and bm["estimate"] > 0 and bm["std_error"] > 0

@@ -44,7 +44,10 @@ def run(args) -> int:
     enable_compilation_cache()
     n = len(fleet.units)
 
+    finished = {}
+
     def unit_done(i, res):
+        finished[i] = res
         u = fleet.units[i]
         print(f"{PROG}: fit-fleet: unit {i + 1}/{n} {u.serial}: {res.status} after {res.iterations} iterations, cost "
               f"{res.cost_final:.4g}, residual variance {res.residual_variance:.3g}, {res.wall_s:.1f} s", flush=True)
@@ -61,7 +64,14 @@ def run(args) -> int:
         try:
             res = in_worker(lambda: fleets.fit_fleet(fleet, unit_done=unit_done, stop=stop, log=log), stop)
         except KeyboardInterrupt:
-            print(f"{PROG}: fit-fleet: interrupted; nothing written", file=sys.stderr)
+            done = dict(finished)  # the units finished before the signal (the worker may still add one)
+            if done:
+                names = fleets.write_units(out, fleet, done)
+                print(f"{PROG}: fit-fleet: interrupted after {len(done)} of {n} units: their fits written to "
+                      f"{out}/{', '.join(names)} (no population)", file=sys.stderr)
+            else:
+                print(f"{PROG}: fit-fleet: interrupted before the first unit finished; nothing written",
+                      file=sys.stderr)
             print(f"{PROG}: interrupted", file=sys.stderr)
             return exit_now(130) if in_worker.abandoned else 130
     for serial, why in res.excluded.items():
