@@ -837,15 +837,15 @@ def _signalled(folder, sig, when, out):
     so far (or at once where ``when`` is a number of seconds); its exit status, the seconds from the
     signal to the exit, and its output."""
     import os
-    import signal
     import subprocess
     import threading
     import time
 
+    from test_interrupts import fcsjax_argv
+
     env = dict(os.environ, FCSJAX_CACHE_DIR="")
-    p = subprocess.Popen([sys.executable, "-m", "fcsjax", "fit", str(folder / "exp.toml"), "--out", str(out)],
-                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
-                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    p = subprocess.Popen(fcsjax_argv(["fit", str(folder / "exp.toml"), "--out", str(out)]),
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
     lines, seen = [], threading.Event()
 
     def read():

@@ -31,13 +31,22 @@ COMMANDS = {
 AFTER_S = {"paper": 8.0, "montecarlo": 12.0, "fit-fleet": 6.0, "design-test": 8.0, "allocate": 10.0}
 
 
+def fcsjax_argv(args) -> list[str]:
+    """``python -m fcsjax ARGS`` with Python's own Ctrl-C handler installed first: a process started
+    from a shell's background job inherits SIGINT ignored, and Python then keeps it ignored. (Set in
+    the child's Python, not by a preexec_fn, which runs between fork and exec of this multithreaded
+    process.)"""
+    boot = ("import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+            "sys.argv = ['fcsjax', *sys.argv[1:]]; runpy.run_module('fcsjax', run_name='__main__')")
+    return [sys.executable, "-c", boot, *args]
+
+
 def signalled(argv, out: Path, sig=signal.SIGINT, after_s: float = 2.0):
     """``python -m fcsjax ARGV --out OUT`` sent ``sig`` ``after_s`` seconds after its first line of
     output: its exit status, the seconds from the signal to its exit, and what it printed."""
     env = dict(os.environ, FCSJAX_CACHE_DIR="")
-    p = subprocess.Popen([sys.executable, "-m", "fcsjax", *argv, "--out", str(out)], cwd=ROOT, env=env,
-                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    p = subprocess.Popen(fcsjax_argv([*argv, "--out", str(out)]), cwd=ROOT, env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines, first = [], threading.Event()
 
     def read():
