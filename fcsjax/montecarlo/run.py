@@ -35,21 +35,19 @@ def _fingerprint(spec: Spec, scenario: Scenario, n: int, chunk_size: int, gradie
     """What a run's chunks were made from: the tolerances (variables, correlation, sampling method and
     seed, the nominal tree, the fatigue curve), the scenario, ``n``, the chunk size, whether gradients
     were taken, and the code's version."""
-    from fcsjax import __version__
-
     nominal = [float(v) for _, v, _ in params_tree.leaves_with_meta(spec.nominal)]
     doc = dict(variables=[dataclasses.asdict(v) for v in spec.variables], correlation=spec.correlation.tolist(),
                method=spec.method, seed=spec.seed, scenario=dataclasses.asdict(scenario), n=n, chunk_size=chunk_size,
                gradients=gradients, nominal=nominal,
                curve=None if spec.curve is None else dataclasses.asdict(spec.curve), occurrences=spec.occurrences,
-               version=__version__)
+               version=_version())
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def _check_folder(chunk_dir: Path, fp: str, restart: bool) -> None:
     """Refuse (one line) a chunk folder that is not this run's: a manifest of another run, one that is
-    not a manifest, or chunks without a manifest (nothing tells whose they are); with ``restart``
-    discard it instead."""
+    not a manifest, or chunks without a manifest (nothing tells whose they are); with ``restart`` the
+    caller discards the folder instead."""
     if not chunk_dir.exists():
         return
     manifest = chunk_dir / "manifest.json"
@@ -65,11 +63,8 @@ def _check_folder(chunk_dir: Path, fp: str, restart: bool) -> None:
             why = "chunks of another run (other tolerances, seed, n, scenario, chunk size or fcsjax version)"
     elif any(chunk_dir.glob("chunk_*.npz")):
         why = "chunks without their manifest.json (nothing says which run made them)"
-    if why is None:
-        return
-    if not restart:
+    if why is not None and not restart:
         raise MonteCarloError(f"{chunk_dir}: {why}: pass --restart to discard them, or use another --out")
-    shutil.rmtree(chunk_dir)
 
 
 def _chunk_keys(gradients: bool) -> set:
