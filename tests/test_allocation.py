@@ -301,6 +301,51 @@ def test_a_held_tolerance_keeps_its_width_and_a_limit_it_alone_breaks_is_refused
         al.allocate(spec, "force_fight_initial_abs_N p99 <= 8 kN", n=2000, figure=fig, progress=quiet)
 
 
+class Counted:
+    """A figure that counts its forward runs (rows per call)."""
+
+    def __init__(self, figure):
+        self.figure, self.calls = figure, []
+
+    def values(self, x):
+        self.calls.append(len(x))
+        return self.figure.values(x)
+
+    def jacobian(self, x):
+        return self.figure.jacobian(x)
+
+
+class Offset(Linear):
+    """:class:`Linear` plus a constant: the nominal design alone gives ``c``."""
+
+    def __init__(self, spec, c):
+        super().__init__(spec, absolute=True)
+        self.c = c
+
+    def values(self, x):
+        f, ok = super().values(x)
+        return f + self.c, ok  # Linear.jacobian takes f from here and the gradient stays a's
+
+
+@pytest.mark.parametrize("held", [False, True])
+def test_a_limit_past_the_zero_width_figure_is_refused_before_the_search(held):
+    """A limit that the figure at zero width (the nominal design; with the held tolerances at theirs)
+    already breaks: refused after the first evaluation and one forward run at zero width (of one
+    sample where every tolerance is allocatable), naming the figure there, not searched."""
+    text = THREE.replace('sigma = "0.05 mm"\nwidth_max = "0.2 mm"', 'sigma = "0.05 mm"\nallocate = false') if held else THREE
+    spec = loads(text)
+    fig = Counted(Offset(spec, 10e3))
+    # held: the LVDT offset alone (0.05 mm sd x 9e7 N/m) adds about 11.6 kN at p99 to the 10 kN nominal
+    with pytest.raises(al.AllocationError, match=r"cannot be met: with every allocatable tolerance at zero width"
+                       r" \(the nominal design.*\), force_fight_initial_abs_N p99 is (10|2\d\.\d+) kN"):
+        al.allocate(spec, "force_fight_initial_abs_N p99 <= 9 kN", n=2000, figure=fig, progress=quiet)
+    assert fig.calls == [2000, 2000 if held else 1]
+    # within reach of the nominal (10 kN): searched, and met
+    fig = Counted(Offset(spec, 10e3))
+    a = al.allocate(spec, "force_fight_initial_abs_N p99 <= 25 kN", n=2000, figure=fig, progress=quiet)
+    assert abs(al.parse_limit("force_fight_initial_abs_N p99 <= 25 kN").excess(a.after.quantile)) <= al.FEASIBLE
+
+
 def test_the_search_stops_at_its_budget_with_the_best_ratios_found():
     spec = loads(THREE)
     a = al.allocate(spec, "force_fight_initial_abs_N p99 <= 5 kN", n=2000, figure=Linear(spec, absolute=True),

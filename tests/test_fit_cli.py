@@ -533,7 +533,7 @@ def test_ctrl_c_writes_the_best_point_and_exits_130_at_once(capsys, folder, monk
     assert main(["fit", str(toml), "--out", str(out)]) == 130
     assert time.monotonic() - t0 < 20
     err = capsys.readouterr().err
-    assert "interrupted after 1 iteration(s): the best parameters so far" in err and err.endswith("interrupted\n")
+    assert "interrupted after 1 iteration(s): writing the best parameters so far" in err and err.endswith("interrupted\n")
     rep = json.loads((out / "fit.json").read_text())
     assert rep["stopped"].startswith("interrupted") and rep["converged"] is False
     assert rep["parameters"]["actuator.fluid.bulk_modulus"]["estimate"] == pytest.approx(1e9)
@@ -835,7 +835,8 @@ load.stiffness = "2e6 N/m"
 def _signalled(folder, sig, when, out):
     """``python -m fcsjax fit`` in a subprocess, sent ``sig`` once ``when(lines)`` holds for its output
     so far (or at once where ``when`` is a number of seconds); its exit status, the seconds from the
-    signal to the exit, and its output."""
+    signal to its first line after it (the acknowledgement), the seconds from the signal to the exit,
+    and its output."""
     import os
     import subprocess
     import threading
@@ -846,11 +847,14 @@ def _signalled(folder, sig, when, out):
     env = dict(os.environ, FCSJAX_CACHE_DIR="")
     p = subprocess.Popen(fcsjax_argv(["fit", str(folder / "exp.toml"), "--out", str(out)]),
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
-    lines, seen = [], threading.Event()
+    lines, seen, sent = [], threading.Event(), []
+    acknowledged = []
 
     def read():
         for line in p.stdout:
             lines.append(line)
+            if sent and not acknowledged:
+                acknowledged.append(time.monotonic())
             if not isinstance(when, (int, float)) and when(lines):
                 seen.set()
 
@@ -861,27 +865,30 @@ def _signalled(folder, sig, when, out):
     else:
         assert seen.wait(240), "".join(lines)
     t0 = time.monotonic()
+    sent.append(t0)
     p.send_signal(sig)
     rc = p.wait(60)
     waited = time.monotonic() - t0
     reader.join(5)
-    return rc, waited, "".join(lines)
+    return rc, (acknowledged[0] - t0 if acknowledged else math.inf), waited, "".join(lines)
 
 
 def test_a_signal_at_any_moment_ends_the_fit_with_130_at_once(folder):
     """SIGINT during the compile and SIGTERM after the first iteration, to a real `fcsjax fit` in its
-    own process: exit 130 within 5 s each time, nothing written before the first evaluation, the best
-    point (status interrupted) after it. (A Ctrl-C during a compile once ended in SIGABRT: the worker
-    thread inside XLA was taken for finished, and the interpreter shut down under it.)"""
+    own process: the signal acknowledged within 5 s each time (the worker's grace is 2 s) and exit 130,
+    nothing written before the first evaluation, the best point (status interrupted) after it, the exit
+    within 30 s (the plots' writing takes seconds on a loaded 2-core machine: 5.7 s from the signal to
+    the exit on CI once). (A Ctrl-C during a compile once ended in SIGABRT: the worker thread inside
+    XLA was taken for finished, and the interpreter shut down under it.)"""
     import signal
 
     _write(folder, GOOD)
-    rc, waited, text = _signalled(folder, signal.SIGINT, 4.0, folder / "early")
-    assert rc == 130 and waited < 5, (rc, waited, text)
+    rc, ack, waited, text = _signalled(folder, signal.SIGINT, 4.0, folder / "early")
+    assert rc == 130 and ack < 5 and waited < 5, (rc, ack, waited, text)
     assert "interrupted" in text and not (folder / "early").exists()
-    rc, waited, text = _signalled(folder, signal.SIGTERM, lambda lines: any("iteration 0 cost" in ln for ln in lines),
-                                  folder / "late")
-    assert rc == 130 and waited < 5, (rc, waited, text)
+    rc, ack, waited, text = _signalled(folder, signal.SIGTERM,
+                                       lambda lines: any("iteration 0 cost" in ln for ln in lines), folder / "late")
+    assert rc == 130 and ack < 5 and waited < 30, (rc, ack, waited, text)
     rep = json.loads((folder / "late" / "fit.json").read_text())
     assert rep["status"] == "interrupted" and not rep["converged"]
     assert (folder / "late" / "fitted_parameters.toml").exists()

@@ -101,9 +101,10 @@ def _interrupted(out, setup, state, res=None) -> int:
     res = result_from_state(setup.experiments, setup.shared, state) if res is None else res
     if res is None:
         print(f"{PROG}: fit: interrupted before the first evaluation; nothing written", file=sys.stderr)
-    else:
+    else:  # said before the writing (plots take seconds), so that the key is acknowledged at once
+        print(f"{PROG}: fit: interrupted after {res.iterations} iteration(s): writing the best parameters so far "
+              f"(cost {res.cost_final:.4g})", file=sys.stderr, flush=True)
         _, written = write_fit_outputs(out, setup, res)
-        print(f"{PROG}: fit: interrupted after {res.iterations} iteration(s): the best parameters so far "
-              f"(cost {res.cost_final:.4g}) written to {out}/{', '.join(written)}", file=sys.stderr)
+        print(f"{PROG}: fit: wrote {out}/{', '.join(written)}", file=sys.stderr)
     print(f"{PROG}: interrupted", file=sys.stderr)
     return exit_now(130) if in_worker.abandoned else 130  # a solve still in flight: do not wait for it

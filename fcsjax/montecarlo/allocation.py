@@ -30,7 +30,9 @@ solution: the cost and its gradient are analytic, the constraint ``Q(r) <= L`` i
 gradient) by the Monte Carlo. The answer is SLSQP's point where it meets the limit to 0.1 %, else
 the cheapest ratios evaluated that do: never dearer than the common factor where that lies within the bounds. The common factor is
 computed first, by Newton's method in ``log c`` on ``Q(c r0) = L`` with all allocatable ratios one
-factor ``c``: the baseline the result is compared with, and SLSQP's start.
+factor ``c``: the baseline the result is compared with, and SLSQP's start. Where the file's widths
+break the limit, the figure with every allocatable width at zero (:func:`zero_width_quantile`) is run
+first, and a limit it breaks too is refused before any search.
 
 Verification. The allocated tolerance file is written, read back and run by :func:`run_montecarlo`
 with another seed; its percentile (the Monte Carlo's own, ``numpy.percentile``) is reported with a
@@ -364,6 +366,22 @@ def evaluate(spec: Spec, z: np.ndarray, ratios, figure, limit: Limit) -> Evaluat
     return e
 
 
+def zero_width_quantile(spec: Spec, z: np.ndarray, free: np.ndarray, figure, limit: Limit) -> float:
+    """The limit's percentile of ``figure`` with every allocatable tolerance at zero width and the held
+    ones at theirs: the best any allocation can do. Forward runs only; one sample (the nominal design)
+    where every tolerance is allocatable."""
+    x = sample_values(spec, z, np.where(free, 0.0, 1.0))
+    rows = x[:1] if free.all() else x
+    f, ok = figure.values(rows)
+    ok = ok & np.isfinite(f)
+    if not ok.any() or (not free.all() and ok.sum() < 10):
+        raise AllocationError(f"{limit.text}: the design with every allocatable tolerance at zero width did not "
+                              "solve")
+    if free.all():
+        return float(f[0])
+    return float(smooth_quantile(f[ok], limit.percentile / 100.0)[0])
+
+
 def allocate(spec: Spec, limit: Limit | str, *, n: int = 1000, scenario: str = "step", seed: int | None = None,
              figure=None, max_evaluations: int = 40, ftol: float = 1e-3, chunk_size: int | None = None,
              progress=_progress) -> Allocation:
@@ -414,6 +432,14 @@ def allocate(spec: Spec, limit: Limit | str, *, n: int = 1000, scenario: str = "
         return e
 
     before = at_ratios(np.ones(len(tols)))
+    if limit.excess(before.quantile) > FEASIBLE:
+        floor = zero_width_quantile(spec, z, free, figure, limit)
+        if limit.excess(floor) > FEASIBLE:  # no narrowing reaches the limit: refused before the search
+            held = " and the tolerances held at their widths (allocate = false)" if not free.all() else ""
+            raise AllocationError(
+                f"{limit.text}: cannot be met: with every allocatable tolerance at zero width (the nominal "
+                f"design{held}), {limit.figure} p{limit.percentile:g} is {format_value(floor, limit.unit)}, "
+                f"past the limit; no allocation narrows it further")
 
     # The common factor c (every allocatable ratio c, the others 1): Newton in log c on Q = L,
     # safeguarded by bisection inside the bracket found so far.
