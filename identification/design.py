@@ -83,6 +83,10 @@ PENALTY = 1e3  # weight of a limit's squared relative excess in the objective
 PRESSURE_CHANNELS = ("p_a_1", "p_b_1")
 
 
+class DesignStopped(Exception):
+    """Raised by :func:`design_test` once its ``stop`` is set, between stages (Ctrl-C)."""
+
+
 class DesignError(ValueError):
     """A bad design-space file or design request (one line, naming the file and key)."""
 
@@ -621,11 +625,12 @@ def _design_signal(a, ph, freqs, levels, step_times, start):
     return Sum(terms)
 
 
-def refine(space: Space, sigma: dict, a, ph, levels, weights=None, progress=None, stop=None):
+def refine(space: Space, sigma: dict, a, ph, levels, weights=None, progress=None, stop=None, on_best=None):
     """Stage 2: the amplitudes and phases of the ``space.refine_tones`` strongest tones of ``(a, ph)``
     and every step's level optimised on the nonlinear record, the criterion's gradient by forward mode
     over the solver's forward-mode Jacobian; the current's peak held at the limit. Returns
-    ``(a, ph, freqs, levels, history)`` of the kept tones."""
+    ``(a, ph, freqs, levels, history)`` of the kept tones; ``on_best(a, ph, freqs, levels, value)`` is
+    called with each better point as it is found (:class:`DesignState`)."""
     a, levels = np.asarray(a), np.asarray(levels)
     keep = np.sort(np.argsort(-a)[: space.refine_tones])
     keep = keep[a[keep] > 1e-3 * max(np.max(a, initial=0.0), np.max(np.abs(levels), initial=0.0))]
@@ -690,6 +695,10 @@ def refine(space: Space, sigma: dict, a, ph, levels, weights=None, progress=None
             return 1e30, np.zeros_like(x)  # the line search backs off
         if obj > best["obj"]:
             best.update(obj=obj, x=np.array(x))
+            if on_best is not None:
+                amps, phases, lv = design(jnp.asarray(x))
+                on_best(np.asarray(amps), np.mod(np.asarray(phases), 2 * np.pi), np.asarray(freqs), np.asarray(lv),
+                        float(value))
         return -obj, -g
 
     from scipy.optimize import minimize
@@ -820,13 +829,53 @@ def noise_sigmas(space: Space, baseline_outputs: dict) -> dict:
     return out
 
 
-def design_test(space: Space, progress=None, stop=None) -> DesignResult:
+STAGES = ("small-signal search", "refinement through the solver", "limits check through the solver")
+"""The stages after which :class:`DesignState` holds a design (its ``best``), in order."""
+
+
+@dataclasses.dataclass
+class DesignState:
+    """What :func:`design_test` has reached, filled in as it goes, for a run that is interrupted
+    (:func:`write_interrupted_outputs`): the sensors' noise, the baseline test's report, and ``best``,
+    the best design so far as ``(stage, amplitudes, phases, frequencies, levels, criterion value)``
+    (replaced whole, so that another thread reads a consistent one; the peak current at the limit),
+    the criterion the small-signal model's in the first stage, the solver's after."""
+
+    sigma: dict | None = None
+    baseline: TestReport | None = None
+    best: tuple | None = None
+    t0: float = dataclasses.field(default_factory=time.perf_counter)
+
+    def reached(self, space: Space, stage: str, a, ph, freqs, levels, value: float) -> None:
+        a, levels = _at_current_limit(space, a, ph, freqs, levels)
+        self.best = (stage, np.asarray(a), np.asarray(ph), np.asarray(freqs), np.asarray(levels), float(value))
+
+
+def _at_current_limit(space: Space, a, ph, freqs, levels):
+    """The amplitudes and levels scaled down (never up) so that the sampled current's peak is the limit."""
+    grid = _peak_grid(space.scenario.ts, space.start)
+    peak = float(jnp.max(jnp.abs(_input_wave(jnp.asarray(a), jnp.asarray(ph), jnp.asarray(freqs), jnp.asarray(levels),
+                                             space.step_times, grid, space.start))))
+    to_limit = min(1.0, space.limits.current / peak) if peak > 0 else 1.0
+    return np.asarray(a) * to_limit, np.asarray(levels) * to_limit
+
+
+def design_test(space: Space, progress=None, stop=None, state: DesignState | None = None) -> DesignResult:
     """Design the test of ``space``: the small-signal search, the refinement through the solver, then
-    the designed and the baseline test evaluated alike (:func:`evaluate`)."""
+    the designed and the baseline test evaluated alike (:func:`evaluate`). ``state`` (a
+    :class:`DesignState`) is kept up to date with the best design so far; once ``stop`` is set the
+    refinement ends at its best point and no further stage starts (:class:`DesignStopped`)."""
     t0 = time.perf_counter()
     say = progress or (lambda msg: None)
+    state = DesignState() if state is None else state
+
+    def check():
+        if stop is not None and stop.is_set():
+            raise DesignStopped
+
     record = _record(space, space.scenario.inputs)
     sigma = noise_sigmas(space, record)
+    state.sigma = sigma
     say("the baseline test through the solver")
     baseline = evaluate(space, space.scenario.inputs, sigma, outputs=record)
     weights = baseline.relative_std_errors if space.relative_to == "baseline" else np.ones(len(space.paths))
@@ -837,16 +886,25 @@ def design_test(space: Space, progress=None, stop=None) -> DesignResult:
     baseline.criterion_value = float(criterion(jnp.asarray(wm), space.criterion))
     say(f"small-signal search over {len(space.frequencies)} tones and {len(space.step_times)} levels, "
         f"{space.starts} starts")
+    state.baseline = baseline
+    check()
     a, ph, lv, lin_value, lin_values = small_signal_search(space, sigma, weights, progress=say)
-    a, ph, freqs, lv, history = refine(space, sigma, a, ph, lv, weights, progress=say, stop=stop)
+    state.reached(space, STAGES[0], a, ph, space.frequencies, lv, lin_value)
+    check()
+    if space.refine_iterations:
+        say(f"the small-signal design: criterion {lin_value:.6g}; the refinement through the solver (its first "
+            "evaluation compiles)")
+    a, ph, freqs, lv, history = refine(space, sigma, a, ph, lv, weights, progress=say, stop=stop,
+                                       on_best=lambda *best: state.reached(space, STAGES[1], *best))
+    check()
     # the limits on the simulated record: the peak current exactly, then the rest by scaling down
-    grid = _peak_grid(space.scenario.ts, space.start)
-    peak = float(jnp.max(jnp.abs(_input_wave(jnp.asarray(a), jnp.asarray(ph), jnp.asarray(freqs), jnp.asarray(lv),
-                                             space.step_times, grid, space.start))))
-    to_limit = min(1.0, space.limits.current / peak)
-    a, lv = a * to_limit, lv * to_limit
+    a, lv = _at_current_limit(space, a, ph, freqs, lv)
+    if state.best is None or state.best[0] != STAGES[1]:  # no refinement (refine_iterations = 0)
+        state.reached(space, STAGES[1], a, ph, freqs, lv, lin_value)
+    state.best = (STAGES[2], *state.best[1:])
     factor, designed, why = 1.0, None, ""
     while factor >= 0.05:
+        check()
         inputs = space.inputs(_design_signal(jnp.asarray(a * factor), jnp.asarray(ph), jnp.asarray(freqs),
                                              jnp.asarray(lv * factor), space.step_times, space.start))
         try:
@@ -856,6 +914,7 @@ def design_test(space: Space, progress=None, stop=None) -> DesignResult:
         if designed is not None and _within(designed.limits):
             break
         factor *= 0.9
+        state.best = (STAGES[2], a * factor, ph, np.asarray(freqs), lv * factor, state.best[5])
         say(f"the designed record {'leaves a limit' if designed is not None else 'fails to solve'}; amplitudes "
             f"scaled to {factor:.3g}")
     if designed is None or not _within(designed.limits):
@@ -888,6 +947,7 @@ def design_json(res: DesignResult) -> dict:
     sp = res.space
     ratio = res.designed.std_errors / res.baseline.std_errors
     return {
+        "status": "complete",
         "source": sp.source,
         "criterion": sp.criterion,
         "relative_to": sp.relative_to,
@@ -916,21 +976,30 @@ def scenario_toml(res: DesignResult) -> str:
     """The designed test as a scenario ``fcsjax simulate`` runs: the SPACE's bench, the designed
     current, the solver method the design evaluated it with, and the sensors' noise as absolute values."""
     sp = res.space
+    head = [f"# Designed by fcsjax design-test from {sp.source}: {sp.criterion}-optimal for "
+            + ", ".join(sp.paths) + ".",
+            "# Predicted relative standard errors (designed / baseline): "
+            + ", ".join(f"{p.rsplit('.', 1)[-1]} {100 * d:.3g} % / {100 * b:.3g} %" for p, d, b in
+                        zip(sp.paths, res.designed.relative_std_errors, res.baseline.relative_std_errors))]
+    return _scenario_text(sp, res.sigma, res.amplitudes, res.phases, res.frequencies, res.levels, head)
+
+
+def _scenario_text(sp: Space, sigma: dict, amplitudes, phases, frequencies, levels, head: list[str]) -> str:
     raw = json.loads(json.dumps(sp.raw))  # a copy
     raw.setdefault("simulation", {})["description"] = f"test designed by fcsjax design-test ({sp.criterion}-optimal)"
     inputs = raw.setdefault("inputs", {})
     terms = [{"type": "sine", "amplitude": f"{float(a) * 1e3!r} mA", "frequency": f"{float(f)!r} Hz",
               "phase": f"{float(p)!r} rad", "start": f"{float(sp.start)!r} s"}
-             for a, f, p in zip(res.amplitudes, res.frequencies, res.phases)]
+             for a, f, p in zip(amplitudes, frequencies, phases)]
     if len(sp.step_times):
         terms.append({"type": "sequence", "steps": [{"time": f"{float(t)!r} s", "value": f"{float(v) * 1e3!r} mA"}
-                                                    for t, v in zip(sp.step_times, res.levels)]})
+                                                    for t, v in zip(sp.step_times, levels)]})
     inputs["current_1"] = {"type": "sum", "terms": terms}
     # the solver the design evaluated the record with ("auto" picks another one for a plain simulation)
     raw.setdefault("solver", {})["method"] = _config(sp).method
     noise = {"seed": sp.scenario.noise.seed}
     for c in sp.channels:
-        noise[c] = f"{float(res.sigma[c])!r} {_io.CHANNELS[c].si_unit}"
+        noise[c] = f"{float(sigma[c])!r} {_io.CHANNELS[c].si_unit}"
     raw["noise"] = noise
     # parameters: the nominal values the design was made at
     params = raw.setdefault("parameters", {})
@@ -940,12 +1009,53 @@ def scenario_toml(res: DesignResult) -> str:
         for part in parts[:-1]:
             node = node.setdefault(part, {})
         node[parts[-1]] = f"{float(v)!r} {u}"
-    head = [f"# Designed by fcsjax design-test from {sp.source}: {sp.criterion}-optimal for "
-            + ", ".join(sp.paths) + ".",
-            "# Predicted relative standard errors (designed / baseline): "
-            + ", ".join(f"{p.rsplit('.', 1)[-1]} {100 * d:.3g} % / {100 * b:.3g} %" for p, d, b in
-                        zip(sp.paths, res.designed.relative_std_errors, res.baseline.relative_std_errors)), ""]
-    return "\n".join(head) + "\n" + _toml.dumps(raw)
+    return "\n".join(head) + "\n\n" + _toml.dumps(raw)
+
+
+def interrupted_json(space: Space, state: DesignState) -> dict:
+    """``design.json`` of a run interrupted after its first stage: the best design so far, the stage
+    it came from and its criterion, the baseline's (where evaluated), and what was not done."""
+    stage, a, ph, freqs, lv, value = state.best
+    base = state.baseline
+    return {
+        "status": "interrupted",
+        "stage": stage,
+        "source": space.source,
+        "criterion": space.criterion,
+        "relative_to": space.relative_to,
+        "parameters": {p: {"nominal": float(v), "unit": u} for p, v, u in zip(space.paths, space.nominal, space.units)},
+        "best_so_far": {"criterion_value": value,
+                        "from": "the small-signal model" if stage == STAGES[0] else "the refinement through the solver"},
+        "baseline": None if base is None else _report_json(space, base),
+        "not_done": "the design's record was neither checked against the limits through the solver nor its "
+                    "standard errors predicted: run design-test again to finish",
+        "input_type": space.input_type,
+        "tones": [{"frequency_Hz": float(f), "amplitude_A": float(x), "phase_rad": float(p)}
+                  for f, x, p in zip(freqs, a, ph)],
+        "steps": [{"time_s": float(t), "level_A": float(v)} for t, v in zip(space.step_times, lv)],
+        "start_s": space.start,
+        "wall_s": time.perf_counter() - state.t0,
+    }
+
+
+def write_interrupted_outputs(out, space: Space, state: DesignState) -> list[str]:
+    """An interrupted run's ``design.json`` (:func:`interrupted_json`) and ``scenario.toml`` (the best
+    design so far, unchecked: its header says so), together into ``out``; no figures (the record was
+    not simulated). Nothing (an empty list) before the first stage has ended."""
+    from fcsjax.files.output import jsonable, output_folder
+
+    if state.best is None or state.sigma is None:
+        return []
+    stage, a, ph, freqs, lv, value = state.best
+    head = [f"# INTERRUPTED: the best design so far (after the {stage}) by fcsjax design-test from {space.source}: "
+            f"{space.criterion}-optimal for " + ", ".join(space.paths) + ".",
+            "# Not yet checked against the limits through the solver, nor its standard errors predicted: "
+            "run design-test again to finish."]
+    doc = interrupted_json(space, state)
+    with output_folder(out) as tmp:
+        (tmp / "design.json").write_text(json.dumps(jsonable(doc), indent=2) + "\n")
+        (tmp / "scenario.toml").write_text(_scenario_text(space, state.sigma, a, ph, freqs, lv, head))
+    return ["design.json", "scenario.toml"]
 
 
 def plot_design(res: DesignResult, folder: Path) -> list[str]:
@@ -1005,14 +1115,17 @@ def plot_design(res: DesignResult, folder: Path) -> list[str]:
     return names
 
 
-def write_design_outputs(out, res: DesignResult, verification=None) -> list[str]:
-    """``design.json`` (with ``verified`` where a :class:`Verification` is given), ``scenario.toml``
-    and the figures, all together into ``out``."""
+def write_design_outputs(out, res: DesignResult, verification=None, verification_interrupted=False) -> list[str]:
+    """``design.json`` (with ``verified`` where a :class:`Verification` is given; status
+    ``verification_interrupted`` where Ctrl-C stopped it), ``scenario.toml`` and the figures, all
+    together into ``out``."""
     from fcsjax.files.output import jsonable, output_folder
 
     doc = design_json(res)
     if verification is not None:
         doc["verified"] = verification_json(res, verification)
+    if verification_interrupted:
+        doc["status"] = "verification_interrupted"
     with output_folder(out) as tmp:
         (tmp / "design.json").write_text(json.dumps(jsonable(doc), indent=2) + "\n")
         (tmp / "scenario.toml").write_text(scenario_toml(res))

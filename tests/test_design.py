@@ -451,6 +451,56 @@ def test_the_shipped_example_design_halves_the_baseline_errors_on_every_paramete
         assert ratio <= 0.5, (path, ratio)
 
 
+@pytest.mark.parametrize("stage", ["small-signal search", pytest.param("refinement through the solver",
+                                                                       marks=pytest.mark.slow)])
+def test_a_signal_after_the_first_stage_writes_the_best_design_so_far(tmp_path, stage):
+    """SIGINT to a real `fcsjax design-test` in its own process as the refinement through the solver
+    begins (its compile), or once it has reported two evaluations: acknowledged within 5 s, exit 130,
+    and DIR/design.json (status interrupted, the stage, the best criterion so far, the baseline's
+    report) with DIR/scenario.toml, a scenario file that reads back with the same tones, the current's
+    peak at the limit."""
+    import re
+    import signal
+
+    from fcsjax import scenario
+    from test_interrupts import signalled_when
+
+    text = SPACE.format(design="starts = 2\nrefine_tones = 4\nrefine_iterations = 40", limits='stroke = "5 mm"')
+    space, out = _space(tmp_path, text=text), tmp_path / "out"
+    small = re.compile(r"the small-signal design: criterion (\S+);")
+    evaluation = re.compile(r"refinement through the solver .* evaluation (\d+): criterion (\S+)")
+    if stage == "small-signal search":
+        def when(lines):
+            return any(small.search(ln) for ln in lines)
+    else:
+        def when(lines):
+            return sum(bool(evaluation.search(ln)) for ln in lines) >= 2
+    rc, ack, waited, printed = signalled_when(["design-test", str(space), "--out", str(out)], signal.SIGINT, when)
+    assert rc == 130 and ack < 5 and waited < 30, (rc, ack, waited, printed)
+    assert f"interrupted in the {stage}: writing the best design so far" in printed, printed
+    assert sorted(p.name for p in out.iterdir()) == ["design.json", "scenario.toml"]
+    doc = json.loads((out / "design.json").read_text())
+    assert doc["status"] == "interrupted" and doc["stage"] == stage, doc
+    best = doc["best_so_far"]["criterion_value"]
+    criteria = [float(m.group(2)) for m in map(evaluation.search, printed.splitlines()) if m]
+    if stage == "small-signal search":
+        assert best == pytest.approx(float(small.search(printed).group(1)), rel=1e-5) and not criteria
+        # every tone of the band (the refinement had not yet picked its 4)
+        assert len(doc["tones"]) == int(re.search(r"small-signal search over (\d+) tones", printed).group(1)) > 4
+    else:  # the best of the evaluations ended when the signal came (one more may end in the grace)
+        assert max(criteria[:2]) <= best * (1 + 1e-6) and best <= max(criteria) * (1 + 2e-6)
+        assert len(doc["tones"]) == 4
+    assert set(doc["baseline"]["predicted_std_error"]) == set(doc["parameters"]) and "not_done" in doc
+    assert (out / "scenario.toml").read_text().startswith("# INTERRUPTED: the best design so far")
+    sc = scenario.load_scenario(out / "scenario.toml")
+    current = np.asarray(jax.vmap(sc.inputs.current)(jnp.asarray(sc.ts)))
+    t = np.asarray(sc.ts)
+    expected = sum(tone["amplitude_A"] * np.sin(2 * np.pi * tone["frequency_Hz"] * (t - doc["start_s"])
+                                                + tone["phase_rad"]) for tone in doc["tones"]) * (t >= doc["start_s"])
+    np.testing.assert_allclose(current, expected, atol=1e-9)
+    assert 1.4e-3 < np.max(np.abs(current)) <= 1.5e-3 * (1 + 1e-9)
+
+
 def _shortened_example_space(tmp_path):
     """The shipped design space (identification/example/design_space.toml, the README's command) with
     its record cut to 0.3 s and its search shortened: one start, 8 tones and 4 levels, 2 tones refined

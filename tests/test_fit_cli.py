@@ -833,44 +833,10 @@ load.stiffness = "2e6 N/m"
 
 
 def _signalled(folder, sig, when, out):
-    """``python -m fcsjax fit`` in a subprocess, sent ``sig`` once ``when(lines)`` holds for its output
-    so far (or at once where ``when`` is a number of seconds); its exit status, the seconds from the
-    signal to its first line after it (the acknowledgement), the seconds from the signal to the exit,
-    and its output."""
-    import os
-    import subprocess
-    import threading
-    import time
+    """``fcsjax fit`` of the folder's experiment in a subprocess (test_interrupts.signalled_when)."""
+    from test_interrupts import signalled_when
 
-    from test_interrupts import fcsjax_argv
-
-    env = dict(os.environ, FCSJAX_CACHE_DIR="")
-    p = subprocess.Popen(fcsjax_argv(["fit", str(folder / "exp.toml"), "--out", str(out)]),
-                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
-    lines, seen, sent = [], threading.Event(), []
-    acknowledged = []
-
-    def read():
-        for line in p.stdout:
-            lines.append(line)
-            if sent and not acknowledged:
-                acknowledged.append(time.monotonic())
-            if not isinstance(when, (int, float)) and when(lines):
-                seen.set()
-
-    reader = threading.Thread(target=read, daemon=True)
-    reader.start()
-    if isinstance(when, (int, float)):
-        time.sleep(when)
-    else:
-        assert seen.wait(240), "".join(lines)
-    t0 = time.monotonic()
-    sent.append(t0)
-    p.send_signal(sig)
-    rc = p.wait(60)
-    waited = time.monotonic() - t0
-    reader.join(5)
-    return rc, (acknowledged[0] - t0 if acknowledged else math.inf), waited, "".join(lines)
+    return signalled_when(["fit", str(folder / "exp.toml"), "--out", str(out)], sig, when)
 
 
 def test_a_signal_at_any_moment_ends_the_fit_with_130_at_once(folder):

@@ -1,4 +1,4 @@
-"""Ctrl-C (SIGINT) and SIGTERM end every long command at once, with exit status 130, while it compiles
+"""Ctrl-C (SIGINT) and SIGTERM end every command at once, with exit status 130, while it compiles
 or computes, and leave no output half-written. Each command runs in its own process on its shipped
 input, no compilation cache; the signal goes once the command has printed its first line (its input
 read, its compile begun) and a moment more. (fit: tests/test_fit_cli.py, at the compile and after the
@@ -24,11 +24,14 @@ COMMANDS = {
     "fit-fleet": ["fit-fleet", "identification/example_fleet/fleet.toml"],
     "design-test": ["design-test", "identification/example/design_space.toml"],
     "allocate": ["allocate", "--limit", "force_fight_peak_N p99 <= 15 kN", "--n", "16", "--verify", "0"],
+    "simulate": ["simulate", "--csv", "{out}.csv", "--plot", "{out}.png"],
+    "fit-valve": ["fit-valve", "{curves}"],
 }
 # Seconds after the first line: inside XLA's compile of the first big program. The Monte Carlo at 12 s
 # is the case that crashed (before its run went into a worker thread: SIGSEGV 7.8 s after the
 # signal; at 6 s, still tracing, it exited 130).
-AFTER_S = {"paper": 8.0, "montecarlo": 12.0, "fit-fleet": 6.0, "design-test": 8.0, "allocate": 10.0}
+AFTER_S = {"paper": 8.0, "montecarlo": 12.0, "fit-fleet": 6.0, "design-test": 8.0, "allocate": 10.0, "simulate": 2.0,
+           "fit-valve": 1.0}
 
 
 def fcsjax_argv(args) -> list[str]:
@@ -45,7 +48,8 @@ def signalled(argv, out: Path, sig=signal.SIGINT, after_s: float = 2.0):
     """``python -m fcsjax ARGV --out OUT`` sent ``sig`` ``after_s`` seconds after its first line of
     output: its exit status, the seconds from the signal to its exit, and what it printed."""
     env = dict(os.environ, FCSJAX_CACHE_DIR="")
-    p = subprocess.Popen(fcsjax_argv([*argv, "--out", str(out)]), cwd=ROOT, env=env,
+    argv = [a.format(out=out) for a in argv] if any("{out}" in a for a in argv) else [*argv, "--out", str(out)]
+    p = subprocess.Popen(fcsjax_argv(argv), cwd=ROOT, env=env,
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines, first = [], threading.Event()
 
@@ -70,15 +74,71 @@ def signalled(argv, out: Path, sig=signal.SIGINT, after_s: float = 2.0):
     return rc, waited, "".join(lines)
 
 
+def signalled_when(argv, sig, when):
+    """``python -m fcsjax ARGV`` in a subprocess, sent ``sig`` once ``when(lines)`` holds for its output
+    so far (or ``when`` seconds after the start, where a number): its exit status, the seconds from
+    the signal to its first line after it (the acknowledgement), the seconds from the signal to the
+    exit, and its output."""
+    env = dict(os.environ, FCSJAX_CACHE_DIR="")
+    p = subprocess.Popen(fcsjax_argv(argv), cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                         text=True)
+    lines, seen, sent, acknowledged = [], threading.Event(), [], []
+
+    def read():
+        for line in p.stdout:
+            lines.append(line)
+            if sent and not acknowledged:
+                acknowledged.append(time.monotonic())
+            if not isinstance(when, (int, float)) and when(lines):
+                seen.set()
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    try:
+        if isinstance(when, (int, float)):
+            time.sleep(when)
+        else:
+            assert seen.wait(300), "".join(lines)
+        t0 = time.monotonic()
+        sent.append(t0)
+        p.send_signal(sig)
+        rc = p.wait(60)
+    finally:
+        p.kill()
+    waited = time.monotonic() - t0
+    reader.join(5)
+    return rc, (acknowledged[0] - t0 if acknowledged else float("inf")), waited, "".join(lines)
+
+
+def _valve_curves(folder: Path) -> list[str]:
+    """fit-valve's options for four synthetic static curves (test_valve_fit's valve and bench)."""
+    from fcsjax.physics.params import Fluid
+    from identification import valve as vf
+    from test_valve_fit import ARGS, COND, TRUE
+
+    curves = vf.synthetic_curves(TRUE, Fluid(), COND, n=200, noise=0.003, hysteresis=0.6e-3, seed=5)
+    options = {vf.FLOW_GAIN: "--flow-gain", vf.PRESSURE_GAIN: "--pressure-gain", vf.LEAKAGE: "--leakage",
+               vf.FLOW_VS_DP: "--flow-vs-dp"}
+    argv = []
+    for kind, curve in curves.items():
+        vf.write_curve_csv(folder / f"{kind}.csv", curve)
+        argv += [options[kind], str(folder / f"{kind}.csv")]
+    return argv + ARGS
+
+
 @pytest.mark.parametrize("command", COMMANDS)
 def test_a_signal_during_the_compile_ends_the_command_with_130_at_once(command, tmp_path):
     out = tmp_path / "out"
-    rc, waited, text = signalled(COMMANDS[command], out, after_s=AFTER_S[command])
+    argv = COMMANDS[command]
+    if "{curves}" in argv:
+        argv = [b for a in argv for b in (_valve_curves(tmp_path) if a == "{curves}" else [a])]
+    rc, waited, text = signalled(argv, out, after_s=AFTER_S[command])
     assert rc == 130 and waited < 5, (rc, waited, text[-2000:])
     assert "interrupted" in text and "Traceback" not in text and "FATAL" not in text, text[-2000:]
     assert not (out / "summary.json").exists() and not (out / "metrics.json").exists()
     assert not (out / "fleet.json").exists() and not (out / "design.json").exists()
-    assert not (out / "allocation.json").exists()
+    assert not (out / "allocation.json").exists() and not (out / "valve_fit.json").exists()
+    assert not tmp_path.joinpath("out.csv").exists() and not tmp_path.joinpath("out.png").exists()
 
 
 def test_sigterm_ends_a_monte_carlo_as_ctrl_c_does(tmp_path):

@@ -7,7 +7,13 @@ the current, stroke and pressure limits, evaluates it and the file's own (baseli
 solver as ``fcsjax fit`` would see their records, and writes ``DIR/design.json``,
 ``DIR/scenario.toml`` (the designed test, for ``fcsjax simulate`` and the bench) and the figures,
 all together. ``--verify N`` then fits N noisy records of each test and reports the scatter of the
-estimates beside the prediction. Ctrl-C stops it with status 130 and writes nothing.
+estimates beside the prediction.
+
+Ctrl-C (or SIGTERM) stops it with status 130, compile included: before the small-signal search has
+ended nothing is written; after it, the best design so far (``DIR/design.json`` with status
+``interrupted`` and the stage it came from, and ``DIR/scenario.toml``, neither checked against the
+limits through the solver); during ``--verify``, the finished design with status
+``verification_interrupted``.
 """
 
 from __future__ import annotations
@@ -57,20 +63,23 @@ def run(args) -> int:
     def say(msg):
         print(f"{PROG}: design-test: {msg}", flush=True)
 
-    stop = threading.Event()
+    stop, state, done = threading.Event(), design.DesignState(), {}
 
     def job():
-        res = design.design_test(space, progress=say, stop=stop)
-        ver = design.verify(res, args.verify, progress=say, stop=stop) if args.verify else None
-        return res, ver
+        try:
+            done["design"] = design.design_test(space, progress=say, stop=stop, state=state)
+        except design.DesignStopped:
+            raise KeyboardInterrupt from None
+        ver = design.verify(done["design"], args.verify, progress=say, stop=stop) if args.verify else None
+        if stop.is_set():
+            raise KeyboardInterrupt
+        return done["design"], ver
 
     with cacheable_error_checks():
         try:
             res, ver = in_worker(job, stop)
         except KeyboardInterrupt:
-            print(f"{PROG}: design-test: interrupted; nothing written", file=sys.stderr)
-            print(f"{PROG}: interrupted", file=sys.stderr)
-            return exit_now(130) if in_worker.abandoned else 130
+            return _interrupted(out, space, state, done.get("design"))
     for j, p in enumerate(space.paths):
         d, b = res.designed.relative_std_errors[j], res.baseline.relative_std_errors[j]
         say(f"{p}: predicted std error {100 * d:.3g} % designed, {100 * b:.3g} % baseline ({d / b:.2f}x)")
@@ -86,3 +95,28 @@ def run(args) -> int:
     say(f"{res.wall_s:.1f} s")
     print(f"{PROG}: wrote {out}/{', '.join(names)}")
     return 0
+
+
+def _interrupted(out, space, state, res) -> int:
+    """Ctrl-C: the best design so far written (where the first stage has ended), exit 130 without
+    waiting for a solve in flight."""
+    from identification import design
+
+    if res is not None:
+        print(f"{PROG}: design-test: interrupted during the verification: writing the design", file=sys.stderr,
+              flush=True)
+        names = design.write_design_outputs(out, res, None, verification_interrupted=True)
+    elif state.best is not None:
+        stage, value = state.best[0], state.best[5]
+        print(f"{PROG}: design-test: interrupted in the {stage}: writing the best design so far (criterion "
+              f"{value:.6g}; not checked against the limits through the solver)", file=sys.stderr, flush=True)
+        names = design.write_interrupted_outputs(out, space, state)
+    else:
+        names = []
+        print(f"{PROG}: design-test: interrupted before the small-signal search ended; nothing written",
+              file=sys.stderr)
+    if names:
+        print(f"{PROG}: design-test: wrote {out}/{', '.join(names)}", file=sys.stderr)
+    print(f"{PROG}: interrupted", file=sys.stderr)
+    return exit_now(130) if in_worker.abandoned else 130
+

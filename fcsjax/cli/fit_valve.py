@@ -4,16 +4,18 @@
                      --supply-psi 2980 --rated-current-ma 25 [--flow-gain-dp-psi 1000]
                      [--tare-leakage-lpm 0.64] [--return-psi 0] --out DIR
 
-Every input is checked before any compiling; the outputs are moved into DIR together.
+Every input is checked before any compiling; the outputs are moved into DIR together. Ctrl-C (or
+SIGTERM), compile included, ends it with status 130 and nothing written.
 """
 
 from __future__ import annotations
 
 import sys
+import threading
 
 import numpy as np
 
-from fcsjax.cli.common import PROG
+from fcsjax.cli.common import PROG, exit_now, in_worker
 from fcsjax.files.cache import enable_compilation_cache
 from fcsjax.files.output import check_output_folder
 from fcsjax.files.parameters import load
@@ -86,8 +88,13 @@ def run(args) -> int:
 
     enable_compilation_cache()
     progress = lambda it, cost: print(f"{PROG}: fit-valve: iteration {it} cost {cost:.4e}", flush=True)  # noqa: E731
-    res = fit_valve(curves, cond, ehsv=base.actuator_1.ehsv, fluid=base.actuator_1.fluid,
-                    max_iterations=args.max_iterations, progress=progress)
+    try:  # in a worker thread, so that Ctrl-C is seen while XLA compiles or solves
+        res = in_worker(lambda: fit_valve(curves, cond, ehsv=base.actuator_1.ehsv, fluid=base.actuator_1.fluid,
+                                          max_iterations=args.max_iterations, progress=progress), threading.Event())
+    except KeyboardInterrupt:
+        print(f"{PROG}: fit-valve: interrupted; nothing written", file=sys.stderr)
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return exit_now(130) if in_worker.abandoned else 130
     if not (np.all(np.isfinite(res.estimates)) and np.isfinite(res.cost_final)):
         raise RuntimeError(f"the valve fit failed: {res.stopped} (final cost {res.cost_final:g})")
     names = write_outputs(out, res, base)

@@ -1,16 +1,19 @@
 """``fcsjax simulate [SCENARIO.toml] --csv OUT.csv [--plot OUT.png]``: run a scenario
 (:mod:`fcsjax.scenario`; without a file the built-in open-loop one), write its outputs in the bench
 schema (:mod:`fcsjax.files.records`) and print a short summary. Both files appear together, after the
-simulation succeeded, or neither does."""
+simulation succeeded, or neither does. Ctrl-C (or SIGTERM), compile included, ends it with status 130
+and nothing written (the simulation runs in a worker thread, :func:`fcsjax.cli.common.in_worker`)."""
 
 from __future__ import annotations
 
+import sys
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
-from fcsjax.cli.common import PROG, SimulationError
+from fcsjax.cli.common import PROG, SimulationError, exit_now, in_worker
 from fcsjax.files import records
 from fcsjax.files.cache import cacheable_error_checks, enable_compilation_cache
 from fcsjax.files.output import check_output_file
@@ -32,6 +35,14 @@ def add_parser(sub, common) -> None:
     p.set_defaults(func=run)
 
 
+def _simulated(sc):
+    import jax
+
+    tr = sc.simulate()
+    jax.block_until_ready(tr.outputs)
+    return tr
+
+
 def _fmt_time(t: float) -> str:
     return f"{t * 1e3:g} ms" if t < 1.0 else f"{t:g} s"
 
@@ -47,10 +58,15 @@ def run(args) -> int:
     import jax
 
     enable_compilation_cache()
+    print(f"{PROG}: simulating {sc.source} ({sc.rig}, {_fmt_time(sc.duration)}; a first run compiles)", flush=True)
     t0 = time.perf_counter()
     with cacheable_error_checks():
-        tr = sc.simulate()
-        jax.block_until_ready(tr.outputs)
+        try:  # in a worker thread, so that Ctrl-C is seen while XLA compiles or solves
+            tr = in_worker(lambda: _simulated(sc), threading.Event())
+        except KeyboardInterrupt:
+            print(f"{PROG}: simulate: interrupted; nothing written", file=sys.stderr)
+            print(f"{PROG}: interrupted", file=sys.stderr)
+            return exit_now(130) if in_worker.abandoned else 130
     wall = time.perf_counter() - t0
 
     steps = int(np.max(np.asarray(tr.num_steps)))
