@@ -106,3 +106,33 @@ def test_the_table_covers_every_command_that_reads_a_file():
     reading = {c.__name__.rsplit(".", 1)[1].replace("_", "-") for c in COMMANDS} - {"scenario"}
     assert reading == set(_commands(Path("x"), Path("o"))) | {"fit-valve"}
     assert os.sep not in "".join(HOSTILE)  # case names are plain
+
+
+def test_a_quantity_in_another_unit_of_its_dimension_reads_alike(tmp_path):
+    """Imperial and SI spellings of the same quantities read to the same SI values where the files
+    and options take them: an allocation limit (lbf against kN), a design space's limits (psi, in and A
+    against MPa, mm and mA), a tolerance file's widths (in against mm)."""
+    import math
+
+    from fcsjax.montecarlo import allocation
+    from fcsjax.montecarlo.spec import loads
+    from identification.design import load_space
+
+    kn, lbf = (allocation.parse_limit(f"force_fight_peak_N p99 <= {v}") for v in ("15 kN", f"{15e3 / 4.4482216152605!r} lbf"))
+    assert math.isclose(kn.value, lbf.value, rel_tol=1e-12)
+    text = (EXAMPLE / "design_space.toml").read_text()
+    imperial = text
+    for si, other in (('current = "5 mA"', 'current = "0.005 A"'), ('stroke = "20 mm"', f'stroke = "{20 / 25.4!r} in"'),
+                      ('pressure_min = "2 MPa"', f'pressure_min = "{2e6 / 6894.757293168361!r} psi"'),
+                      ('pressure_max = "19 MPa"', 'pressure_max = "190 bar"')):
+        assert imperial.count(si) == 1, si
+        imperial = imperial.replace(si, other)
+    spaces = []
+    for name, body in (("si.toml", text), ("imperial.toml", imperial)):
+        (tmp_path / name).write_text(body)
+        spaces.append(load_space(tmp_path / name).limits)
+    for key in ("current", "stroke", "pressure_min", "pressure_max"):
+        assert math.isclose(getattr(spaces[0], key), getattr(spaces[1], key), rel_tol=1e-12), key
+    tol = '[[tolerance]]\npath = "actuator_1.lvdt.offset"\ndistribution = "normal"\nsigma = "{}"\n'
+    a, b = (loads(tol.format(w)).variables[0] for w in ("0.05 mm", f"{0.05 / 25.4!r} in"))
+    assert math.isclose(a.spread, b.spread, rel_tol=1e-12) and a.spread == pytest.approx(5e-5)

@@ -130,6 +130,21 @@ def test_a_sample_count_beyond_the_machine_is_refused_before_anything_runs(tmp_p
         check_sample_count(1001, memory=2 * 1000 * BYTES_PER_SAMPLE)
 
 
+@pytest.mark.parametrize("argv, message", [
+    (["--chunk-size", "1000000000000"], "--chunk-size 1000000000000: its results would need"),
+    (["--chunk-size", "0"], "--chunk-size 0: at least one sample"),
+    (["--processes", "100000"], "--processes 100000: more than this machine's"),
+])
+def test_a_chunk_or_process_count_no_machine_can_run_is_refused_in_one_line(tmp_path, capsys, argv, message):
+    from fcsjax.cli import main
+
+    out = tmp_path / "mc"
+    assert main(["montecarlo", "--n", "64", *argv, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"fcsjax: error: {message}"), err
+    assert not out.exists()
+
+
 def test_missing_file_and_not_positive_definite(tmp_path):
     with pytest.raises(mc.ToleranceError, match="no such file"):
         mc.load_tolerances(tmp_path / "nope.toml")

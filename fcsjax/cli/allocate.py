@@ -59,10 +59,11 @@ def run(args) -> int:
     n_verify = args.n if args.verify is None else args.verify
     if n_verify < 0 or 0 < n_verify < 10:
         raise allocation.AllocationError(f"--verify {n_verify}: give 0 (no verification) or at least 10 samples")
-    from fcsjax.cli.montecarlo import check_sample_count
+    from fcsjax.cli.montecarlo import check_chunk_size, check_sample_count
 
     check_sample_count(args.n)
     check_sample_count(n_verify, what="--verify")
+    check_chunk_size(args.chunk_size)
     if not 0.0 <= args.margin < 50.0:
         raise allocation.AllocationError(f"--margin {args.margin:g}: a percentage in [0, 50)")
     target = allocation.with_margin(limit, args.margin / 100.0)

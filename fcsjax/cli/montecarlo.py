@@ -5,6 +5,7 @@ tolerances (:mod:`fcsjax.montecarlo`): draws, runs and resumable chunks, then ``
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import threading
 
@@ -71,7 +72,6 @@ def _launch(args) -> int:
     and writes, the others' output is kept back unless one fails. Where one fails, the rest are
     stopped and its last line is the error."""
     import contextlib
-    import os
     import socket
     import subprocess
     import tempfile
@@ -119,8 +119,6 @@ BYTES_PER_SAMPLE = 64 * 1024
 def check_sample_count(n: int, memory: int | None = None, what: str = "--n") -> None:
     """Refuse (one line, before anything is drawn or compiled) a sample count whose results cannot fit
     in half this machine's memory (``memory`` bytes, default the physical memory)."""
-    import os
-
     if memory is None:
         try:
             memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
@@ -133,6 +131,15 @@ def check_sample_count(n: int, memory: int | None = None, what: str = "--n") -> 
                               "fit (run several seeds into separate folders for more)")
 
 
+def check_chunk_size(chunk_size: int | None) -> None:
+    """Refuse (one line, before any compile) a ``--chunk-size`` below one or too large to hold in memory."""
+    if chunk_size is None:
+        return
+    if chunk_size < 1:
+        raise MonteCarloError(f"--chunk-size {chunk_size}: at least one sample")
+    check_sample_count(chunk_size, what="--chunk-size")
+
+
 def run(args) -> int:
     """``fcsjax montecarlo``: returns the exit status (errors raise ValueError / OSError / RuntimeError)."""
     if args.print_default:
@@ -143,8 +150,13 @@ def run(args) -> int:
     if args.n < 1:
         raise MonteCarloError(f"--n {args.n}: at least one sample")
     check_sample_count(args.n)
+    check_chunk_size(args.chunk_size)
     if args.processes is not None and args.processes < 1:
         raise MonteCarloError(f"--processes {args.processes}: at least one process")
+    cpus = os.cpu_count() or 1
+    if args.processes is not None and args.processes > cpus and not args.worker:
+        raise MonteCarloError(f"--processes {args.processes}: more than this machine's {cpus} CPU(s) (each process "
+                              f"runs on one): give at most {cpus}")
     if args.worker:
         port, i, count = (int(x) for x in args.worker.split(","))
         import jax
