@@ -50,8 +50,8 @@ def _rss_mb() -> float:
 
 def _chunk_memory_mb(spec, sc, chunk_size) -> float | None:
     from fcsjax import montecarlo as mc
-    from fcsjax.solve.closed_loop import ClosedLoop, samples
     from fcsjax.physics.params import as_arrays
+    from fcsjax.solve.closed_loop import ClosedLoop, samples
 
     loop = ClosedLoop()
     nd = len(jax.devices())

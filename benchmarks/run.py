@@ -77,7 +77,7 @@ from scipy.integrate import solve_ivp
 
 import fcsjax
 from fcsjax.physics.params import as_arrays
-from fcsjax.solve.simulate import scaled_field, equilibrium
+from fcsjax.solve.simulate import equilibrium, scaled_field
 
 
 def _timed(fn, repeats=5):

@@ -79,10 +79,10 @@ from fcsjax.files.parameters import dumps as dumps_params, load as load_params, 
 from fcsjax.physics.params import ParameterError, Params, get, replace  # noqa: E402
 from fcsjax.physics.signals import NEVER, Chirp, Constant, Failures, Multisine, Sampled, Sequence, Sine, Step, Sum  # noqa: E402
 from fcsjax.physics.system import ActiveActive, PlantInputs, Rig, RigInputs, RigParams  # noqa: E402
+from fcsjax.scenario import default_scenario, load_scenario  # noqa: E402
 from fcsjax.solve.closed_loop import ClosedLoop, ClosedLoopInputs, simulate_closed_loop  # noqa: E402
 from fcsjax.solve.linear import linearise  # noqa: E402
 from fcsjax.solve.simulate import SolverConfig, Trajectory, equilibrium, simulate, solve_segment  # noqa: E402
-from fcsjax.scenario import default_scenario, load_scenario  # noqa: E402
 
 __version__ = "0.2.0"
 

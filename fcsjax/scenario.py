@@ -27,17 +27,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fcsjax.files import toml as _toml
-from fcsjax.files import records as _io
-from fcsjax.files import parameters as parameter_files
-from fcsjax.physics import params as _params
-from fcsjax.physics import units
-from fcsjax.physics.signals import NEVER, Chirp, Constant, Failures, Multisine, Sampled, Sequence, Sine, Step, Sum
+from fcsjax.files import parameters as parameter_files, records as _io, toml as _toml
+from fcsjax.physics import params as _params, units
 from fcsjax.physics.components import line
-from fcsjax.solve.closed_loop import (ClosedLoop, ClosedLoopInputs, HeldPlant, RigClosedLoopInputs, rig_loop,
-                                      simulate_closed_loop)
-from fcsjax.solve.simulate import SolverConfig, simulate
+from fcsjax.physics.signals import NEVER, Chirp, Constant, Failures, Multisine, Sampled, Sequence, Sine, Step, Sum
 from fcsjax.physics.system import ActiveActive, PlantInputs, Rig, RigInputs, RigParams
+from fcsjax.solve.closed_loop import (
+    ClosedLoop,
+    ClosedLoopInputs,
+    HeldPlant,
+    RigClosedLoopInputs,
+    rig_loop,
+    simulate_closed_loop,
+)
+from fcsjax.solve.simulate import SolverConfig, simulate
 
 
 class ScenarioError(ValueError):
@@ -111,7 +114,7 @@ class Scenario:
     config: SolverConfig = field(default_factory=SolverConfig)
     source: str = DEFAULT_SOURCE
     description: str = ""
-    noise: "Noise" = field(default_factory=lambda: Noise())  # measurement noise of the written record
+    noise: Noise = field(default_factory=lambda: Noise())  # measurement noise of the written record
 
     def __iter__(self):
         return iter((self.system, self.params, self.inputs, self.ts))

@@ -55,14 +55,11 @@ from jax.flatten_util import ravel_pytree
 from jax.scipy.linalg import expm
 
 from fcsjax import scenario as _scenario
-from fcsjax.files import records as _io
-from fcsjax.files import toml as _toml
-from fcsjax.physics import params as _params
-from fcsjax.physics import units
+from fcsjax.files import records as _io, toml as _toml
+from fcsjax.physics import params as _params, units
 from fcsjax.physics.signals import Constant, Sequence, Sine, Sum
 from fcsjax.physics.system import RigInputs
 from fcsjax.solve.simulate import SolverConfig, equilibrium, prepared, scaled_field, simulate_arrays
-
 from identification.fit import Experiment, FitParameter, covariance, residual_function, simulate_experiment
 
 __all__ = ["CRITERIA", "CRITERION_DEFINITIONS", "INPUT_TYPES", "DesignError", "DesignResult", "Limits", "Space",
@@ -538,7 +535,7 @@ def small_signal_search(space: Space, sigma: dict, weights=None, progress=None):
     fit_idx = [names.index(c) for c in channels]
     lim_idx = [names.index(c) for c in lim_names]
     s = np.asarray([sigma[c] for c in channels])
-    n, m, p = len(space.scenario.ts), len(channels), len(space.paths)
+    n, p = len(space.scenario.ts), len(space.paths)
     if K:
         y, dy, y0, dy0 = linear_basis(*args, space.start, space.frequencies)
     else:  # no tones: only the equilibrium from the tones' basis
@@ -1059,16 +1056,14 @@ def write_interrupted_outputs(out, space: Space, state: DesignState) -> list[str
 
 
 def plot_design(res: DesignResult, folder: Path) -> list[str]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from fcsjax.files.output import figure as _figure
 
     sp, ts = res.space, np.asarray(res.space.scenario.ts)
     names = []
     des, base = res.designed.outputs, res.baseline.outputs
     # the input and its spectrum
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 6))
+    fig = _figure(figsize=(8, 6))
+    ax1, ax2 = fig.subplots(2, 1)
     ax1.plot(ts, 1e3 * base["current_1"], color="0.6", label="baseline")
     ax1.plot(ts, 1e3 * des["current_1"], label="designed")
     ax1.axhline(1e3 * sp.limits.current, color="r", ls=":", lw=1)
@@ -1083,11 +1078,11 @@ def plot_design(res: DesignResult, folder: Path) -> list[str]:
     ax2.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(folder / "input.png", dpi=110)
-    plt.close(fig)
     names.append("input.png")
     # the predicted record
     chans = list(dict.fromkeys(list(sp.channels) + ["xp_1", "p_a_1", "p_b_1"]))
-    fig, axes = plt.subplots(len(chans), 1, figsize=(8, 2.2 * len(chans)), sharex=True)
+    fig = _figure(figsize=(8, 2.2 * len(chans)))
+    axes = fig.subplots(len(chans), 1, sharex=True)
     for ax, c in zip(np.atleast_1d(axes), chans):
         ch = _io.CHANNELS[c]
         scale = units.to_si(1.0, ch.unit, ch.si_unit)
@@ -1098,10 +1093,10 @@ def plot_design(res: DesignResult, folder: Path) -> list[str]:
     np.atleast_1d(axes)[-1].set(xlabel="time [s]")
     fig.tight_layout()
     fig.savefig(folder / "record.png", dpi=110)
-    plt.close(fig)
     names.append("record.png")
     # the information over time
-    fig, ax = plt.subplots(figsize=(8, 4))
+    fig = _figure(figsize=(8, 4))
+    ax = fig.subplots()
     for j, p in enumerate(sp.paths):
         line, = ax.semilogy(ts, 100 * res.designed.information_over_time[:, j], label=f"{p} designed")
         ax.semilogy(ts, 100 * res.baseline.information_over_time[:, j], ls="--", color=line.get_color(),
@@ -1110,7 +1105,6 @@ def plot_design(res: DesignResult, folder: Path) -> list[str]:
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(folder / "information.png", dpi=110)
-    plt.close(fig)
     names.append("information.png")
     return names
 

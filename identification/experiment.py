@@ -23,18 +23,25 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
-from fcsjax.files import toml as _toml
-from fcsjax.files import records as _io
-from fcsjax.files import parameters as _parameters
-from fcsjax.physics import params as _params
-from fcsjax.physics import units
+from fcsjax.files import parameters as _parameters, records as _io, toml as _toml
+from fcsjax.physics import params as _params, units
 from fcsjax.physics.components import line
-from fcsjax.scenario import (ACTIVE_ACTIVE, CLOSED_LOOP, OUTPUTS, RIG_CLOSED_LOOP, RIG_TREES, RIGS, SINGLE_ACTUATOR,
-                             line_modes, read_signal, read_solver, system_for)
 from fcsjax.physics.signals import Constant, Sampled
-from fcsjax.solve.closed_loop import ClosedLoopInputs, RigClosedLoopInputs
 from fcsjax.physics.system import PlantInputs, RigInputs, RigParams
-
+from fcsjax.scenario import (
+    ACTIVE_ACTIVE,
+    CLOSED_LOOP,
+    OUTPUTS,
+    RIG_CLOSED_LOOP,
+    RIG_TREES,
+    RIGS,
+    SINGLE_ACTUATOR,
+    line_modes,
+    read_signal,
+    read_solver,
+    system_for,
+)
+from fcsjax.solve.closed_loop import ClosedLoopInputs, RigClosedLoopInputs
 from identification.fit import GLOBAL_SEARCH, Experiment, FitParameter
 from identification.shooting import MAX_SEGMENTS, check_segments
 

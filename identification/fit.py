@@ -26,7 +26,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import diffrax
 import equinox as eqx
@@ -35,8 +35,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from fcsjax.solve.closed_loop import ClosedLoop
 from fcsjax.physics.params import as_arrays, field_meta, get, replace
+from fcsjax.solve.closed_loop import ClosedLoop
 from fcsjax.solve.simulate import SolverConfig, Trajectory, simulate_arrays
 
 # Why an optimiser's iterations ended (Stop.kind): what the code branches on, never the message.
@@ -58,7 +58,7 @@ class Stop:
         if self.kind not in (STATIONARY, BUDGET, INTERRUPTED, FAILED):
             raise ValueError(f"unknown stop kind {self.kind!r}")
 
-    def said(self, more: str) -> "Stop":
+    def said(self, more: str) -> Stop:
         """The same stop with ``more`` added to its message."""
         return Stop(self.kind, self.message + more)
 

@@ -12,7 +12,6 @@ from fcsjax.files import output, records
 from fcsjax.files.parameters import dumps
 from fcsjax.physics import units
 
-
 UNITS = dict(cost_initial="1", cost_final="1", history="1", residual_variance="1", wall_s="s")
 """The units of fit.json's figures that are not parameters (the costs are half the sum of squared
 residuals normalised by their noise levels: dimensionless; each ``rms_residual`` carries its own)."""

@@ -50,7 +50,6 @@ from jax.flatten_util import ravel_pytree
 from fcsjax.physics.params import as_arrays
 from fcsjax.solve.closed_loop import ClosedLoop
 from fcsjax.solve.simulate import SolverConfig, equilibrium, simulate_arrays
-
 from identification import fit as _fit
 
 CONTINUITY_SIGMA = 1e-2
@@ -169,7 +168,7 @@ class _Layout:
             self.take.append(_segment_indices(n, segments)[1])
         self.n_data = row
         col = n_params
-        for i, e in enumerate(experiments):
+        for i in range(len(experiments)):
             n = n_states[i]
             self.z_cols.append(col)
             col += (segments - 1) * n

@@ -20,7 +20,7 @@ from fcsjax.physics.params import as_arrays
 from fcsjax.physics.signals import Step
 from fcsjax.physics.system import Rig, RigInputs, RigParams
 from fcsjax.solve import adjoint
-from fcsjax.solve.rosenbrock import Ros34pw2, Rodas3
+from fcsjax.solve.rosenbrock import Rodas3, Ros34pw2
 from fcsjax.solve.simulate import SolverConfig, simulate_arrays
 
 JUMP = 0.3

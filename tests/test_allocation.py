@@ -21,8 +21,7 @@ import pytest
 from scipy import stats
 
 from fcsjax.cli import main
-from fcsjax.montecarlo import DEFAULT_TOLERANCES_TOML, ToleranceError, load_tolerances, loads, sample
-from fcsjax.montecarlo import allocation as al
+from fcsjax.montecarlo import DEFAULT_TOLERANCES_TOML, ToleranceError, allocation as al, load_tolerances, loads, sample
 from fcsjax.montecarlo.sampling import scores
 
 THREE = """

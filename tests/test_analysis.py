@@ -9,7 +9,17 @@ import math
 import numpy as np
 import pytest
 
-from fcsjax.analysis import Margins, StepMetrics, bandwidth, bode, frequency_response_from_sines, margins, resonance, sine_fit, step_metrics
+from fcsjax.analysis import (
+    Margins,
+    StepMetrics,
+    bandwidth,
+    bode,
+    frequency_response_from_sines,
+    margins,
+    resonance,
+    sine_fit,
+    step_metrics,
+)
 
 DT = 1e-5  # s: step-response sampling
 T_STEP = 0.1  # s

@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 
 import fcsjax
-from fcsjax.files import records as io
 from fcsjax import scenario
 from fcsjax.cli import main
+from fcsjax.files import records as io
 from fcsjax.files.cache import cacheable_error_checks
 
 EXPECTED_HEADER = (

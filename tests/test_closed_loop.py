@@ -16,11 +16,11 @@ import scipy.signal
 
 import fcsjax
 from fcsjax.paper import job as paper
+from fcsjax.physics.params import as_arrays, replace
+from fcsjax.physics.signals import Step
 from fcsjax.solve.closed_loop import ClosedLoop, ClosedLoopInputs, simulate_closed_loop
 from fcsjax.solve.linear import linearise, zoh
-from fcsjax.physics.params import as_arrays, replace
 from fcsjax.solve.reference import scipy_closed_loop
-from fcsjax.physics.signals import Step
 
 DEG = np.pi / 180
 LOOP = ClosedLoop()
@@ -170,7 +170,7 @@ def test_linearisation_predicts_a_small_step(params, lin):
     x, resp = np.zeros(n), []
     c = np.concatenate([lin.Cy[lin.output_names.index("theta_s")], np.zeros(n - lin.Cy.shape[1])])
     k0 = int(round(paper.T_STEP / LOOP.period))
-    for k in range(theta.size - k0):
+    for _ in range(theta.size - k0):
         resp.append(c @ x)
         x = lin.Acl @ x + lin.Bcl * (0.05 * DEG)
     resp = np.asarray(resp)
@@ -217,8 +217,8 @@ def test_rig_loop_tracks_its_command_and_matches_scipy():
     moves the ram to R sin 2 deg (within 0.1 % after 1 s), at the lane's rate limit, and the same
     sampled loop driven by scipy's Radau (rtol 1e-8) agrees over the first 0.1 s. (The loop is tuned
     for the surface: on the 50 kg rig it overshoots by about 9 % and the integrator settles slowly.)"""
-    from fcsjax.solve.closed_loop import RigClosedLoopInputs, rig_loop
     from fcsjax.physics.signals import Constant
+    from fcsjax.solve.closed_loop import RigClosedLoopInputs, rig_loop
 
     loop = rig_loop()
     p = replace(fcsjax.RigParams(), "load.stiffness", 2e5)

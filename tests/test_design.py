@@ -462,8 +462,9 @@ def test_a_signal_after_the_first_stage_writes_the_best_design_so_far(tmp_path, 
     import re
     import signal
 
-    from fcsjax import scenario
     from test_interrupts import signalled_when
+
+    from fcsjax import scenario
 
     text = SPACE.format(design="starts = 2\nrefine_tones = 4\nrefine_iterations = 40", limits='stroke = "5 mm"')
     space, out = _space(tmp_path, text=text), tmp_path / "out"

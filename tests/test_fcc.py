@@ -476,7 +476,7 @@ def test_two_lanes_vmap_with_different_gains_and_jit():
     # Run a few samples under jit and compare with the hand recurrence per lane.
     states = [(0.02, (0.001, 0.0, 0.0002)), (0.021, (0.0, 0.0001, -0.0003))]
     s = s0
-    for n in range(5):
+    for _ in range(5):
         s, sig = jstep(lanes, s, jnp.asarray(0.03), lvdt, noise, T)
         for k, ck in enumerate((c1, c2)):
             prev, pid = states[k]

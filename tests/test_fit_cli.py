@@ -14,13 +14,13 @@ import sys
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from standins import stand_in
 
-from fcsjax.files import records as io
 from fcsjax.cli import main
+from fcsjax.files import records as io
 from fcsjax.physics.signals import Constant, Sampled
 from fcsjax.physics.system import ActiveActive, Rig, RigParams
 from identification.experiment import ExperimentError, load_experiments, load_rig_params
-from standins import stand_in
 
 PSI = 6894.757293168361
 
@@ -436,7 +436,6 @@ def _fake_fit(experiments, shared, **kw):
 
 @pytest.fixture
 def stand_ins(monkeypatch):
-    import sys
 
     import identification.fit
 
@@ -568,8 +567,8 @@ def test_fit_recovers_a_synthetic_rig_record(tmp_path, capsys):
     from fcsjax.files import parameters as fparams
     from fcsjax.physics.params import get, replace
     from fcsjax.physics.signals import Chirp, Step, Sum
-    from fcsjax.solve.simulate import SolverConfig
     from fcsjax.physics.system import RigInputs
+    from fcsjax.solve.simulate import SolverConfig
     from identification.fit import Experiment, simulate_experiment
 
     truth = replace(RigParams(), "load.stiffness", 2e6)

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fcsjax.files import records as io
 from fcsjax.cli import main
+from fcsjax.files import records as io
 from fcsjax.physics.params import get
 from fcsjax.scenario import load_scenario
 from identification.experiment import load_experiments

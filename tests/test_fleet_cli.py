@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from standins import stand_in
 
 from fcsjax.cli import main
-from standins import stand_in
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "identification" / "example_fleet"
@@ -107,7 +107,6 @@ def _matches(experiment, serial):
 
 def test_writes_the_population_and_a_tolerance_file_the_monte_carlo_reads(capsys, fleet_dir, monkeypatch):
     import identification.fit
-
     from fcsjax import montecarlo
     from fcsjax.files import parameters
 

@@ -20,9 +20,24 @@ from fcsjax.physics.params import get, replace
 from fcsjax.physics.signals import Multisine, Step, Sum
 from fcsjax.physics.system import Rig, RigInputs, RigParams
 from fcsjax.solve.simulate import SolverConfig
-from identification.fit import (BUDGET, CONVERGED, FAILED, INTERRUPTED, LOCAL_MINIMUM, MODEL_ERROR, STATIONARY,
-                                Experiment, FitParameter, Stop, fit, line_minima, noise_test, scan_points,
-                                simulate_experiment, verdict)
+from identification.fit import (
+    BUDGET,
+    CONVERGED,
+    FAILED,
+    INTERRUPTED,
+    LOCAL_MINIMUM,
+    MODEL_ERROR,
+    STATIONARY,
+    Experiment,
+    FitParameter,
+    Stop,
+    fit,
+    line_minima,
+    noise_test,
+    scan_points,
+    simulate_experiment,
+    verdict,
+)
 
 PATHS = ("actuator.fluid.bulk_modulus", "actuator.cylinder.internal_leak_area", "actuator.ehsv.area_gradient")
 BOUNDS = ((0.2e9, 5e9), (1e-9, 1e-6), (2e-3, 60e-3))

@@ -14,7 +14,15 @@ from fcsjax import Rig, RigInputs, RigParams
 from fcsjax.physics.params import ParameterError, get, replace
 from fcsjax.physics.signals import Chirp, Step, Sum
 from fcsjax.solve.simulate import SolverConfig
-from identification.fit import Experiment, FitParameter, covariance, identifiability_report, check_paths, fit, simulate_experiment
+from identification.fit import (
+    Experiment,
+    FitParameter,
+    check_paths,
+    covariance,
+    fit,
+    identifiability_report,
+    simulate_experiment,
+)
 
 
 @pytest.mark.parametrize("lo, hi, x", [(1e8, 1e10, 1.4e9), (-0.01, 0.01, 0.003), (0.0, 1.0, 0.25)])

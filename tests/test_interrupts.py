@@ -112,9 +112,10 @@ def signalled_when(argv, sig, when):
 
 def _valve_curves(folder: Path) -> list[str]:
     """fit-valve's options for four synthetic static curves (test_valve_fit's valve and bench)."""
+    from test_valve_fit import ARGS, COND, TRUE
+
     from fcsjax.physics.params import Fluid
     from identification import valve as vf
-    from test_valve_fit import ARGS, COND, TRUE
 
     curves = vf.synthetic_curves(TRUE, Fluid(), COND, n=200, noise=0.003, hysteresis=0.6e-3, seed=5)
     options = {vf.FLOW_GAIN: "--flow-gain", vf.PRESSURE_GAIN: "--pressure-gain", vf.LEAKAGE: "--leakage",

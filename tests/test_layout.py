@@ -35,7 +35,7 @@ RANKS = {
 
 def rank(module: str) -> int:
     best = None
-    for room, r in RANKS.items():
+    for room in RANKS:
         if (module == room or module.startswith(room + ".")) and (best is None or len(room) > len(best)):
             best = room
     assert best is not None, f"{module}: in no room of the layout (add it to RANKS)"

@@ -19,10 +19,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from standins import stand_in
 
 from fcsjax import montecarlo as mc
 from fcsjax.physics.params import as_arrays, replace
-from standins import stand_in
 
 CHUNK = 4
 TEST_TOML = """\

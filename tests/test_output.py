@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from standins import stand_in
 
 from fcsjax.cli import main
 from fcsjax.files import output
-from standins import stand_in
 
 ROOT = Path(__file__).resolve().parents[1]
 

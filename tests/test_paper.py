@@ -9,13 +9,12 @@ from __future__ import annotations
 
 import json
 
-import numpy as np
 import pytest
 
-from fcsjax.paper import job as paper
-from fcsjax.physics.params import Params
 from fcsjax.cli import main
+from fcsjax.paper import job as paper
 from fcsjax.paper.format import FIGURE_NAMES
+from fcsjax.physics.params import Params
 
 STEP_KEYS = ("td_s", "tr1_s", "tr2_s", "tp_s", "ts_s", "mp_percent", "ess_deg", "rate_deg_s")
 

@@ -20,7 +20,7 @@ import pytest
 
 from fcsjax.files import parameters as PF
 from fcsjax.physics import units
-from fcsjax.physics.components import ehsv, cylinder
+from fcsjax.physics.components import cylinder, ehsv
 from fcsjax.physics.params import Params, field_meta
 from fcsjax.physics.system import RigParams
 
@@ -139,7 +139,7 @@ def test_first_quantity_of_the_values_kind_equals_the_value(tree):
 def test_every_quantity_of_another_kind_is_checked(tree):
     derived = _derived(Params())
     unchecked = []
-    for path, value, unit, comment in entries(tree):
+    for path, _value, unit, comment in entries(tree):
         dim = units.dimension(unit)
         other = [text for _, d, text in quantities(comment) if d != dim]
         if other and _key(path) not in derived:

@@ -30,10 +30,10 @@ from jax.flatten_util import ravel_pytree
 ca = pytest.importorskip("casadi")
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import peers
+import peers  # noqa: E402 - benchmarks/ is not a package (issue 37: its interpreter to move to one)
 
-from fcsjax.physics.components import check_valves, fluid, line, supply
-from fcsjax.solve.simulate import SolverConfig, simulate_arrays
+from fcsjax.physics.components import check_valves, fluid, line, supply  # noqa: E402
+from fcsjax.solve.simulate import SolverConfig, simulate_arrays  # noqa: E402
 
 T1 = 0.05
 STEP = 0.01

@@ -32,9 +32,7 @@ from jax.flatten_util import ravel_pytree
 
 import fcsjax
 from fcsjax import Rig, RigInputs, RigParams, Step, simulate
-from fcsjax.physics.components import cylinder as cyl
-from fcsjax.physics.components import ehsv as ehsv_mod
-from fcsjax.physics.components import line
+from fcsjax.physics.components import cylinder as cyl, ehsv as ehsv_mod, line
 from fcsjax.physics.params import Actuator, as_arrays, replace
 from fcsjax.physics.system import ActuatorState, Drive, Load, actuator_rates
 

@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 
 from fcsjax import scenario
-from fcsjax.files import records as io
-from fcsjax.files import toml as _toml
+from fcsjax.files import records as io, toml as _toml
 from fcsjax.physics.signals import Chirp, Sampled, Sequence, Sine, Step, Sum
 
 HEAD = """\

@@ -31,7 +31,7 @@ import scipy.integrate
 from jax.flatten_util import ravel_pytree
 
 import fcsjax
-from fcsjax import ActiveActive, Params, PlantInputs, SolverConfig, Sine, Step, Sum
+from fcsjax import ActiveActive, Params, PlantInputs, Sine, SolverConfig, Step, Sum
 from fcsjax.physics.params import as_arrays
 from fcsjax.solve.simulate import scaled_field
 

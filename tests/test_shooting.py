@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from standins import stand_in
 
 from fcsjax.files import records as io
 from fcsjax.physics.params import param, replace
@@ -25,7 +26,6 @@ from fcsjax.solve.simulate import SolverConfig
 from identification import shooting
 from identification.experiment import ExperimentError, load_experiments
 from identification.fit import Experiment, FitParameter, fit, residual_function, simulate_experiment
-from standins import stand_in
 
 # --------------------------------------------------------------------------------------------------
 # A small system: a mass on a spring and damper driven by a force, its position read with an offset
@@ -330,7 +330,6 @@ def test_file_option_is_read_and_checked_against_the_records(folder):
 
 def test_the_command_passes_the_option_to_the_fit(folder, monkeypatch, capsys):
     import identification.fit
-
     from fcsjax.cli import main
 
     seen = {}

@@ -129,9 +129,9 @@ def test_a_batch_whose_every_factorisation_is_refused_reports_failure_not_number
     """With the probe's tolerance below zero every factorisation is refused: every step is rejected, so
     the vmapped solve ends on its step budget and says so (ok False), instead of returning numbers."""
     import equinox as eqx
+    from test_sparsity import _cases
 
     from fcsjax.solve.simulate import SolverConfig, simulate_arrays
-    from test_sparsity import _cases
 
     monkeypatch.setattr(sparselu, "PROBE_TOL", -1.0)
     name, system, params, inputs = _cases()[0]

@@ -3,7 +3,6 @@
 import types
 
 import pytest
-
 from standins import stand_in
 
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import fcsjax
-from fcsjax import ActiveActive, Params, PlantInputs, SolverConfig, Sine, Step, Sum
+from fcsjax import ActiveActive, Params, PlantInputs, Sine, SolverConfig, Step, Sum
 from fcsjax.physics.params import as_arrays, replace
 from fcsjax.solve.simulate import simulate_arrays
 

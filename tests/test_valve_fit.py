@@ -66,7 +66,7 @@ def test_parameters_recovered_within_3_percent(fitted):
 
 def test_figures_match_numpy_on_the_synthetic_curves(fitted):
     curves, _, r = fitted
-    fg, pg, lk = curves[vf.FLOW_GAIN], curves[vf.PRESSURE_GAIN], curves[vf.LEAKAGE]
+    fg, lk = curves[vf.FLOW_GAIN], curves[vf.LEAKAGE]
     i0 = -TRUE.null_bias
     up = np.arange(fg.n) < fg.n // 2
     m = np.abs(fg.x - i0) <= 0.5 * COND.rated_current

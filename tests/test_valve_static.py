@@ -10,9 +10,9 @@ import pytest
 from scipy import optimize
 
 from fcsjax.analysis import valve_static as vs
-from fcsjax.physics.smooth import orifice_flow
 from fcsjax.physics.components import ehsv
 from fcsjax.physics.params import Ehsv, Fluid
+from fcsjax.physics.smooth import orifice_flow
 
 PSI = 6894.757293168361
 FL = Fluid()

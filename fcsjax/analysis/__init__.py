@@ -6,8 +6,18 @@
   tests (JAX, differentiable).
 """
 
-from fcsjax.analysis.response import (Margins, SineFit, StepMetrics, bandwidth, bode, frequency_response_from_sines,
-                                      margins, resonance, sine_fit, step_metrics)
+from fcsjax.analysis.response import (
+                                      Margins,
+                                      SineFit,
+                                      StepMetrics,
+                                      bandwidth,
+                                      bode,
+                                      frequency_response_from_sines,
+                                      margins,
+                                      resonance,
+                                      sine_fit,
+                                      step_metrics,
+)
 
 __all__ = ["Margins", "SineFit", "StepMetrics", "bandwidth", "bode", "frequency_response_from_sines", "margins",
            "resonance", "sine_fit", "step_metrics"]

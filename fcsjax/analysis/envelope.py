@@ -24,8 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fcsjax.files.cache import jit
 from fcsjax.analysis.response import step_metrics
+from fcsjax.files.cache import jit
 from fcsjax.physics import units
 from fcsjax.physics.params import Params, as_arrays, replace, stack
 from fcsjax.physics.signals import Chirp, Step

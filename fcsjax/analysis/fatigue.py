@@ -98,7 +98,7 @@ class SNCurve:
 
     @classmethod
     def from_reference(cls, reference_range: float, reference_cycles: float, m: float,
-                       endurance: float = 0.0) -> "SNCurve":
+                       endurance: float = 0.0) -> SNCurve:
         if not (reference_range > 0 and reference_cycles > 0):
             raise ValueError("S-N curve: the reference range and cycles must be positive")
         return cls(C=float(reference_cycles) * float(reference_range) ** float(m), m=float(m),

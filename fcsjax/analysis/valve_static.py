@@ -55,9 +55,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from fcsjax.physics.smooth import contact_depth, orifice_flow, signed_sqrt, smooth_relu
 from fcsjax.physics.components import ehsv
 from fcsjax.physics.params import Ehsv, Fluid
+from fcsjax.physics.smooth import contact_depth, orifice_flow, signed_sqrt, smooth_relu
 
 NEWTON_ITERATIONS = 8  # bracketed Newton steps of each pressure solve (machine precision after ~4)
 

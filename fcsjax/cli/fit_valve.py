@@ -21,8 +21,18 @@ from fcsjax.files.output import check_output_folder
 from fcsjax.files.parameters import load
 from fcsjax.physics.params import Params
 from fcsjax.physics.units import LPM, MA, PSI
-from identification.valve import (FLOW_GAIN, FLOW_VS_DP, LEAKAGE, PRESSURE_GAIN, Conditions, ValveDataError,
-                                  check_curves, fit_valve, read_curve, write_outputs)
+from identification.valve import (
+    FLOW_GAIN,
+    FLOW_VS_DP,
+    LEAKAGE,
+    PRESSURE_GAIN,
+    Conditions,
+    ValveDataError,
+    check_curves,
+    fit_valve,
+    read_curve,
+    write_outputs,
+)
 
 _OPTIONS = ((FLOW_GAIN, "flow_gain"), (PRESSURE_GAIN, "pressure_gain"), (LEAKAGE, "leakage"), (FLOW_VS_DP, "flow_vs_dp"))
 _FIGURES = (("flow_gain_lpm_per_ma", "flow gain", "L/min/mA"), ("rated_flow_lpm", "rated flow", "L/min"),

@@ -12,8 +12,15 @@ import threading
 from fcsjax.cli.common import exit_now, in_worker
 from fcsjax.files.cache import cacheable_error_checks, enable_compilation_cache
 from fcsjax.files.output import check_output_folder
-from fcsjax.montecarlo import (DEFAULT_CHUNK, DEFAULT_TOLERANCES_TOML, SCENARIOS, MonteCarloError, load_tolerances,
-                               run_montecarlo, write_results)
+from fcsjax.montecarlo import (
+    DEFAULT_CHUNK,
+    DEFAULT_TOLERANCES_TOML,
+    SCENARIOS,
+    MonteCarloError,
+    load_tolerances,
+    run_montecarlo,
+    write_results,
+)
 from fcsjax.montecarlo.run import progress_bar
 
 

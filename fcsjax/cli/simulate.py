@@ -55,7 +55,6 @@ def run(args) -> int:
         raise OSError(f"--csv and --plot name the same file {args.csv}")
     sc = load_scenario(args.scenario) if args.scenario is not None else default_scenario()
 
-    import jax
 
     enable_compilation_cache()
     print(f"{PROG}: simulating {sc.source} ({sc.rig}, {_fmt_time(sc.duration)}; a first run compiles)", flush=True)

@@ -139,3 +139,16 @@ def jsonable(x):
     if isinstance(x, (float, np.floating)):
         return float(x) if np.isfinite(x) else None
     return x
+
+
+def figure(**kwargs):
+    """A matplotlib ``Figure`` with its own Agg canvas (``kwargs`` to ``Figure``): for writing PNGs
+    without pyplot, so that no global backend is set or figure kept in the process (a notebook's
+    backend stays its own)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(**kwargs)
+    FigureCanvasAgg(fig)
+    return fig
+

@@ -20,8 +20,7 @@ from __future__ import annotations
 import tomllib
 from pathlib import Path
 
-from fcsjax.files import output
-from fcsjax.files import toml as _toml_files
+from fcsjax.files import output, toml as _toml_files
 from fcsjax.files.toml import read_text
 from fcsjax.physics import units
 from fcsjax.physics.params import ParameterError, Params, check_value, field_meta, leaves_with_meta, replace, validate

@@ -42,13 +42,34 @@ sensitivities) and :mod:`~fcsjax.montecarlo.output` (files and plots). The toler
 """
 
 from fcsjax.montecarlo.output import plot_results, read_table, write_results, write_table
-from fcsjax.montecarlo.programs import (DEFAULT_CHUNK, TOLERANCE, batch_params, default_chunk_size, devices, metrics,
-                                        program, scenario_inputs, simulate_chunk, solver_config)
+from fcsjax.montecarlo.programs import (
+                                        DEFAULT_CHUNK,
+                                        TOLERANCE,
+                                        batch_params,
+                                        default_chunk_size,
+                                        devices,
+                                        metrics,
+                                        program,
+                                        scenario_inputs,
+                                        simulate_chunk,
+                                        solver_config,
+)
 from fcsjax.montecarlo.results import FAILURES, METRICS, agreement, sensitivities, src, stats, summarise
 from fcsjax.montecarlo.run import progress_bar, run_montecarlo
 from fcsjax.montecarlo.sampling import sample, unit_samples
-from fcsjax.montecarlo.spec import (DEFAULT_TOLERANCES_TOML, DISTRIBUTIONS, METHODS, SCENARIOS, MonteCarloError,
-                                    Scenario, Spec, ToleranceError, Variable, load_tolerances, loads)
+from fcsjax.montecarlo.spec import (
+                                        DEFAULT_TOLERANCES_TOML,
+                                        DISTRIBUTIONS,
+                                        METHODS,
+                                        SCENARIOS,
+                                        MonteCarloError,
+                                        Scenario,
+                                        Spec,
+                                        ToleranceError,
+                                        Variable,
+                                        load_tolerances,
+                                        loads,
+)
 
 __all__ = [
     "DEFAULT_CHUNK", "DEFAULT_TOLERANCES_TOML", "DISTRIBUTIONS", "FAILURES", "METHODS", "METRICS", "SCENARIOS",

@@ -56,8 +56,7 @@ from fcsjax.montecarlo.programs import figure_jacobian
 from fcsjax.montecarlo.run import run_montecarlo
 from fcsjax.montecarlo.sampling import scores
 from fcsjax.montecarlo.spec import Spec, loads
-from fcsjax.physics import params as params_tree
-from fcsjax.physics import units
+from fcsjax.physics import params as params_tree, units
 
 MAGNITUDES = ("force_fight_peak_N", "force_fight_rms_N", "force_fight_initial_abs_N", "force_fight_final_abs_N",
               "lug_1_peak_N", "lug_2_peak_N", "lug_load_peak_N", "surface_error_peak_deg", "surface_error_final_abs_deg")
@@ -639,14 +638,12 @@ def plot_allocation(a: Allocation, folder: Path, verified: dict | None = None,
                     verified_common: dict | None = None) -> list[str]:
     """``allocation.png``: the width ratios per tolerance (allocated and common factor, with their
     bounds) and the exceedance of the figure before, at the common factor and allocated."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from fcsjax.files.output import figure as _figure
 
     lim = a.limit
     scale, unit = (1e-3, "kN") if lim.unit == "N" else (1e-6, "MPa") if lim.unit == "Pa" else (1.0, lim.unit)
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.8))
+    fig = _figure(figsize=(12, 4.8))
+    ax1, ax2 = fig.subplots(1, 2)
     names = [t.path.split(".", 1)[-1] for t in a.spec.tolerances]
     y = np.arange(len(names))
     ax1.barh(y + 0.2, a.after.ratios, height=0.4, label="allocated")
@@ -675,7 +672,6 @@ def plot_allocation(a: Allocation, folder: Path, verified: dict | None = None,
     ax2.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(folder / "allocation.png", dpi=110)
-    plt.close(fig)
     return ["allocation.png"]
 
 

@@ -48,23 +48,20 @@ def read_table(path: str | Path) -> dict:
     return out
 
 
-def _save(plt, fig, folder: Path, name: str) -> str:
+def _save(fig, folder: Path, name: str) -> str:
     fig.tight_layout()
     fig.savefig(folder / name, dpi=100)
-    plt.close(fig)
     return name
 
 
 def plot_results(res: dict, folder: Path) -> list[str]:
     """Histograms, the exceedance curve, the frequency envelope (sine, sweep) and sensitivity bars (PNG)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from fcsjax.files.output import figure as _figure
 
     t, ok, s = res["table"], res["ok"], res["summary"]
     names = []
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    fig = _figure(figsize=(13, 3.8))
+    axes = fig.subplots(1, 3)
     for ax, key, label in zip(axes, ("force_fight_peak_N", "force_fight_rms_N", "lug_load_peak_N"),
                               ("force-fight peak (kN)", "force-fight RMS (kN)", "lug load peak (kN)")):
         x = t[key][ok] / 1e3
@@ -73,31 +70,34 @@ def plot_results(res: dict, folder: Path) -> list[str]:
         ax.grid(True, lw=0.3)
     axes[0].set_ylabel("samples")
     fig.suptitle(f"{s['n']} samples, {s['failed']} failed, scenario {s['scenario']['name']}", fontsize="medium")
-    names.append(_save(plt, fig, folder, "histograms.png"))
+    names.append(_save(fig, folder, "histograms.png"))
 
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig = _figure(figsize=(6, 4))
+    ax = fig.subplots()
     x = np.sort(t["force_fight_peak_N"][ok])[::-1] / 1e3
     if x.size:
         ax.semilogy(x, np.arange(1, x.size + 1) / x.size, drawstyle="steps-post")
     ax.set_xlabel("force-fight peak (kN)")
     ax.set_ylabel("probability of exceedance")
     ax.grid(True, which="both", lw=0.3)
-    names.append(_save(plt, fig, folder, "exceedance.png"))
+    names.append(_save(fig, folder, "exceedance.png"))
 
     env = res["envelope"]
     if env is not None and env["p50_N"] is not None:
-        fig, ax = plt.subplots(figsize=(6, 4))
+        fig = _figure(figsize=(6, 4))
+        ax = fig.subplots()
         ax.loglog(env["f_hz"], np.asarray(env["p50_N"]) / 1e3, "o-", label="p50")
         ax.loglog(env["f_hz"], np.asarray(env["p99_N"]) / 1e3, "s-", label="p99")
         ax.set_xlabel("command frequency (Hz)")
         ax.set_ylabel("force-fight amplitude (kN)")
         ax.legend()
         ax.grid(True, which="both", lw=0.3)
-        names.append(_save(plt, fig, folder, "frequency_envelope.png"))
+        names.append(_save(fig, folder, "frequency_envelope.png"))
 
     ranked = s["sensitivity"]
     if ranked:
-        fig, ax = plt.subplots(figsize=(7, 0.35 * len(ranked) + 1.5))
+        fig = _figure(figsize=(7, 0.35 * len(ranked) + 1.5))
+        ax = fig.subplots()
         y = np.arange(len(ranked))
         if "gradient_share" in ranked[0]:
             ax.barh(y - 0.2, [r["gradient_share"] for r in ranked], 0.4, label="gradient")
@@ -107,7 +107,7 @@ def plot_results(res: dict, folder: Path) -> list[str]:
         ax.set_xlabel("share of the force-fight variance")
         ax.legend()
         ax.grid(True, axis="x", lw=0.3)
-        names.append(_save(plt, fig, folder, "sensitivity.png"))
+        names.append(_save(fig, folder, "sensitivity.png"))
     return names
 
 

@@ -64,8 +64,8 @@ def scenario_inputs(sc: Scenario, nominal):
     import equinox as eqx
     import jax.numpy as jnp
 
-    from fcsjax.solve.closed_loop import ClosedLoopInputs
     from fcsjax.physics.signals import Sine, Step
+    from fcsjax.solve.closed_loop import ClosedLoopInputs
 
     if sc.name == "step":
         hm = sc.load * float(nominal.surface.design_hinge_moment)

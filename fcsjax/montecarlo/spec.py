@@ -16,8 +16,7 @@ from typing import Any
 import numpy as np
 
 from fcsjax.analysis import fatigue
-from fcsjax.files import parameters
-from fcsjax.files import toml as toml_files
+from fcsjax.files import parameters, toml as toml_files
 from fcsjax.physics import params as params_tree
 
 DEFAULT_SOURCE = "<default tolerances>"

@@ -34,9 +34,22 @@ from matplotlib.ticker import MultipleLocator
 from matplotlib.transforms import blended_transform_factory
 
 from fcsjax.analysis import bode
-from fcsjax.paper.format import (CLOSED_FIGURE, EHSV_FIGURE, FAILURE_FIGURE, FORCE_FIGHT_FIGURE, LOOP_FIGURE,
-                                 STEP_FIGURES, STEP_ROWS, align_phase, cplx, fmt, log_interp, num,
-                                 ok, real)
+from fcsjax.paper.format import (
+    CLOSED_FIGURE,
+    EHSV_FIGURE,
+    FAILURE_FIGURE,
+    FORCE_FIGHT_FIGURE,
+    LOOP_FIGURE,
+    STEP_FIGURES,
+    STEP_ROWS,
+    align_phase,
+    cplx,
+    fmt,
+    log_interp,
+    num,
+    ok,
+    real,
+)
 
 __all__ = ["plot_bode_closed", "plot_bode_loop", "plot_ehsv", "plot_failure", "plot_force_fight", "plot_step",
            "write_figures"]

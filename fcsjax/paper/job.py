@@ -21,14 +21,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fcsjax.files.cache import jit
 from fcsjax import analysis
+from fcsjax.files.cache import jit
 from fcsjax.files.output import check_output_folder, output_folder, write_json
 from fcsjax.physics import units
-from fcsjax.solve.closed_loop import ClosedLoop, ClosedLoopInputs, simulate_closed_loop, samples
-from fcsjax.solve.linear import linearise
 from fcsjax.physics.params import Params, as_arrays, get, replace
-from fcsjax.physics.signals import Failures, NEVER, Sine, Step
+from fcsjax.physics.signals import NEVER, Failures, Sine, Step
+from fcsjax.solve.closed_loop import ClosedLoop, ClosedLoopInputs, samples, simulate_closed_loop
+from fcsjax.solve.linear import linearise
 from fcsjax.solve.simulate import SolverConfig
 
 PSI = units.PSI

@@ -5,19 +5,35 @@ case, with the figures embedded. :func:`render_report` returns the text; :func:`
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
-
-import math
 
 import numpy as np
 
 from fcsjax.analysis import bode
 from fcsjax.files.output import write_text
-from fcsjax.paper.format import (CLOSED_FIGURE, EHSV_FIGURE, FAILURE_FIGURE, FORCE_FIGHT_FIGURE, LOOP_FIGURE,
-                                 PAPER_REFERENCE, STEP_FIGURES, STEP_ROWS, align_phase, cplx, fmt, log_interp, md,
-                                 num, ok, real, table, unit_of_key)
+from fcsjax.paper.format import (
+    CLOSED_FIGURE,
+    EHSV_FIGURE,
+    FAILURE_FIGURE,
+    FORCE_FIGHT_FIGURE,
+    LOOP_FIGURE,
+    PAPER_REFERENCE,
+    STEP_FIGURES,
+    STEP_ROWS,
+    align_phase,
+    cplx,
+    fmt,
+    log_interp,
+    md,
+    num,
+    ok,
+    real,
+    table,
+    unit_of_key,
+)
 
 __all__ = ["render_report", "write_report"]
 

@@ -235,7 +235,7 @@ class Sampled(Signal):
         self.slopes = jnp.zeros_like(jnp.asarray(values, dtype=float)) if slopes is None else slopes
 
     @classmethod
-    def spline(cls, times, values) -> "Sampled":
+    def spline(cls, times, values) -> Sampled:
         """The not-a-knot cubic spline through ``(times, values)`` (numpy arrays; slopes precomputed)."""
         from scipy.interpolate import CubicSpline
 

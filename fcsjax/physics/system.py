@@ -12,10 +12,10 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from fcsjax.physics.smooth import orifice_flow, ramp, series_area
 from fcsjax.physics.components import check_valves, cylinder, ehsv, fluid, line, mode_valve, reservoir, supply, surface
 from fcsjax.physics.params import Actuator, Params, param, stack
 from fcsjax.physics.signals import Constant, Failures, Signal
+from fcsjax.physics.smooth import orifice_flow, ramp, series_area
 
 # --------------------------------------------------------------------------------------------------
 # One actuator
@@ -228,7 +228,7 @@ class ActiveActive(eqx.Module):
     # every evaluation of the field.
     lines: tuple | None = None
 
-    def prepare(self, params: Params) -> "ActiveActive":
+    def prepare(self, params: Params) -> ActiveActive:
         """This system with its lines' coefficients computed for ``params``: they depend on the
         parameters only, so a solve computes them (and their derivatives) once instead of at every
         evaluation of the field, and compiles them once."""
@@ -325,7 +325,7 @@ class Rig(eqx.Module):
     line_modes: int = eqx.field(static=True, default=line.N_MODES)
     lines: tuple | None = None  # as ActiveActive's
 
-    def prepare(self, params: RigParams) -> "Rig":
+    def prepare(self, params: RigParams) -> Rig:
         """As :meth:`ActiveActive.prepare`."""
         return Rig(self.line_modes, line_coefficients(params.actuator, self.line_modes))
 

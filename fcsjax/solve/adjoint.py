@@ -28,7 +28,7 @@ taken as one vmapped vjp (7 us a point instead of 237, measured alone).
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import diffrax
 import equinox as eqx

@@ -33,9 +33,9 @@ from fcsjax.files.cache import jit
 from fcsjax.physics import fcc
 from fcsjax.physics.params import Params, as_arrays, stack
 from fcsjax.physics.signals import Constant, Failures, Signal
+from fcsjax.physics.system import ActiveActive, PlantInputs, Rig, RigInputs, State
 from fcsjax.solve import newton
 from fcsjax.solve.simulate import SolverConfig, Trajectory, scaled_field, step_controller
-from fcsjax.physics.system import ActiveActive, PlantInputs, Rig, RigInputs, State
 
 
 class ClosedLoopInputs(eqx.Module):
@@ -97,7 +97,7 @@ class HeldPlant(eqx.Module):
 
     plant: ActiveActive | Rig = ActiveActive()
 
-    def prepare(self, params) -> "HeldPlant":
+    def prepare(self, params) -> HeldPlant:
         """The plant's :meth:`fcsjax.ActiveActive.prepare`."""
         return HeldPlant(self.plant.prepare(params))
 

@@ -27,8 +27,8 @@ from jax.flatten_util import ravel_pytree
 
 from fcsjax.files.cache import jit
 from fcsjax.physics import fcc
-from fcsjax.solve.closed_loop import ClosedLoop, ClosedLoopInputs, held_inputs
 from fcsjax.physics.params import as_arrays
+from fcsjax.solve.closed_loop import ClosedLoop, ClosedLoopInputs, held_inputs
 from fcsjax.solve.simulate import scaled_field
 
 

@@ -16,8 +16,8 @@ from jax.flatten_util import ravel_pytree
 from scipy.integrate import solve_ivp
 
 from fcsjax.physics import fcc
-from fcsjax.solve.closed_loop import ClosedLoop, ClosedLoopInputs, samples
 from fcsjax.physics.params import as_arrays
+from fcsjax.solve.closed_loop import ClosedLoop, ClosedLoopInputs, samples
 from fcsjax.solve.simulate import scaled_field
 
 

@@ -225,7 +225,7 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
     def func(self, terms, t0, y0, args):
         return terms.vf(t0, y0, args)
 
-    def linearise(self, f, t0, h, v0, args) -> "Linearisation":
+    def linearise(self, f, t0, h, v0, args) -> Linearisation:
         """A W-method step's constants at (t0, v0) with step ``h``, for the flat field ``f(t, v, args)``:
         the exact Jacobian df/dv and df/dt (one compressed forward-mode pass over (v, t), on values cut
         off from differentiation: fcsjax.solve.sparsity) and the factors of W = I/(h gamma) - J, J the

@@ -23,17 +23,16 @@ import functools
 import diffrax
 import equinox as eqx
 import jax
-import numpy as np
 import jax.numpy as jnp
+import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from fcsjax.files.cache import jit
 from fcsjax.physics.params import as_arrays
-from fcsjax.solve import adjoint, newton
-from fcsjax.solve.rosenbrock import Rodas3, Ros34pw2
 from fcsjax.physics.signals import max_step
 from fcsjax.physics.system import ActiveActive
-
+from fcsjax.solve import adjoint, newton
+from fcsjax.solve.rosenbrock import Rodas3, Ros34pw2
 
 ADJOINTS = ("checkpoint", "recursive", "forward")
 
@@ -159,7 +158,7 @@ class Trajectory(eqx.Module):
                 if "steps" in reason else "tighten rtol or check the parameters")
         return f"{where}; {hint}"
 
-    def check(self) -> "Trajectory":
+    def check(self) -> Trajectory:
         """Raise RuntimeError with the solver's reason if the solve failed (single runs only)."""
         if not bool(jnp.all(self.ok)):
             raise RuntimeError(f"the solver failed: {self.message} after {int(jnp.max(self.num_steps))} steps")

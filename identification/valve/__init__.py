@@ -73,11 +73,33 @@ The room: :mod:`~identification.valve.curves` (reading the curves, the test cond
 :mod:`~identification.valve.output` (the files).
 """
 
-from identification.valve.curves import (COLUMNS, CURVES, FLOW_GAIN, FLOW_VS_DP, LEAKAGE, LPM, MA, MIN_POINTS,
-                                         PRESSURE_GAIN, PSI, SWEPT, Conditions, Curve, ValveDataError, read_curve,
-                                         write_curve_csv)
-from identification.valve.features import (flow_one_sided, leakage_peak, leakage_without_peak, null_and_hysteresis,
-                                           polarity, pressure_through_null, sweep_direction)
+from identification.valve.curves import (
+                                         COLUMNS,
+                                         CURVES,
+                                         FLOW_GAIN,
+                                         FLOW_VS_DP,
+                                         LEAKAGE,
+                                         LPM,
+                                         MA,
+                                         MIN_POINTS,
+                                         PRESSURE_GAIN,
+                                         PSI,
+                                         SWEPT,
+                                         Conditions,
+                                         Curve,
+                                         ValveDataError,
+                                         read_curve,
+                                         write_curve_csv,
+)
+from identification.valve.features import (
+                                         flow_one_sided,
+                                         leakage_peak,
+                                         leakage_without_peak,
+                                         null_and_hysteresis,
+                                         polarity,
+                                         pressure_through_null,
+                                         sweep_direction,
+)
 from identification.valve.fit import FIGURE_CURVES, FIGURES, ValveFit, check_curves, fit_valve, synthetic_curves
 from identification.valve.output import parameter_file_text, plot_curve, result_json, write_model_csv, write_outputs
 

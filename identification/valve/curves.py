@@ -151,7 +151,7 @@ class Conditions:
 
     def check(self, stroke: float = 3e-4) -> None:
         """Raise ValveDataError for an impossible test condition (one line)."""
-        for name, v, unit, scale in (("supply pressure", self.supply, "psi", PSI),
+        for name, v, _unit, _scale in (("supply pressure", self.supply, "psi", PSI),
                                      ("rated current", self.rated_current, "mA", MA),
                                      ("flow-gain valve pressure drop", self.flow_gain_dp, "psi", PSI),
                                      ("return pressure", self.return_pressure, "psi", PSI),

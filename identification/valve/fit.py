@@ -7,16 +7,34 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
 from fcsjax.physics import units
-from identification.valve.curves import (COLUMNS, CURVES, FLOW_GAIN, FLOW_VS_DP, LEAKAGE, LPM, MA, PRESSURE_GAIN, SWEPT,
-                                         Conditions, Curve, ValveDataError)
-from identification.valve.features import (flow_one_sided, leakage_peak, leakage_without_peak, null_and_hysteresis,
-                                           polarity, pressure_through_null, sweep_direction)
-
+from identification.valve.curves import (
+    COLUMNS,
+    CURVES,
+    FLOW_GAIN,
+    FLOW_VS_DP,
+    LEAKAGE,
+    LPM,
+    MA,
+    PRESSURE_GAIN,
+    SWEPT,
+    Conditions,
+    Curve,
+    ValveDataError,
+)
+from identification.valve.features import (
+    flow_one_sided,
+    leakage_peak,
+    leakage_without_peak,
+    null_and_hysteresis,
+    polarity,
+    pressure_through_null,
+    sweep_direction,
+)
 
 _UNITS = dict(area_gradient="m", lap="m", radial_clearance="m", pilot_leak_area="m^2", null_bias="A",
               torque_constant="N m/A")

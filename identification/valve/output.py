@@ -10,8 +10,19 @@ import numpy as np
 from fcsjax.files import output
 from fcsjax.files.parameters import dumps
 from fcsjax.physics import units
-from identification.valve.curves import (COLUMNS, FLOW_GAIN, FLOW_VS_DP, LEAKAGE, LPM, MA, PRESSURE_GAIN, PSI, SWEPT,
-                                         TITLES, Curve)
+from identification.valve.curves import (
+    COLUMNS,
+    FLOW_GAIN,
+    FLOW_VS_DP,
+    LEAKAGE,
+    LPM,
+    MA,
+    PRESSURE_GAIN,
+    PSI,
+    SWEPT,
+    TITLES,
+    Curve,
+)
 from identification.valve.features import sweep_direction
 from identification.valve.fit import ValveFit
 

@@ -2,10 +2,12 @@
 Errors: e_dB = 20 log10|H_model/H_exact|, e_deg = angle(H_model/H_exact), max over 1..300 Hz
 (log grid of NF points + every lossless quarter- and half-wave frequency n c/(4L) in the band)."""
 import sys
+
 import numpy as np
+
 sys.path.insert(0, __import__('os').path.dirname(__import__('os').path.abspath(__file__)))
-import reference as ref
 import model as mdl
+import reference as ref
 
 NF = 12000
 FMAX = 300.0

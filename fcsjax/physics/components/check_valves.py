@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-
-from fcsjax.physics.smooth import orifice_flow, smoothstep
 from fcsjax.physics.params import CheckValve, Fluid
+from fcsjax.physics.smooth import orifice_flow, smoothstep
 
 
 def opening(cv: CheckValve, dp):

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from fcsjax.physics.smooth import hard_stop_force, orifice_flow
 from fcsjax.physics.params import Cylinder, Fluid
+from fcsjax.physics.smooth import hard_stop_force, orifice_flow
 
 
 def volumes(c: Cylinder, x_p):

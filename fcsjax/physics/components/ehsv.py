@@ -32,8 +32,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from fcsjax.physics.smooth import hard_stop_force, orifice_flow, signed_sqrt, smooth_relu
 from fcsjax.physics.params import Ehsv, Fluid
+from fcsjax.physics.smooth import hard_stop_force, orifice_flow, signed_sqrt, smooth_relu
 
 
 def natural_frequency_pilot(e: Ehsv):

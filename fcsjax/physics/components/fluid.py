@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from fcsjax.physics.smooth import smooth_relu
 from fcsjax.physics.params import Fluid
+from fcsjax.physics.smooth import smooth_relu
 
 # Pa absolute: the pressure below which a liquid column parts (vapour and released air). Mineral
 # hydraulic oil's vapour pressure is well below it; the air-release pressure of aerated oil above it.

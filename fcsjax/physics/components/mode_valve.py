@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from fcsjax.physics.smooth import smoothstep
 from fcsjax.physics.params import ModeValve
+from fcsjax.physics.smooth import smoothstep
 
 
 def target(mv: ModeValve, solenoid, p_supply, p_return):

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from fcsjax.physics.smooth import smoothstep
 from fcsjax.physics.params import Reservoir
+from fcsjax.physics.smooth import smoothstep
 
 
 def pressure(r: Reservoir, volume):

@@ -7,8 +7,7 @@ import math
 
 import jax.numpy as jnp
 
-from fcsjax.physics.components import fluid as fluid_model
-from fcsjax.physics.components import line
+from fcsjax.physics.components import fluid as fluid_model, line
 from fcsjax.physics.params import Fluid, Supply
 
 
