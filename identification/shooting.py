@@ -89,7 +89,7 @@ def check_segments(experiments, segments) -> None:
 
 
 class _Shooting(eqx.Module):
-    """The segments of a group's records (:class:`identification.fit._Group`), stacked
+    """The segments of a group's records (:class:`identification.fit.model._Group`), stacked
     (members, segments, samples of a segment + 1), the last sample of a shorter segment repeated."""
 
     group: object  # the _Group

@@ -313,7 +313,7 @@ def test_a_step_sequence_space_and_its_scenario_file(tmp_path):
     path = tmp_path / "scenario.toml"
     path.write_text(design.scenario_toml(res))
     sc = scenario.load_scenario(path)
-    assert sc.config.method == design._config(sp).method == "ros34pw2"  # the solver the design evaluated with
+    assert sc.config.method == design.solver.solver_config(sp).method == "ros34pw2"  # the solver the design evaluated with
     t = jnp.asarray(sc.ts)
     np.testing.assert_allclose(np.asarray(jax.vmap(sc.inputs.current)(t)), np.asarray(jax.vmap(res.signal)(t)),
                                rtol=0, atol=1e-15)

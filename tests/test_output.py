@@ -150,29 +150,29 @@ def _fit_valve(monkeypatch):
 
 
 def _design(monkeypatch):
-    from identification import design
+    from identification.design import output as design_output
 
     def figures(res, folder):
         (folder / "input.png").write_bytes(b"png")
         return ["input.png"]
 
-    stand_in(monkeypatch, design, "design_json", lambda res: {"criterion": "D"})
-    stand_in(monkeypatch, design, "scenario_toml", lambda res: "# the designed test\n")
-    stand_in(monkeypatch, design, "plot_design", figures)
-    return lambda out: design.write_design_outputs(out, None), "identification.design.plot_design"
+    stand_in(monkeypatch, design_output, "design_json", lambda res: {"criterion": "D"})
+    stand_in(monkeypatch, design_output, "scenario_toml", lambda res: "# the designed test\n")
+    stand_in(monkeypatch, design_output, "plot_design", figures)
+    return lambda out: design_output.write_design_outputs(out, None), "identification.design.output.plot_design"
 
 
 def _allocate(monkeypatch):
-    from fcsjax.montecarlo import allocation
+    from fcsjax.montecarlo.allocation import files as allocation_files
 
     def figures(a, folder, verified=None, verified_common=None):
         (folder / "allocation.png").write_bytes(b"png")
         return ["allocation.png"]
 
-    stand_in(monkeypatch, allocation, "allocation_json", lambda a, v=None, c=None: {"limit": {}})
-    stand_in(monkeypatch, allocation, "allocated_text", lambda a, v=None: "# allocated\n")
-    stand_in(monkeypatch, allocation, "plot_allocation", figures)
-    return lambda out: allocation.write_allocation(out, None), "fcsjax.montecarlo.allocation.plot_allocation"
+    stand_in(monkeypatch, allocation_files, "allocation_json", lambda a, v=None, c=None: {"limit": {}})
+    stand_in(monkeypatch, allocation_files, "allocated_text", lambda a, v=None: "# allocated\n")
+    stand_in(monkeypatch, allocation_files, "plot_allocation", figures)
+    return lambda out: allocation_files.write_allocation(out, None), "fcsjax.montecarlo.allocation.files.plot_allocation"
 
 
 WRITERS = {"paper": _paper, "montecarlo": _montecarlo, "fit": _fit, "fit-valve": _fit_valve, "design-test": _design,

@@ -1,0 +1,90 @@
+"""Fit physical parameters to bench records through the differentiable model, with their uncertainty.
+
+An :class:`Experiment` is one record: a system (the single-actuator :class:`fcsjax.Rig`, or the
+active-active plant), its parameters apart from the fitted ones, the inputs that drove it (for a
+measured record, :class:`fcsjax.physics.signals.Sampled` signals of the logged columns), the sample times, and
+the measured channels with the noise level of each (SI). Several experiments share the fitted
+parameters of one :func:`fit`.
+
+The residual of channel c at sample k is ``(simulated - measured) / sigma_c``: with the right noise
+levels it is a unit normal, and the cost ``0.5 sum r^2`` is the negative log-likelihood. Each bounded
+parameter is fitted in an unconstrained coordinate ``u`` (:class:`FitParameter`): ``x = lo (hi/lo)^s(u)``
+with ``s`` the logistic function where the bounds are positive (log scale), ``lo + (hi - lo) s(u)``
+otherwise. The Jacobian of the residuals is exact, by forward-mode differentiation through the stiff
+solve (``jax.jacfwd``: one tangent per fitted parameter, cheaper than reverse mode for a handful of
+them). The default optimiser is Levenberg-Marquardt on that Jacobian, the natural method for a
+least-squares cost; optax's L-BFGS (backtracking line search) and Adam take the gradient ``J^T r``
+instead (``method="lbfgs"`` / ``"adam"``). On the shipped example (identification/example) both
+reach the same minimum: LM in 6 iterations, L-BFGS in 19 (each with line-search evaluations); on a
+shorter 5-300 Hz chirp record L-BFGS stops 15-30 % off where LM converges (a known failure, kept as
+a strict xfail in tests/test_identification.py): LM is the default for that reason.
+At the end the Gauss-Newton covariance is ``s^2 (J^T J)^-1`` with the residual variance ``s^2 = sum r^2 / (n - p)``.
+
+The rooms: :mod:`~identification.fit.model` (the fitted parameters, the experiments, the residuals
+and their Jacobian), :mod:`~identification.fit.lm` (Levenberg-Marquardt),
+:mod:`~identification.fit.global_step`, :mod:`~identification.fit.verdict` (the stop reasons, the
+noise test, the status), :mod:`~identification.fit.result` (the result, its covariance and
+diagnostics) and :mod:`~identification.fit.driver` (:func:`fit`).
+"""
+
+from identification.fit.driver import fit
+from identification.fit.global_step import (
+    GLOBAL_BETTER,
+    GLOBAL_POINTS,
+    GLOBAL_REFINE,
+    GLOBAL_ROUNDS,
+    GLOBAL_SEARCH,
+    at_point,
+    global_step,
+    line_minima,
+    scan_points,
+    search_if_needed,
+)
+from identification.fit.lm import COARSE_ABOVE, COARSE_FACTOR, COST_ATOL, MAX_U_STEP, check_stop, levenberg_marquardt
+from identification.fit.model import (
+    Experiment,
+    FitParameter,
+    canonical,
+    check_paths,
+    experiment_groups,
+    residual_function,
+    simulate_experiment,
+    with_values,
+)
+from identification.fit.result import (
+    FitResult,
+    FitState,
+    covariance,
+    diagnose,
+    finish,
+    identifiability_report,
+    result_from_state,
+    statistics,
+    true_value,
+)
+from identification.fit.verdict import (
+    BUDGET,
+    BUDGET_EXHAUSTED,
+    CHI2_ALPHA,
+    CONVERGED,
+    FAILED,
+    INTERRUPTED,
+    INTERRUPTED_STATUS,
+    LOCAL_MINIMUM,
+    MODEL_ERROR,
+    SIMULATION_FAILED,
+    STATIONARY,
+    STATUSES,
+    Stop,
+    noise_test,
+    verdict,
+)
+
+__all__ = ["BUDGET", "BUDGET_EXHAUSTED", "CHI2_ALPHA", "COARSE_ABOVE", "COARSE_FACTOR", "CONVERGED", "COST_ATOL", "Experiment",
+           "FAILED", "FitParameter", "FitResult", "FitState", "GLOBAL_BETTER", "GLOBAL_POINTS", "GLOBAL_REFINE",
+           "GLOBAL_ROUNDS", "GLOBAL_SEARCH", "INTERRUPTED", "INTERRUPTED_STATUS", "LOCAL_MINIMUM", "MAX_U_STEP",
+           "MODEL_ERROR", "SIMULATION_FAILED", "STATIONARY", "STATUSES", "Stop", "at_point", "canonical",
+           "check_paths", "check_stop", "covariance", "diagnose", "experiment_groups", "finish", "fit",
+           "global_step", "identifiability_report", "levenberg_marquardt", "line_minima", "noise_test",
+           "residual_function", "result_from_state", "scan_points", "search_if_needed", "simulate_experiment",
+           "statistics", "true_value", "verdict", "with_values"]
