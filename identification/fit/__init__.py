@@ -14,10 +14,9 @@ otherwise. The Jacobian of the residuals is exact, by forward-mode differentiati
 solve (``jax.jacfwd``: one tangent per fitted parameter, cheaper than reverse mode for a handful of
 them). The default optimiser is Levenberg-Marquardt on that Jacobian, the natural method for a
 least-squares cost; optax's L-BFGS (backtracking line search) and Adam take the gradient ``J^T r``
-instead (``method="lbfgs"`` / ``"adam"``). On the shipped example (identification/example) both
-reach the same minimum: LM in 6 iterations, L-BFGS in 19 (each with line-search evaluations); on a
-shorter 5-300 Hz chirp record L-BFGS stops 15-30 % off where LM converges (a known failure, kept as
-a strict xfail in tests/test_identification.py): LM is the default for that reason.
+instead (``method="lbfgs"`` / ``"adam"``). L-BFGS reaches LM's minimum on the test records
+(tests/test_identification.py), each of its iterations with a line search's evaluations: LM is the
+default, and its Jacobian is the one the covariance needs anyway.
 At the end the Gauss-Newton covariance is ``s^2 (J^T J)^-1`` with the residual variance ``s^2 = sum r^2 / (n - p)``.
 
 The rooms: :mod:`~identification.fit.model` (the fitted parameters, the experiments, the residuals
