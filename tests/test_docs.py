@@ -21,18 +21,19 @@ PAGES = sorted((ROOT / "docs").glob("*.md"))
 DOCS = [README, *PAGES]
 TESTS = ROOT / "tests"
 
-# The test that runs each documented command (a concrete one, with no placeholder), or, for the
-# scripts, what the test checks instead and why.
+# The test function (or fixture) that runs each documented command (a concrete one, with no
+# placeholder) through the command line; a documented command is checked to be named in that
+# function's own code, not merely somewhere in its file.
 RUN_BY = {
-    "paper": "test_paper.py",  # the module fixture runs `fcsjax paper --quick --out ...`
-    "fit": "test_fit_example.py",  # the shipped example's fit, from the same experiment file
-    "montecarlo": "test_montecarlo.py",  # the command line on the built-in tolerances (fewer samples)
-    "fit-valve": "test_valve_fit.py",
-    "simulate": "test_cli.py",
-    "scenario": "test_docs.py",  # run below
-    "fit-fleet": "test_fleet_cli.py",  # the shipped example fleet end to end
-    "design-test": "test_design.py",  # the shipped design space end to end, shortened (fewer starts, tones, samples)
-    "allocate": "test_allocation.py",  # a short step end to end (fewer tolerances and samples)
+    "paper": ("test_paper.py", "job"),  # `fcsjax paper --quick --out ...`, the module's fixture
+    "fit": ("test_fit_example.py", "test_fit_of_the_example_recovers_the_truth"),  # the shipped example
+    "montecarlo": ("test_montecarlo.py", "test_cli_writes_summary_table_and_plots"),  # fewer samples
+    "fit-valve": ("test_valve_fit.py", "fitted"),  # synthetic curves, the module's fixture
+    "simulate": ("test_cli.py", "default_run"),  # the built-in scenario, the module's fixture
+    "scenario": ("test_docs.py", "test_the_cheap_documented_commands_run"),
+    "fit-fleet": ("test_fleet_cli.py", "test_the_example_fleet_end_to_end"),  # the shipped fleet
+    "design-test": ("test_design.py", "test_the_shipped_design_space_runs_end_to_end_shortened"),
+    "allocate": ("test_allocation.py", "test_the_command_allocates_a_short_step_end_to_end"),  # a short step
 }
 
 # The default-suite test (not marked slow) that runs each command of the README's example block, and
@@ -92,7 +93,7 @@ def fcsjax_argv(text: str) -> list[str] | None:
 
 def test_readme_is_short_and_links_every_page():
     text = README.read_text()
-    assert len(text.splitlines()) <= 200
+    assert len(text.splitlines()) <= 80  # a front page: the rest lives in docs/
     for page in PAGES:
         assert f"](docs/{page.name})" in text, f"README does not link docs/{page.name}"
 
@@ -162,8 +163,8 @@ def test_every_documented_command_is_accepted_and_run_by_a_test(where, text):
         for a in argv[1:]:
             if a.endswith((".toml", ".csv")):
                 assert (ROOT / a).is_file(), f"{where}: {a} does not exist"
-        runner = (TESTS / RUN_BY[command]).read_text()
-        assert f'"{command}"' in runner, f"{where}: no test in {RUN_BY[command]} runs `fcsjax {command}`"
+        file, name = RUN_BY[command]
+        assert _runs(TESTS / file, name, command), f"{where}: {file}::{name} does not run `fcsjax {command}`"
 
 
 def test_the_cheap_documented_commands_run(capsys):
@@ -194,6 +195,28 @@ def _function(path: Path, name: str):
     return None
 
 
+def _runs(path: Path, name: str, command: str) -> bool:
+    """Whether the function or fixture ``name`` of ``path`` exists and its own code names ``command``
+    as a string (its argv's first word)."""
+    import ast
+
+    node = _function(path, name)
+    return node is not None and any(isinstance(n, ast.Constant) and n.value == command for n in ast.walk(node))
+
+
+def _calls_a_runner(path: Path, name: str, command: str) -> bool:
+    """Whether ``name`` (a helper such as the shortened design space) is called by a default-run
+    function of the same file that runs ``command``."""
+    import ast
+
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.FunctionDef) and node.name != name and not _slow(node):
+            called = any(isinstance(n, ast.Call) and getattr(n.func, "id", None) == name for n in ast.walk(node))
+            if called and _runs(path, node.name, command):
+                return True
+    return False
+
+
 def _slow(node) -> bool:
     import ast
 
@@ -210,12 +233,16 @@ def test_every_readme_command_is_run_by_the_default_suite():
         node = _function(TESTS / file, name)
         assert node is not None, f"{file} has no {name}"
         assert not _slow(node), f"{file}::{name} (the README's `fcsjax {command}`) is marked slow"
+        assert _runs(TESTS / file, name, command) or _calls_a_runner(TESTS / file, name, command), \
+            f"{file}::{name} does not run `fcsjax {command}`"
         source = (TESTS / file).read_text()
-        assert f'"{command}"' in source, f"{file} does not run `fcsjax {command}`"
         if shipped:
             import ast
 
             assert shipped in ast.unparse(node) or shipped in source, f"{file}::{name} does not use {shipped}"
+    # the check can fail: a function that runs another command, or none, does not count
+    assert not _runs(TESTS / "test_docs.py", "test_the_cheap_documented_commands_run", "fit")
+    assert not _runs(TESTS / "test_docs.py", "no_such_function", "scenario")
     # the shortened design runs through a default test as well
     runner = _function(TESTS / "test_design.py", "test_the_shipped_design_space_runs_end_to_end_shortened")
     assert runner is not None and not _slow(runner)
