@@ -71,7 +71,7 @@ def state_at(states, k):
 
 
 # --------------------------------------------------------------------------------------------------
-# Written-out component formulas (numpy), from MODEL.md eq. (1)-(5) and the documented regularisations
+# Written-out component formulas (numpy), from docs/paper_model.md eq. (1)-(5) and the documented regularisations
 # --------------------------------------------------------------------------------------------------
 
 

@@ -25,7 +25,7 @@ FAILURE_FIGURE = "failure_hydraulic_loss_1.png"
 #: Every file :func:`write_figures` writes, in the order it returns them.
 FIGURE_NAMES = (*STEP_FIGURES.values(), LOOP_FIGURE, CLOSED_FIGURE, EHSV_FIGURE, FORCE_FIGHT_FIGURE, FAILURE_FIGURE)
 
-#: Published frequency-domain figures (paper Section 4, read back in /work/shared/paper/MODEL.md), shown
+#: Published frequency-domain figures (paper Section 4, read back in docs/paper_model.md), shown
 #: beside the model's in the report's tables. The pass/fail verdicts come from ``results["checks"]`` only.
 PAPER_REFERENCE = {
     "gain_margin_db": 14.37,

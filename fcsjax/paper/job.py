@@ -1,7 +1,7 @@
 """The paper's Section 4 reproduced: step responses, frequency responses, margins, the EHSV, and beyond.
 
 ``run(out)`` is ``fcsjax paper --out DIR``: it simulates every case on the default parameters,
-compares each figure with the paper's (the table of ``../shared/paper/MODEL.md``) and writes
+compares each figure with the paper's (the table of ``docs/paper_model.md``) and writes
 ``metrics.json``, ``report.md`` and the figures. The pieces are functions of their own, for the
 notebook and the tests: :func:`step_case`, :func:`sine_sweep`, :func:`frequency_analysis`,
 :func:`force_fight`, :func:`failure_case`.
@@ -41,7 +41,7 @@ CONFIG = SolverConfig(rtol=1e-5, atol=1e-5)
 T_STEP = 0.1  # s, the command steps here (the loop sits at its trim before)
 DURATION = 1.5  # s
 
-# MODEL.md, "Published results": Td, Tr1, Tr2, Tp, Ts (s), Mp (%), Ess (deg), 10-90 % rate (deg/s).
+# docs/paper_model.md, "Published results": Td, Tr1, Tr2, Tp, Ts (s), Mp (%), Ess (deg), 10-90 % rate (deg/s).
 PAPER_STEPS = {
     "step_+15": dict(td_s=0.208, tr1_s=0.061, tr2_s=0.358, tp_s=0.434, ts_s=0.437, mp_percent=2.1, ess_deg=None,
                      rate_deg_s=40.4),

@@ -87,7 +87,7 @@ class CheckValve(eqx.Module):
 
 
 _RETURN_CHECK_DOCS = dict(
-    cracking="100 psi: holds about that pressure in the actuator after a hydraulic loss (MODEL.md)",
+    cracking="100 psi: holds about that pressure in the actuator after a hydraulic loss (docs/paper_model.md)",
     full_open="30 psi above cracking for full Cd",
 )
 _ANTICAVITATION_DOCS = dict(
@@ -229,7 +229,7 @@ class Controller(eqx.Module):
     angle_limit: float = param(28 * units.DEG, "rad", "28 deg: 2 deg inside the +-30 deg surface stops", lo=0.0)
     horn_radius: float = param(0.1, "m", "nominal horn radius of the angle-to-ram kinematics", lo=0.0)
     # The gains, the integrator clamp, the lug stiffness and the design hinge moment are calibrated
-    # together to the paper's Section 4 (every figure of MODEL.md's table; `fcsjax paper` reports them).
+    # together to the paper's Section 4 (every figure of docs/paper_model.md's table; `fcsjax paper` reports them).
     kp: float = param(2.76, "A/m", "proportional gain, 2.76 mA per mm of ram error (calibrated)", lo=0.0, strict=False)
     ki: float = param(14.2, "A/m/s", "integral gain: PI zero at ki/kp = 5.1 rad/s (calibrated)", lo=0.0, strict=False)
     kd: float = param(4.6e-3, "A s/m", "derivative gain: a little lead near the crossover (calibrated)", lo=0.0, strict=False)
