@@ -1,6 +1,6 @@
 """The CasADi transcription of the rig's vector field used by the peer benchmark (benchmarks/peers.py).
 
-benchmarks/peers.py rebuilds fcsjax's scaled, flat rig field in ``casadi.SX`` by interpreting its jaxpr,
+benchmarks/casadi_jaxpr.py rebuilds fcsjax's scaled, flat rig field in ``casadi.SX`` by interpreting its jaxpr,
 so that CVODES integrates exactly the model fcsjax does. Checked here:
 
 * the transcribed field and its CasADi Jacobian (``casadi.jacobian``) against the JAX field and
@@ -18,9 +18,6 @@ so that CVODES integrates exactly the model fcsjax does. Checked here:
   20.7 kPa), and a response large against them.
 """
 
-import sys
-from pathlib import Path
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -29,9 +26,8 @@ from jax.flatten_util import ravel_pytree
 
 ca = pytest.importorskip("casadi")
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import peers  # noqa: E402 - benchmarks/ is not a package (issue 37: its interpreter to move to one)
-
+from benchmarks import peers  # noqa: E402 - after the skip: peers needs casadi
+from benchmarks.casadi_jaxpr import to_casadi  # noqa: E402
 from fcsjax.physics.components import check_valves, fluid, line, supply  # noqa: E402
 from fcsjax.solve.simulate import SolverConfig, simulate_arrays  # noqa: E402
 
@@ -156,7 +152,7 @@ def test_step_input_field_matches_jax(case):
     """The field with the Step input traced as is (time enters through select_n), either side of the step."""
     _, _, _, _, field, crig = case
     u0 = field.u_nominal
-    (t, z, u), (rhs,) = peers.to_casadi(field.g, 0.0, field.z_guess, u0)
+    (t, z, u), (rhs,) = to_casadi(field.g, 0.0, field.z_guess, u0)
     f = ca.Function("g", [t, z, u], [rhs])
     g = jax.jit(field.g)
     z_eq = np.asarray(crig.equilibrium(np.ones(3))).ravel()
@@ -174,7 +170,7 @@ def test_step_input_field_matches_jax(case):
 
 def test_unhandled_primitive_is_named():
     with pytest.raises(NotImplementedError, match="cumsum"):
-        peers.to_casadi(lambda x: jnp.cumsum(x), np.ones(3))
+        to_casadi(lambda x: jnp.cumsum(x), np.ones(3))
 
 
 def test_short_cvodes_run_matches_fcsjax(case):
