@@ -41,7 +41,7 @@ The rooms: :mod:`~identification.design.space` (the design-space file), :mod:`~i
 criteria`, :mod:`~identification.design.waves` (the current and the limits as smooth functions),
 :mod:`~identification.design.small_signal` (stage 1), :mod:`~identification.design.solver` (stage 2
 and the evaluation), :mod:`~identification.design.run` (:func:`design_test`),
-:mod:`~identification.design.output` and :mod:`~identification.design.verify`.
+:mod:`~identification.design.output` and :mod:`~identification.design.verification`.
 """
 
 from identification.design.criteria import CRITERION_DEFINITIONS, criterion
@@ -69,7 +69,7 @@ from identification.design.space import (
                                           step_grid,
                                           tone_grid,
 )
-from identification.design.verify import Verification, verification_json, verify
+from identification.design.verification import Verification, verification_json, verify
 
 __all__ = ["CRITERIA", "CRITERION_DEFINITIONS", "INPUT_TYPES", "SHARPNESS", "STAGES", "DesignError", "DesignResult",
            "DesignState", "DesignStopped", "Limits", "Space", "TestReport", "Verification", "criterion", "design_json",

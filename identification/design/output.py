@@ -15,7 +15,7 @@ from identification.design.criteria import CRITERION_DEFINITIONS
 from identification.design.run import STAGES, DesignResult, DesignState
 from identification.design.solver import TestReport, solver_config
 from identification.design.space import Space
-from identification.design.verify import verification_json
+from identification.design.verification import verification_json
 
 # --------------------------------------------------------------------------------------------------
 # Outputs

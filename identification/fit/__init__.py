@@ -21,13 +21,13 @@ At the end the Gauss-Newton covariance is ``s^2 (J^T J)^-1`` with the residual v
 
 The rooms: :mod:`~identification.fit.model` (the fitted parameters, the experiments, the residuals
 and their Jacobian), :mod:`~identification.fit.lm` (Levenberg-Marquardt),
-:mod:`~identification.fit.global_step`, :mod:`~identification.fit.verdict` (the stop reasons, the
+:mod:`~identification.fit.global_search`, :mod:`~identification.fit.verdicts` (the stop reasons, the
 noise test, the status), :mod:`~identification.fit.result` (the result, its covariance and
 diagnostics) and :mod:`~identification.fit.driver` (:func:`fit`).
 """
 
 from identification.fit.driver import fit
-from identification.fit.global_step import (
+from identification.fit.global_search import (
     GLOBAL_BETTER,
     GLOBAL_POINTS,
     GLOBAL_REFINE,
@@ -61,7 +61,7 @@ from identification.fit.result import (
     statistics,
     true_value,
 )
-from identification.fit.verdict import (
+from identification.fit.verdicts import (
     BUDGET,
     BUDGET_EXHAUSTED,
     CHI2_ALPHA,

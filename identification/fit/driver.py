@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import optax
 
 from fcsjax.solve.simulate import SolverConfig
-from identification.fit.global_step import GLOBAL_POINTS, GLOBAL_SEARCH, search_if_needed
+from identification.fit.global_search import GLOBAL_POINTS, GLOBAL_SEARCH, search_if_needed
 from identification.fit.lm import COARSE_FACTOR, check_stop, levenberg_marquardt
 from identification.fit.model import (
     check_paths,
@@ -22,7 +22,7 @@ from identification.fit.model import (
     residuals_and_jacobian,
 )
 from identification.fit.result import FitResult, FitState, finish
-from identification.fit.verdict import BUDGET, FAILED, INTERRUPTED, STATIONARY, Stop
+from identification.fit.verdicts import BUDGET, FAILED, INTERRUPTED, STATIONARY, Stop
 
 
 def fit(experiments, shared, *, method: str = "lm", max_iterations: int = 100, rtol: float = 1e-9,

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from identification.fit.result import FitState
-from identification.fit.verdict import BUDGET, FAILED, INTERRUPTED, STATIONARY, Stop
+from identification.fit.verdicts import BUDGET, FAILED, INTERRUPTED, STATIONARY, Stop
 
 
 def check_stop(stop) -> None:

@@ -12,7 +12,7 @@ import numpy as np
 from fcsjax.physics.params import as_arrays, get
 from fcsjax.solve.simulate import SolverConfig
 from identification.fit.model import FitParameter, simulate_experiment, with_values
-from identification.fit.verdict import (
+from identification.fit.verdicts import (
     CONVERGED,
     FAILED,
     INTERRUPTED,

@@ -10,7 +10,7 @@ import numpy as np
 
 from identification.fit.lm import check_stop, levenberg_marquardt
 from identification.fit.result import FitState
-from identification.fit.verdict import BUDGET, INTERRUPTED, STATIONARY, Stop, noise_test
+from identification.fit.verdicts import BUDGET, INTERRUPTED, STATIONARY, Stop, noise_test
 
 
 def at_point(state: FitState, u, value_jac):
