@@ -478,7 +478,7 @@ def test_a_signal_after_the_first_stage_writes_the_best_design_so_far(tmp_path, 
             return sum(bool(evaluation.search(ln)) for ln in lines) >= 2
     rc, ack, waited, printed = signalled_when(["design-test", str(space), "--out", str(out)], signal.SIGINT, when)
     assert rc == 130 and ack < 5 and waited < 30, (rc, ack, waited, printed)
-    assert f"interrupted in the {stage}: writing the best design so far" in printed, printed
+    assert f"interrupted: writing the best design so far, from the {stage}" in printed, printed
     assert sorted(p.name for p in out.iterdir()) == ["design.json", "scenario.toml"]
     doc = json.loads((out / "design.json").read_text())
     assert doc["status"] == "interrupted" and doc["stage"] == stage, doc

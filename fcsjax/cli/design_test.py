@@ -108,7 +108,7 @@ def _interrupted(out, space, state, res) -> int:
         names = design.write_design_outputs(out, res, None, verification_interrupted=True)
     elif state.best is not None:
         stage, value = state.best[0], state.best[5]
-        print(f"{PROG}: design-test: interrupted in the {stage}: writing the best design so far (criterion "
+        print(f"{PROG}: design-test: interrupted: writing the best design so far, from the {stage} (criterion "
               f"{value:.6g}; not checked against the limits through the solver)", file=sys.stderr, flush=True)
         names = design.write_interrupted_outputs(out, space, state)
     else:

@@ -18,8 +18,8 @@ from identification.fit.lm import COARSE_FACTOR, check_stop, levenberg_marquardt
 from identification.fit.model import (
     check_paths,
     cost_function,
+    grouped_residuals_and_jacobian,
     residual_function,
-    residuals_and_jacobian,
 )
 from identification.fit.result import FitResult, FitState, finish
 from identification.fit.verdicts import BUDGET, FAILED, INTERRUPTED, STATIONARY, Stop
@@ -106,7 +106,7 @@ def fit(experiments, shared, *, method: str = "lm", max_iterations: int = 100, r
 
     def step(u, opt_state):
         check_stop(stop)
-        r, ok, jac = residuals_and_jacobian(u, groups, canon, config, n_exp)
+        r, ok, jac = grouped_residuals_and_jacobian(u, groups, canon, config, n_exp)
         value = jnp.where(ok, 0.5 * jnp.sum(r * r), jnp.inf)
         g = jnp.where(ok, jac.T @ r, jnp.nan)
         u_next, opt_state = update(u, opt_state, groups, value, g)

@@ -218,7 +218,7 @@ _residuals = eqx.filter_jit(_residuals_impl)
 
 
 @eqx.filter_jit
-def residuals_and_jacobian(u, groups: tuple, shared: tuple, config: SolverConfig, n_experiments: int):
+def grouped_residuals_and_jacobian(u, groups: tuple, shared: tuple, config: SolverConfig, n_experiments: int):
     """``(r, ok, dr/du)``: one forward-mode pass (jacfwd, one tangent per parameter) gives all three."""
 
     def f(v):
@@ -243,7 +243,7 @@ def cost_function(groups, shared: tuple, config: SolverConfig, n_experiments: in
     @cost.defjvp
     def cost_jvp(primals, tangents):
         (u,), (du,) = primals, tangents
-        r, ok, jac = residuals_and_jacobian(u, groups, shared, config, n_experiments)
+        r, ok, jac = grouped_residuals_and_jacobian(u, groups, shared, config, n_experiments)
         value = jnp.where(ok, 0.5 * jnp.sum(r * r), jnp.inf)
         return value, jnp.where(ok, jac.T @ r, jnp.nan) @ du
 
@@ -272,7 +272,7 @@ def residual_function(experiments, shared, config: SolverConfig) -> Callable:
     def residuals_and_jacobian(u, tolerance_factor=1.0):
         # The factor as an array: one compiled program for every tolerance the fit asks for.
         loosened = dataclasses.replace(config, tolerance_factor=jnp.asarray(tolerance_factor, dtype=float))
-        return residuals_and_jacobian(u, groups, shared, loosened, len(experiments))
+        return grouped_residuals_and_jacobian(u, groups, shared, loosened, len(experiments))
 
     def loosened(u, tolerance_factor=1.0):
         """The residuals alone (no Jacobian) at tolerances loosened by ``tolerance_factor``."""

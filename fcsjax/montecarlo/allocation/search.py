@@ -210,7 +210,7 @@ def allocate(spec: Spec, limit: Limit | str, *, n: int = 1000, scenario: str = "
     if limit.excess(before.quantile) > FEASIBLE:
         floor = zero_width_quantile(spec, z, free, figure, limit)
         if limit.excess(floor) > FEASIBLE:  # no narrowing reaches the limit: refused before the search
-            held = " and the tolerances held at their widths (allocate = false)" if not free.all() else ""
+            held = "; the tolerances with allocate = false at their widths" if not free.all() else ""
             raise AllocationError(
                 f"{limit.text}: cannot be met: with every allocatable tolerance at zero width (the nominal "
                 f"design{held}), {limit.figure} p{limit.percentile:g} is {format_value(floor, limit.unit)}, "
