@@ -246,3 +246,14 @@ def test_every_readme_command_is_run_by_the_default_suite():
     # the shortened design runs through a default test as well
     runner = _function(TESTS / "test_design.py", "test_the_shipped_design_space_runs_end_to_end_shortened")
     assert runner is not None and not _slow(runner)
+
+
+def test_the_commands_benchmark_times_every_concrete_readme_command():
+    """benchmarks/commands.py (time to answer, cold and warm) finds every command the README runs on a
+    shipped input, each once, with its own output folder."""
+    from benchmarks.commands import readme_commands
+
+    found = readme_commands()
+    assert {c[0] for c in found} == set(README_RUNS)
+    assert len(found) == len({tuple(c) for c in found})
+    assert all("--out" in c for c in found)
