@@ -74,7 +74,9 @@ from identification.fit.verdicts import (
     SIMULATION_FAILED,
     STATIONARY,
     STATUSES,
+    Status,
     Stop,
+    StopKind,
     noise_test,
     verdict,
 )
@@ -82,7 +84,7 @@ from identification.fit.verdicts import (
 __all__ = ["BUDGET", "BUDGET_EXHAUSTED", "CHI2_ALPHA", "COARSE_ABOVE", "COARSE_FACTOR", "CONVERGED", "COST_ATOL", "Experiment",
            "FAILED", "FitParameter", "FitResult", "FitState", "GLOBAL_BETTER", "GLOBAL_POINTS", "GLOBAL_REFINE",
            "GLOBAL_ROUNDS", "GLOBAL_SEARCH", "INTERRUPTED", "INTERRUPTED_STATUS", "LOCAL_MINIMUM", "MAX_U_STEP",
-           "MODEL_ERROR", "SIMULATION_FAILED", "STATIONARY", "STATUSES", "Stop", "at_point", "canonical",
+           "MODEL_ERROR", "SIMULATION_FAILED", "STATIONARY", "STATUSES", "Status", "Stop", "StopKind", "at_point", "canonical",
            "check_paths", "check_stop", "covariance", "diagnose", "experiment_groups", "finish", "fit",
            "global_step", "identifiability_report", "levenberg_marquardt", "line_minima", "noise_test",
            "residual_function", "result_from_state", "scan_points", "search_if_needed", "simulate_experiment",

@@ -4,42 +4,60 @@ noise test on the residuals and the fixed vocabulary of statuses."""
 from __future__ import annotations
 
 import dataclasses
+import enum
 import math
 
 import numpy as np
 
-# Why an optimiser's iterations ended (Stop.kind): what the code branches on, never the message.
-STATIONARY = "stationary"  # at a minimum to the solver's accuracy (or the gradient or the cost stopped moving)
-BUDGET = "budget"  # the iteration budget spent first
-INTERRUPTED = "interrupted"  # Ctrl-C, or the stop event set
-FAILED = "failed"  # the simulation failed at the point reached
+
+class StopKind(enum.StrEnum):
+    """Why an optimiser's iterations ended (:attr:`Stop.kind`): what the code branches on, never the
+    message. A ``str`` enum: it compares equal to, and writes to JSON as, its value."""
+
+    STATIONARY = "stationary"  # at a minimum to the solver's accuracy (or the gradient or the cost stopped moving)
+    BUDGET = "budget"  # the iteration budget spent first
+    INTERRUPTED = "interrupted"  # Ctrl-C, or the stop event set
+    FAILED = "failed"  # the simulation failed at the point reached
+
+
+STATIONARY, BUDGET, INTERRUPTED, FAILED = (StopKind.STATIONARY, StopKind.BUDGET, StopKind.INTERRUPTED,
+                                           StopKind.FAILED)
 
 
 @dataclasses.dataclass(frozen=True)
 class Stop:
-    """Why an optimiser's iterations ended: ``kind`` (:data:`STATIONARY`, :data:`BUDGET`,
-    :data:`INTERRUPTED` or :data:`FAILED`) and ``message``, for people."""
+    """Why an optimiser's iterations ended: ``kind`` (a :class:`StopKind`) and ``message``, for people."""
 
-    kind: str
+    kind: StopKind
     message: str
 
     def __post_init__(self):
-        if self.kind not in (STATIONARY, BUDGET, INTERRUPTED, FAILED):
-            raise ValueError(f"unknown stop kind {self.kind!r}")
+        try:
+            object.__setattr__(self, "kind", StopKind(self.kind))
+        except ValueError:
+            raise ValueError(f"unknown stop kind {self.kind!r}") from None
 
     def said(self, more: str) -> Stop:
         """The same stop with ``more`` added to its message."""
         return Stop(self.kind, self.message + more)
 
 
-# The verdict of a fit (FitResult.status): a small fixed vocabulary.
-CONVERGED = "converged"  # at a minimum, residuals consistent with the stated noise (chi-squared test)
-LOCAL_MINIMUM = "local_minimum_suspected"  # at a minimum the data do not support, no global step run
-MODEL_ERROR = "model_error_suspected"  # the same after the global step found no lower minimum
-BUDGET_EXHAUSTED = "budget_exhausted"
-INTERRUPTED_STATUS = "interrupted"
-SIMULATION_FAILED = "simulation_failed"
-STATUSES = (CONVERGED, LOCAL_MINIMUM, MODEL_ERROR, BUDGET_EXHAUSTED, INTERRUPTED_STATUS, SIMULATION_FAILED)
+class Status(enum.StrEnum):
+    """The verdict of a fit (:attr:`FitResult.status`): a small fixed vocabulary, written to
+    ``fit.json`` as its value."""
+
+    CONVERGED = "converged"  # at a minimum, residuals consistent with the stated noise (chi-squared test)
+    LOCAL_MINIMUM = "local_minimum_suspected"  # at a minimum the data do not support, no global step run
+    MODEL_ERROR = "model_error_suspected"  # the same after the global step found no lower minimum
+    BUDGET_EXHAUSTED = "budget_exhausted"
+    INTERRUPTED = "interrupted"
+    SIMULATION_FAILED = "simulation_failed"
+
+
+CONVERGED, LOCAL_MINIMUM, MODEL_ERROR = Status.CONVERGED, Status.LOCAL_MINIMUM, Status.MODEL_ERROR
+BUDGET_EXHAUSTED, INTERRUPTED_STATUS, SIMULATION_FAILED = (Status.BUDGET_EXHAUSTED, Status.INTERRUPTED,
+                                                           Status.SIMULATION_FAILED)
+STATUSES = tuple(Status)
 
 CHI2_ALPHA = 1e-3
 """The residuals are consistent with the stated noise unless ``sum r^2`` exceeds the chi-squared
