@@ -26,7 +26,7 @@ noise test, the status), :mod:`~identification.fit.result` (the result, its cova
 diagnostics) and :mod:`~identification.fit.driver` (:func:`fit`).
 """
 
-from identification.fit.driver import fit
+from identification.fit.driver import fit, fit_batch
 from identification.fit.global_search import (
     GLOBAL_BETTER,
     GLOBAL_POINTS,
@@ -39,10 +39,20 @@ from identification.fit.global_search import (
     scan_points,
     search_if_needed,
 )
-from identification.fit.lm import COARSE_ABOVE, COARSE_FACTOR, COST_ATOL, MAX_U_STEP, check_stop, levenberg_marquardt
+from identification.fit.lm import (
+    COARSE_ABOVE,
+    COARSE_FACTOR,
+    COST_ATOL,
+    MAX_U_STEP,
+    LMState,
+    check_stop,
+    levenberg_marquardt,
+    levenberg_marquardt_batch,
+)
 from identification.fit.model import (
     Experiment,
     FitParameter,
+    batched_residual_function,
     canonical,
     check_paths,
     experiment_groups,
@@ -81,11 +91,13 @@ from identification.fit.verdicts import (
     verdict,
 )
 
-__all__ = ["BUDGET", "BUDGET_EXHAUSTED", "CHI2_ALPHA", "COARSE_ABOVE", "COARSE_FACTOR", "CONVERGED", "COST_ATOL", "Experiment",
-           "FAILED", "FitParameter", "FitResult", "FitState", "GLOBAL_BETTER", "GLOBAL_POINTS", "GLOBAL_REFINE",
-           "GLOBAL_ROUNDS", "GLOBAL_SEARCH", "INTERRUPTED", "INTERRUPTED_STATUS", "LOCAL_MINIMUM", "MAX_U_STEP",
-           "MODEL_ERROR", "SIMULATION_FAILED", "STATIONARY", "STATUSES", "Status", "Stop", "StopKind", "at_point", "canonical",
-           "check_paths", "check_stop", "covariance", "diagnose", "experiment_groups", "finish", "fit",
-           "global_step", "identifiability_report", "levenberg_marquardt", "line_minima", "noise_test",
-           "residual_function", "result_from_state", "scan_points", "search_if_needed", "simulate_experiment",
-           "statistics", "true_value", "verdict", "with_values"]
+__all__ = ["BUDGET", "BUDGET_EXHAUSTED", "CHI2_ALPHA", "COARSE_ABOVE", "COARSE_FACTOR", "CONVERGED", "COST_ATOL",
+           "Experiment", "FAILED", "FitParameter", "FitResult", "FitState", "GLOBAL_BETTER",
+           "GLOBAL_POINTS", "GLOBAL_REFINE", "GLOBAL_ROUNDS", "GLOBAL_SEARCH", "INTERRUPTED",
+           "INTERRUPTED_STATUS", "LMState", "LOCAL_MINIMUM", "MAX_U_STEP", "MODEL_ERROR",
+           "SIMULATION_FAILED", "STATIONARY", "STATUSES", "Status", "Stop", "StopKind", "at_point",
+           "batched_residual_function", "canonical", "check_paths", "check_stop", "covariance", "diagnose",
+           "experiment_groups", "finish", "fit", "fit_batch", "global_step", "identifiability_report",
+           "levenberg_marquardt", "levenberg_marquardt_batch", "line_minima", "noise_test",
+           "residual_function", "result_from_state", "scan_points", "search_if_needed",
+           "simulate_experiment", "statistics", "true_value", "verdict", "with_values"]

@@ -14,8 +14,9 @@ import optax
 
 from fcsjax.solve.simulate import SolverConfig
 from identification.fit.global_search import GLOBAL_POINTS, GLOBAL_SEARCH, search_if_needed
-from identification.fit.lm import COARSE_FACTOR, check_stop, levenberg_marquardt
+from identification.fit.lm import COARSE_FACTOR, check_stop, levenberg_marquardt, levenberg_marquardt_batch
 from identification.fit.model import (
+    batched_residual_function,
     check_paths,
     cost_function,
     grouped_residuals_and_jacobian,
@@ -146,3 +147,50 @@ def fit(experiments, shared, *, method: str = "lm", max_iterations: int = 100, r
         stopped = Stop(INTERRUPTED, "interrupted (best parameters so far kept)")
     return finish(experiments, shared, everything, value_jac, best_u, history, stopped, t0, config=config, failed_u=u,
                    state=state)
+
+
+def fit_batch(units, shared, *, max_iterations: int = 100, rtol: float = 1e-9, gtol: float = 1e-8,
+              config: SolverConfig = SolverConfig(), stop=None, coarse_factor: float | None = None,
+              global_search: str = "auto", global_points: int | None = None, log: Callable | None = None
+              ) -> list[FitResult]:
+    """:func:`fit` by Levenberg-Marquardt of several units of one structure, their descents one JAX
+    program: every evaluation of all the units' residuals and Jacobians is one vmapped solve
+    (:func:`~identification.fit.model.batched_residual_function`), and each unit steps on its own
+    (:func:`~identification.fit.lm.levenberg_marquardt_batch`). ``units``: each unit's experiments;
+    ``shared``: each unit's fitted parameters (the same paths and bounds; the starting values its
+    own). Then, unit by unit, the global step where its verdict asks for it and its
+    :class:`FitResult`, as :func:`fit` makes them. ValueError where the units' structures differ
+    (fit them one by one)."""
+    units = [list(es) for es in units]
+    if len(units) != len(shared):
+        raise ValueError(f"{len(units)} units but {len(shared)} lists of fitted parameters")
+    keys = {tuple((fp.paths, fp.lower, fp.upper) for fp in fps) for fps in shared}
+    if len(keys) != 1:
+        raise ValueError("the units' fitted parameters differ in paths or bounds: they cannot be fitted as one batch")
+    coarse_factor = COARSE_FACTOR if coarse_factor is None else float(coarse_factor)
+    points = GLOBAL_POINTS if global_points is None else int(global_points)
+    config = dataclasses.replace(config, adjoint="forward")
+    for es, fps in zip(units, shared):
+        for e in es:
+            check_paths(e.params, list(fps) + list(e.local))
+    batch = batched_residual_function(units, shared[0], config)
+    singles = [residual_function(es, fps, config) for es, fps in zip(units, shared)]
+    u0 = jnp.stack([jnp.asarray([fp.to_u(fp.initial) for fp in everything]) for _, everything in singles])
+    first = batch(u0, jnp.ones(len(units)))  # each unit's initial residuals at the given tolerances
+    U, histories, stops, t0 = levenberg_marquardt_batch(batch, u0, max_iterations, rtol, gtol,
+                                                        coarse_factor=coarse_factor, stop=stop, final=True)
+    results = []
+    for i, (es, fps) in enumerate(zip(units, shared)):
+        (residuals, everything), u = singles[i], U.u[i]
+        state = FitState()
+        state.reached(u0[i], first[0][i], bool(first[1][i]), first[2][i])
+        state.reached(u, U.r[i], bool(jnp.isfinite(U.value[i])), U.jac[i])
+        state.history.extend(histories[i])
+        state.coarse_iterations = int(U.coarse[i])
+        u, stopped, searched = search_if_needed(residuals, u, stops[i], everything, global_search, state=state,
+                                                stop=stop, log=log, points=points, max_iterations=max_iterations,
+                                                rtol=rtol, gtol=gtol, coarse_factor=coarse_factor)
+        res = finish(es, fps, everything, residuals.with_jacobian, u, state.history, stopped, t0, config=config,
+                     failed_u=u, state=state, searched=searched)
+        results.append(dataclasses.replace(res, coarse_iterations=state.coarse_iterations))
+    return results

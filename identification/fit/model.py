@@ -283,3 +283,32 @@ def residual_function(experiments, shared, config: SolverConfig) -> Callable:
     residuals.loosened = loosened
     residuals.data = (groups, shared, len(experiments))  # for a caller that jits around them (optax path)
     return residuals, everything
+
+
+def batched_residual_function(units, shared, config: SolverConfig) -> Callable:
+    """For several fits of one structure (``units``: each a list of experiments, the same systems,
+    input kinds, record lengths, channels and own parameters, fitted for the same ``shared``
+    parameters and bounds): ``(U, factors) -> (R, ok, J)``, every unit's residuals, success and
+    Jacobian at its row of ``U`` ``(B, p)`` with its solver tolerances loosened by its ``factors``
+    ``(B,)``, one vmapped program. ValueError where two units' structures differ."""
+    units = [list(es) for es in units]
+    canon = tuple(canonical(fp) for fp in shared)
+    built = [experiment_groups([dataclasses.replace(e, local=tuple(canonical(fp) for fp in e.local), name="")
+                                for e in es], len(shared)) for es in units]
+    first = jax.tree.structure(built[0])
+    shapes = [jnp.shape(x) for x in jax.tree.leaves(built[0])]
+    for k, g in enumerate(built[1:], start=1):
+        if jax.tree.structure(g) != first or [jnp.shape(x) for x in jax.tree.leaves(g)] != shapes:
+            raise ValueError(f"unit {k}'s records differ in structure from unit 0's: they cannot be fitted as one batch")
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *built)
+    n_experiments = len(units[0])
+    return lambda U, factors: _batched(U, factors, stacked, canon, config, n_experiments)
+
+
+@eqx.filter_jit
+def _batched(U, factors, stacked, shared, config, n_experiments):
+    def one(u, factor, groups):
+        loosened = dataclasses.replace(config, tolerance_factor=factor)
+        return grouped_residuals_and_jacobian(u, groups, shared, loosened, n_experiments)
+
+    return jax.vmap(one)(jnp.asarray(U, dtype=float), jnp.asarray(factors, dtype=float), stacked)
