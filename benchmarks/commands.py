@@ -6,7 +6,7 @@ Each command line of the README that names no placeholder (its command table and
 twice in a fresh process, from the repository's root, its output into a temporary folder: first with
 an empty compilation cache (``FCSJAX_CACHE_DIR`` a new folder: cold), then again with the cache the
 first run filled (warm). Printed and written to ``--json``: per command, its argv, the wall time of
-each run (seconds, from the process's start to its exit), and their exit statuses. A command that
+each run (seconds, from the process's start to its exit), their exit statuses and last lines. A command that
 fails is reported with its status and last line, and the others still run.
 """
 
@@ -53,8 +53,8 @@ def _run(argv: list[str], cache: str, out_root: Path) -> dict:
     p = subprocess.run([sys.executable, "-m", "fcsjax", *argv], cwd=ROOT, env=env, capture_output=True, text=True,
                        check=False)
     wall = time.perf_counter() - t0
-    last = (p.stderr.strip().splitlines() or p.stdout.strip().splitlines() or [""])[-1]
-    return {"wall_s": round(wall, 2), "rc": p.returncode, "last_line": last}
+    lines = (p.stdout.strip().splitlines() + p.stderr.strip().splitlines()) or [""]
+    return {"wall_s": round(wall, 2), "rc": p.returncode, "last_line": lines[-1], "tail": lines[-6:]}
 
 
 def main(argv=None) -> int:

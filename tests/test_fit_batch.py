@@ -7,13 +7,13 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_identification import PATHS, synthetic_record
 
 import identification.fit.driver
 from fcsjax import Rig, RigInputs, RigParams
 from fcsjax.physics.params import get, replace
 from fcsjax.physics.signals import Chirp, Step, Sum
 from identification.fit import Experiment, FitParameter, fit, fit_batch
-from test_identification import PATHS, synthetic_record
 
 TS = jnp.linspace(0.0, 0.08, 161)
 INPUTS = RigInputs(current=Sum((Step(0.01, 1e-3), Chirp(amplitude=1.5e-3, f0=20.0, f1=300.0, duration=0.05,
