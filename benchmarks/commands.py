@@ -47,6 +47,7 @@ def readme_commands(readme: Path = ROOT / "README.md") -> list[list[str]]:
 def _run(argv: list[str], cache: str, out_root: Path) -> dict:
     argv = list(argv)
     k = argv.index("--out")
+    out_root.mkdir(parents=True, exist_ok=True)
     argv[k + 1] = str(out_root / Path(argv[k + 1]).name)
     env = dict(os.environ, FCSJAX_CACHE_DIR=cache)
     t0 = time.perf_counter()
