@@ -176,14 +176,14 @@ def fit_batch(units, shared, *, max_iterations: int = 100, rtol: float = 1e-9, g
     batch = batched_residual_function(units, shared[0], config)
     singles = [residual_function(es, fps, config) for es, fps in zip(units, shared)]
     u0 = jnp.stack([jnp.asarray([fp.to_u(fp.initial) for fp in everything]) for _, everything in singles])
-    first = batch(u0, jnp.ones(len(units)))  # each unit's initial residuals at the given tolerances
-    U, histories, stops, t0 = levenberg_marquardt_batch(batch, u0, max_iterations, rtol, gtol,
-                                                        coarse_factor=coarse_factor, stop=stop, final=True)
+    (U, first), histories, stops, t0 = levenberg_marquardt_batch(batch, u0, max_iterations, rtol, gtol,
+                                                                 coarse_factor=coarse_factor, stop=stop, final=True)
     results = []
     for i, (es, fps) in enumerate(zip(units, shared)):
         (residuals, everything), u = singles[i], U.u[i]
         state = FitState()
-        state.reached(u0[i], first[0][i], bool(first[1][i]), first[2][i])
+        # the initial residuals as a single fit keeps them: its first evaluation's (loosened where it was)
+        state.reached(u0[i], first.r[i], bool(jnp.isfinite(first.value[i])), first.jac[i])
         state.reached(u, U.r[i], bool(jnp.isfinite(U.value[i])), U.jac[i])
         state.history.extend(histories[i])
         state.coarse_iterations = int(U.coarse[i])

@@ -155,7 +155,7 @@ def lm_propose(s: LMState):
 def lm_advance(s: LMState, point, r, ok, jac, rtol) -> LMState:
     """The verdict on the point just evaluated (``r, ok, jac`` there)."""
     c = _cost(r, ok)
-    _, g, h = _damped_step(s)
+    g, h = s.jac.T @ s.r, s.jac.T @ s.jac  # at the current point (the step itself is not needed here)
     # The current point again at the given tolerances: the next iteration starts from it.
     at_given = eqx.tree_at(lambda t: (t.r, t.jac, t.value, t.factor, t.stale, t.refresh, t.fresh, t.accepted),
                            s, (r, jac, c, jnp.asarray(1.0), jnp.asarray(False), jnp.asarray(False),
@@ -275,8 +275,8 @@ def levenberg_marquardt_batch(value_jac_batch, u0, max_iterations, rtol, gtol, *
     program: ``value_jac_batch(U, factors) -> (R, ok, J)`` on ``(B, p)`` points and ``(B,)`` tolerance
     factors. Every fit steps on its own; one that has stopped is evaluated at its own point (its
     result unchanged) until the last stops. Returns ``(U, histories, stops, t0)``, per fit as
-    :func:`levenberg_marquardt` returns them (``U`` the points ``(B, p)``, or with ``final`` the whole
-    :class:`LMState`, its residuals and Jacobians at those points included)."""
+    :func:`levenberg_marquardt` returns them (``U`` the points ``(B, p)``, or with ``final`` the pair of
+    :class:`LMState` s at the end and at the start, their residuals and Jacobians included)."""
     t0 = time.perf_counter()
     u0 = jnp.asarray(u0, dtype=float)
     b = u0.shape[0]
@@ -290,7 +290,7 @@ def levenberg_marquardt_batch(value_jac_batch, u0, max_iterations, rtol, gtol, *
             r2, ok2, jac2 = value_jac_batch(u0, factors)
             r, ok, jac = (jnp.where(redo[:, None], r2, r), jnp.where(redo, ok2, ok),
                           jnp.where(redo[:, None, None], jac2, jac))
-    s = jax.vmap(lm_init)(u0, r, ok, jac, factors)
+    s = s0 = jax.vmap(lm_init)(u0, r, ok, jac, factors)
     n = int(r.shape[1])
     histories = [[] for _ in range(b)]
     begin = eqx.filter_jit(jax.vmap(lambda st: lm_begin(st, max_iterations, gtol, n)))
@@ -315,4 +315,4 @@ def levenberg_marquardt_batch(value_jac_batch, u0, max_iterations, rtol, gtol, *
             stops[i] = _stop(jax.tree.map(lambda x, i=i: x[i], s), max_iterations)
     except KeyboardInterrupt:
         stops = [Stop(INTERRUPTED, "interrupted (best parameters so far kept)")] * b
-    return (s if final else s.u), histories, stops, t0
+    return ((s, s0) if final else s.u), histories, stops, t0
