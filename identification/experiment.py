@@ -193,6 +193,16 @@ def _tree_paths(rig: str, path: str) -> tuple:
     return (path,)
 
 
+def parameter_unit(rig: str, path: str) -> str:
+    """The SI unit of a parameter ``path`` as an experiment file on ``rig`` names it (``actuator.*`` is
+    both actuators on the plant); ExperimentParameterError where the rig's tree has no such
+    parameter."""
+    try:
+        return _params.field_meta(_defaults(rig), _tree_paths(rig, path)[0]).get("unit", "1")
+    except _params.ParameterError as e:
+        raise ExperimentParameterError(str(e).replace(" in actuator_1.", " in actuator.")) from None
+
+
 def _fit_parameter(r: _Reader, key: str, path: str, raw, rig: str, tree) -> FitParameter:
     paths = _tree_paths(rig, path)
     try:

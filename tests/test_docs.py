@@ -34,8 +34,7 @@ RUN_BY = {
     "fit-fleet": ("test_fleet_cli.py", "test_the_example_fleet_end_to_end"),  # the shipped fleet
     "design-test": ("test_design.py", "test_the_shipped_design_space_runs_end_to_end_shortened"),
     "allocate": ("test_allocation.py", "test_the_command_allocates_a_short_step_end_to_end"),  # a short step
-    # the shipped in-service example and its twin (slow: about 10 minutes; not a README line yet)
-    "track": ("test_track.py", "test_the_shipped_example_finds_the_air_and_follows_the_leak_and_its_twin_raises_nothing"),
+    "track": ("test_track.py", "test_the_shipped_example_finds_the_air_and_follows_the_leak"),  # the shipped example
 }
 
 # The default-suite test (not marked slow) that runs each command of the README's example block, and
@@ -47,6 +46,7 @@ README_RUNS = {
     "design-test": ("test_design.py", "_shortened_example_space", "design_space.toml"),
     "montecarlo": ("test_montecarlo.py", "test_cli_writes_summary_table_and_plots", ""),
     "allocate": ("test_allocation.py", "test_the_command_allocates_a_short_step_end_to_end", ""),
+    "track": ("test_track.py", "test_the_shipped_example_finds_the_air_and_follows_the_leak", "track.toml"),
 }
 
 

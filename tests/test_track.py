@@ -77,12 +77,35 @@ def test_a_nonlinear_record_is_iterated_to_its_maximum_a_posteriori():
         return (np.exp(z[0]) * t - y) / 0.01, (np.exp(z[0]) * t / 0.01)[:, None]
 
     m, P = np.array([np.log(1.5)]), np.array([[0.2**2]])
-    up = track.update(m, P, evaluate)
+    tight = track.update(m, P, evaluate, tol=1e-9, max_iterations=50)
     r0, J0 = evaluate(m)
-    r, J = evaluate(up.mean)
-    gradient = J.T @ r + np.linalg.solve(P, up.mean - m)  # of the objective: zero at the maximum
-    assert abs(gradient[0]) < 1e-6 * abs((J0.T @ r0)[0]) and up.iterations > 2 and up.converged
-    assert abs(up.mean[0] - truth) < 3 * up.std_errors[0]
+    r, J = evaluate(tight.mean)
+    gradient = J.T @ r + np.linalg.solve(P, tight.mean - m)  # of the objective: zero at the maximum
+    assert abs(gradient[0]) < 1e-9 * abs((J0.T @ r0)[0]) and tight.iterations > 2 and tight.converged
+    assert abs(tight.mean[0] - truth) < 3 * tight.std_errors[0]
+    # At the default tolerance it stops within 1/20 of a standard error of that maximum, in fewer steps.
+    up = track.update(m, P, evaluate)
+    assert up.converged and up.iterations < tight.iterations
+    assert abs(up.mean[0] - tight.mean[0]) < 0.05 * tight.std_errors[0]
+
+
+def test_a_step_that_turns_back_is_halved():
+    """A likelihood far from quadratic where Gauss-Newton alone swings about the maximum without end
+    (its curvature at the maximum is far above J^T J's): the halving after each reversal stops it
+    there."""
+    def evaluate(z):  # r = z^(1/3) scaled: its Gauss-Newton map z -> -2 z swings outwards from 0
+        c = np.cbrt(z[0])
+        return np.array([c]), np.array([[1.0 / (3.0 * max(c * c, 1e-300))]])
+
+    m, P = np.array([1.0]), np.array([[1e6]])
+    up = track.update(m, P, evaluate, tol=1e-3, max_iterations=60)
+    assert up.converged and abs(up.mean[0]) < 1e-2
+    swinging = [m[0]]
+    for _ in range(6):  # plain Gauss-Newton, for the record: |z| doubles each step
+        z = np.array([swinging[-1]])
+        r, J = evaluate(z)
+        swinging.append(z[0] - np.linalg.solve(J.T @ J + 1e-6, J.T @ r + 1e-6 * (z - m))[0])
+    assert abs(swinging[-1]) > 30 * abs(swinging[0])
 
 
 def test_alarms_at_their_false_alarm_probability():
@@ -212,7 +235,57 @@ def test_a_track_file_is_read(track_dir):
     assert set(t.records[0].experiments[0].data) == {"xp_1", "p_a_1", "p_b_1"}
 
 
+OWN_PRIOR = """
+[parameters."actuator.fluid.air_fraction"]
+prior = { distribution = "lognormal", median = "0.001", log_std = 1.5 }
+drift = "random_walk"
+rate = "50 %"
+upper_limit = "0.02"
+
+[parameters."actuator.cylinder.internal_leak_area"]
+prior = { distribution = "normal", mean = "6e-8 m^2", std = "1e-8 m^2" }
+drift = "constant"
+"""
+
+
+def test_a_parameter_the_prior_file_lacks_is_tracked_from_its_own_prior(track_dir):
+    f = track_dir / "track.toml"
+    f.write_text(TRACK_TOML.replace("[record]\n", OWN_PRIOR + "\n[record]\n"))
+    t = track.load_track(f)
+    air, leak = t.parameters[2:]
+    assert (air.distribution, air.centre, air.spread, air.unit) == ("lognormal", pytest.approx(np.log(1e-3)), 1.5, "1")
+    assert air.drift == track.Drift("random_walk", 0.5) and air.upper_limit == 0.02
+    assert (leak.distribution, leak.centre, leak.spread, leak.unit) == ("normal", 6e-8, 1e-8, "m^2")
+    # and with every parameter its own, no prior file at all
+    f.write_text(TRACK_TOML.replace('prior = "fleet.json"\n', "").replace(
+        '[parameters."actuator.fluid.bulk_modulus"]\n',
+        '[parameters."actuator.fluid.bulk_modulus"]\nprior = { distribution = "lognormal", median = "1.3 GPa", log_std = 0.05 }\n').replace(
+        '[parameters."actuator.ehsv.area_gradient"]\n',
+        '[parameters."actuator.ehsv.area_gradient"]\nprior = { distribution = "normal", mean = "13.5 mm", std = "0.3 mm" }\n'))
+    t = track.load_track(f)
+    assert t.prior == "" and t.parameters[0].centre == pytest.approx(np.log(1.3e9)) and t.parameters[1].spread == pytest.approx(3e-4)
+
+
+def _own(prior: str):
+    return lambda t: t.replace("[record]\n", f'[parameters."actuator.fluid.air_fraction"]\nprior = {prior}\n'
+                                               'drift = "constant"\n\n[record]\n')
+
+
 BAD = {
+    "own prior, unknown parameter": (lambda t: t.replace("[record]\n", '[parameters."actuator.fluid.airx"]\nprior = '
+                                                         '{ distribution = "normal", mean = "0", std = "1" }\n'
+                                                         'drift = "constant"\n\n[record]\n'),
+                                     r"parameters\.\"actuator\.fluid\.airx\"\.prior: unknown parameter"),
+    "own prior, negative median": (_own('{ distribution = "lognormal", median = "-0.1", log_std = 1 }'),
+                                   r"prior\.median: a lognormal prior's median must be positive"),
+    "own prior, normal with a median": (_own('{ distribution = "normal", median = "0.1", std = "1" }'),
+                                        r"prior\.median: unknown key"),
+    "own prior, not a table": (_own('"lognormal"'), r"\.prior: expected a table"),
+    "own prior, zero log_std": (_own('{ distribution = "lognormal", median = "0.1", log_std = 0 }'),
+                                r"prior\.log_std: 0 must be positive"),
+    "no prior file and none of its own": (lambda t: t.replace('prior = "fleet.json"\n', ""),
+                                          r"track\.prior: missing \(required\): the prior file, or a prior table for "
+                                          r"actuator\.ehsv\.area_gradient, actuator\.fluid\.bulk_modulus"),
     "prior lacks a parameter": (lambda t: t.replace("actuator.ehsv.area_gradient", "actuator.cylinder.internal_leak_area"),
                                 r'parameters\."actuator\.cylinder\.internal_leak_area": the prior .*fleet\.json does not '
                                 r"name actuator\.cylinder\.internal_leak_area"),
@@ -318,31 +391,42 @@ def test_the_command_tracks_a_bench_record_through_the_model(track_dir, capsys):
 EXAMPLE = Path(__file__).resolve().parents[1] / "identification" / "example_track"
 
 
-@pytest.mark.slow  # 2 x 40 closed-loop records through the model: about 10 minutes on 2 cores
-def test_the_shipped_example_finds_the_air_and_follows_the_leak_and_its_twin_raises_nothing(tmp_path, capsys):
-    """The shipped example (identification/example_track/, made by make_track.py): the bulk modulus's
-    first alarm within 5 records of the air's onset (record 25) and none before it; the leak area's
-    estimate within 2 standard errors of its truth at every record up to 5 after the onset (after
-    that, with half the oil's volume fraction at atmospheric pressure in air, which the example does
-    not track, the leak takes up part of it: 2.5-3.2 standard errors high, docs/identification.md);
-    the no-drift twin: no alarm over its 40 records."""
+def test_the_shipped_example_finds_the_air_and_follows_the_leak(tmp_path, capsys):
+    """The README's line on the shipped example (identification/example_track/, made by
+    make_track.py; 40 closed-loop records): the air's first alarm within 5 records of its onset
+    (record 25) and no alarm of any parameter before it; the leak area within 2 standard errors of its
+    truth at every record; the air and the bulk modulus within 3 of theirs from the onset on."""
     import json
 
     from fcsjax.cli import main
 
     truth = json.loads((EXAMPLE / "truth.json").read_text())
     onset = truth["onset"]
-    docs = {}
-    for name, toml in (("drifting", EXAMPLE / "track.toml"), ("twin", EXAMPLE / "twin" / "track.toml")):
-        out = tmp_path / name
-        assert main(["track", str(toml), "--out", str(out)]) == 0, capsys.readouterr().err
-        docs[name] = json.loads((out / "track.json").read_text())
-    doc = docs["drifting"]
-    bm = [a["record"] for a in doc["alarms"] if a["parameter"] == "actuator.fluid.bulk_modulus"]
-    assert bm and onset <= min(bm) <= onset + 5, bm
-    leak = "actuator.cylinder.internal_leak_area"
+    out = tmp_path / "track-example"
+    assert main(["track", str(EXAMPLE / "track.toml"), "--out", str(out)]) == 0, capsys.readouterr().err
+    doc = json.loads((out / "track.json").read_text())
+    assert len(doc["records"]) == 40
+    air = [a["record"] for a in doc["alarms"] if a["parameter"] == "actuator.fluid.air_fraction"]
+    assert air and onset <= min(air) <= onset + 5, air
     assert not [a for a in doc["alarms"] if a["record"] < onset], doc["alarms"]
-    for rec, t in zip(doc["records"][: onset + 5], truth["drifting"]):
-        e = rec["parameters"][leak]
-        assert abs(e["estimate"] - t[leak]) <= 2 * e["std_error"], (rec["flight"], e, t[leak])
-    assert docs["twin"]["alarms"] == []
+    for k, (rec, t) in enumerate(zip(doc["records"], truth["drifting"]), start=1):
+        for p, bound in (("actuator.cylinder.internal_leak_area", 2), ("actuator.fluid.air_fraction", 3),
+                         ("actuator.fluid.bulk_modulus", 3)):
+            if p == "actuator.fluid.air_fraction" and k < onset:
+                continue  # no air: its log has no truth to be near
+            e = rec["parameters"][p]
+            assert abs(e["estimate"] - t[p]) <= bound * e["std_error"], (rec["flight"], p, e, t[p])
+        assert rec["converged"], rec["flight"]
+
+
+@pytest.mark.slow  # 40 closed-loop records through the model: about 1.5 minutes on 2 cores
+def test_the_shipped_examples_twin_raises_nothing(tmp_path, capsys):
+    """The example's no-drift twin (the same unit and manoeuvres, nothing drifting): no alarm over its
+    40 records."""
+    import json
+
+    from fcsjax.cli import main
+
+    assert main(["track", str(EXAMPLE / "twin" / "track.toml"), "--out", str(tmp_path / "twin")]) == 0
+    doc = json.loads((tmp_path / "twin" / "track.json").read_text())
+    assert len(doc["records"]) == 40 and doc["alarms"] == []

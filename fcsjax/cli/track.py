@@ -39,7 +39,7 @@ def run(args) -> int:
     out = check_output_folder(args.out)
     t = tracking.load_track(args.track)  # every input error before any compile
     names = ", ".join(f"{p.path} ({p.drift.kind})" for p in t.parameters)
-    print(f"{PROG}: track: {t.source}: {len(t.records)} records, tracking {names}; prior {t.prior}; "
+    print(f"{PROG}: track: {t.source}: {len(t.records)} records, tracking {names}; prior {t.prior or 'its own'}; "
           f"false alarms {t.false_alarm:g} per record and parameter", flush=True)
     enable_compilation_cache()
 
@@ -47,7 +47,8 @@ def run(args) -> int:
         parts = []
         for j, p in enumerate(t.parameters):
             x, se = tracking.si_estimate(p, row["mean"][j], row["std_errors"][j])
-            parts.append(f"{p.path.rsplit('.', 1)[-1]} {x:.4g} +- {se:.2g} {p.unit}")
+            unit = "" if p.unit == "1" else f" {p.unit}"
+            parts.append(f"{p.path.rsplit('.', 1)[-1]} {x:.4g} +- {se:.2g}{unit}")
         print(f"{PROG}: track: flight {row['flight']:g}: {'; '.join(parts)}; innovation {row['nis']:.0f} on "
               f"{row['dof']} residuals", flush=True)
         if not row["converged"]:
@@ -68,7 +69,7 @@ def run(args) -> int:
     names = tracking.write_track_outputs(out, res)
     n = len(t.records)
     print(f"{PROG}: track: {len(res.alarms)} alarm(s) over {n} records (a unit that has not drifted raises at "
-          f"least one false alarm per parameter with probability {1 - (1 - t.false_alarm) ** n:.2f}); "
+          f"least one false alarm of a test on a parameter with probability at most {1 - (1 - t.false_alarm) ** n:.2g}); "
           f"{res.wall_s:.1f} s")
     print(f"{PROG}: wrote {out}/{', '.join(names)}")
     return 0

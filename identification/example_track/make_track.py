@@ -5,10 +5,12 @@ first, each record made by ``fcsjax simulate`` (2 % sensor noise); and its no-dr
     python identification/example_track/make_track.py
 
 writes, beside this file, ``flight_NNN.csv`` (the records: the logged columns only) and ``track.toml``
-(the track file: the unit's bulk modulus and leak area tracked from the fleet's population), and the
+(the track file: the unit's bulk modulus, leak area and entrained air), and the
 twin's ``twin/flight_NNN.csv`` and ``twin/track.toml`` (the same unit, nothing drifting);
 ``truth.json`` holds every record's true values; ``prior.json`` the fleet's population as
-``fcsjax fit-fleet`` writes it (its true centres and spreads, from the fleet's ``truth.json``).
+``fcsjax fit-fleet`` writes it (its true centres and spreads, from the fleet's ``truth.json``) for the
+bulk modulus and the leak; the air, which the fleet's fits did not have, is tracked from a prior of its
+own in the track file.
 """
 
 from __future__ import annotations
@@ -86,7 +88,7 @@ def track_toml(description: str, area_gradient: float) -> str:
 [track]
 description = "{description}"
 prior = "{'../' if 'twin' in description else ''}prior.json"   # the fleet's population
-false_alarm = 0.01
+false_alarm = 0.001   # per record and test: over 40 records at most 4 % for a test on a unit that has not drifted
 
 [parameters."actuator.fluid.bulk_modulus"]
 drift = "random_walk"
@@ -98,10 +100,21 @@ drift = "random_walk"
 rate = "2 %"
 upper_limit = "1.5e-7 m^2"
 
+# The fleet's fits took the oil as bled (no air): the air's prior is an engineering one, 0.1 % free air
+# at atmospheric pressure within a factor of 4.5 (one standard deviation: log_std 1.5); air can come in fast (50 % a flight).
+[parameters."actuator.fluid.air_fraction"]
+prior = {{ distribution = "lognormal", median = "0.001", log_std = 1.5 }}
+drift = "random_walk"
+rate = "50 %"
+upper_limit = "0.02"
+
 [record]
 rig = "single-actuator-closed-loop"
 line_modes = 1
 interpolation = "linear"
+# The records' solves at 1e-4: the estimates those at the default 1e-6 give (within 0.03 standard errors), in half the time
+# (docs/identification.md, tracking).
+solver = {{ rtol = 1e-4, atol = 1e-4 }}
 inputs = {{ theta_cmd = "theta_cmd", external_force = "external_force" }}
 fit = {{ xp_1 = "2 %", p_a_1 = "2 %", p_b_1 = "2 %", current_1 = "2 %" }}
 [record.parameters]

@@ -12,6 +12,12 @@ A track file (TOML; every dimensional value with its unit)::
     rate = "3 %"                # per flight: of the value (lognormal) or in the parameter's unit (normal)
     lower_limit = "0.9 GPa"     # optional: an alarm once the estimate is below it with confidence
 
+    [parameters."actuator.fluid.air_fraction"]   # one the prior file does not name: its own prior
+    prior = { distribution = "lognormal", median = "0.001", log_std = 1.5 }   # or normal: mean, std
+    drift = "random_walk"
+    rate = "50 %"
+    upper_limit = "0.05"
+
     [record]                    # how each record is read: an experiment file's [[experiment]] table
     rig = "single-actuator-closed-loop"
     inputs = { theta_cmd = "xp_cmd" }
@@ -21,7 +27,8 @@ A track file (TOML; every dimensional value with its unit)::
     csv = "flight_001.csv"
     flight = 1
 
-Each record is read as ``fcsjax fit`` reads an experiment (:func:`identification.experiment.from_table`),
+A parameter's own ``prior`` takes the place of the prior file's entry for it; ``[track] prior`` may be
+left out where every tracked parameter states its own. Each record is read as ``fcsjax fit`` reads an experiment (:func:`identification.experiment.from_table`),
 so its CSV, channels, inputs and overrides are checked the same way; every error is one line naming
 the file and the key (:class:`TrackError`), before anything compiles.
 """
@@ -128,16 +135,23 @@ def load_track(path) -> Track:
     except tomllib.TOMLDecodeError as e:
         raise TrackError(f"{path}: malformed TOML: {' '.join(str(e).split())}") from None
     r.table("", doc, ("track", "parameters", "record", "records"), ("track", "parameters", "record", "records"))
-    head = r.table("track", doc["track"], ("description", "prior", "false_alarm"), ("prior",))
+    head = r.table("track", doc["track"], ("description", "prior", "false_alarm"))
     description = r.string("track.description", head.get("description", ""))
-    prior_file = Path(r.string("track.prior", head["prior"]))
-    prior_file = prior_file if prior_file.is_absolute() else path.parent / prior_file
-    prior = _prior(r, prior_file, "track.prior")
     false_alarm = r.fraction("track.false_alarm", head.get("false_alarm", 0.01))
     template = r.table("record", doc["record"], tuple(k for k in doc["record"] if k not in ("csv", "name")))
     raw_params = r.table("parameters", doc["parameters"], tuple(doc["parameters"]))
     if not raw_params:
         raise r.error("parameters", 'nothing to track: add [parameters."path"] tables')
+    own = {p for p, spec in raw_params.items() if isinstance(spec, dict) and "prior" in spec}
+    if "prior" in head:
+        prior_file = Path(r.string("track.prior", head["prior"]))
+        prior_file = prior_file if prior_file.is_absolute() else path.parent / prior_file
+        prior = _prior(r, prior_file, "track.prior")
+    elif set(raw_params) - own:
+        missing = ", ".join(sorted(set(raw_params) - own))
+        raise r.error("track.prior", f"missing (required): the prior file, or a prior table for {missing}")
+    else:
+        prior_file, prior = None, {}
     entries = doc["records"]
     if not isinstance(entries, list) or not all(isinstance(e, dict) for e in entries) or not entries:
         raise r.error("records", "expected [[records]] tables (an array of tables), one per record")
@@ -146,9 +160,14 @@ def load_track(path) -> Track:
         key = f'parameters."{p}"'
         if not isinstance(spec, dict):
             raise r.error(key, 'expected a table (quote a dotted path: [parameters."actuator.x.y"])')
-        r.table(key, spec, ("drift", "rate", "lower_limit", "upper_limit", "distribution"), ("drift",))
-        if p not in prior:
-            raise r.error(key, f"the prior {prior_file} does not name {p} (it has {', '.join(sorted(prior)) or 'none'})")
+        r.table(key, spec, ("drift", "rate", "lower_limit", "upper_limit", "distribution", "prior"), ("drift",))
+        if "prior" in spec:
+            if "distribution" in spec:
+                raise r.error(f"{key}.distribution", "give the distribution in its prior table")
+            prior[p] = _own_prior(r, f"{key}.prior", spec["prior"], p, template)
+        elif p not in prior:
+            raise r.error(key, f"the prior {prior_file} does not name {p} (it has {', '.join(sorted(prior)) or 'none'}): "
+                               "give it a prior table of its own")
         tracked_specs.append((p, spec))
     records, flights = [], []
     for k, e in enumerate(entries):
@@ -205,8 +224,36 @@ def load_track(path) -> Track:
         params.append(Tracked(path=p, distribution=dist, centre=centre_z, spread=spread_z,
                               drift=Drift(kind_d, rate), lower_limit=limits.get("lower_limit"),
                               upper_limit=limits.get("upper_limit"), unit=unit))
-    return Track(source=str(path), description=description, prior=str(prior_file), false_alarm=false_alarm,
+    return Track(source=str(path), description=description, prior="" if prior_file is None else str(prior_file),
+                 false_alarm=false_alarm,
                  parameters=tuple(params), records=tuple(records))
+
+
+def _own_prior(r, key: str, raw, path: str, template: dict) -> tuple:
+    """A tracked parameter's own prior (the prior file's entry's form): ``{ distribution = "lognormal",
+    median = ..., log_std = ... }`` or ``{ distribution = "normal", mean = ..., std = ... }``, values in
+    the parameter's unit."""
+    from identification.experiment import ExperimentParameterError, parameter_unit
+
+    if not isinstance(raw, dict):
+        raise r.error(key, 'expected a table like { distribution = "lognormal", median = "1.2 GPa", log_std = 0.1 }')
+    dist = r.string(f"{key}.distribution", r.get(raw, "distribution", key), DISTRIBUTIONS)
+    rig = template.get("rig")
+    try:
+        unit = parameter_unit(rig if isinstance(rig, str) else "", path)
+    except ExperimentParameterError as e:
+        raise r.error(key, str(e)) from None
+    if dist == "lognormal":
+        r.table(key, raw, ("distribution", "median", "log_std"), ("distribution", "median", "log_std"))
+        median = r.quantity(f"{key}.median", raw["median"], unit)
+        if not median > 0:
+            raise r.error(f"{key}.median", "a lognormal prior's median must be positive")
+        return "lognormal", median, ("z", float(r.number(f"{key}.log_std", raw["log_std"], positive=True))), unit
+    r.table(key, raw, ("distribution", "mean", "std"), ("distribution", "mean", "std"))
+    std = r.quantity(f"{key}.std", raw["std"], unit)
+    if not std > 0:
+        raise r.error(f"{key}.std", "a prior's std must be positive")
+    return "normal", r.quantity(f"{key}.mean", raw["mean"], unit), ("si", std), unit
 
 
 def _percent(r, key: str, raw) -> float:

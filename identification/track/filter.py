@@ -93,11 +93,14 @@ class Update:
         return np.sqrt(np.diag(self.cov))
 
 
-def update(mean, cov, evaluate: Callable, max_iterations: int = 8, tol: float = 1e-3) -> Update:
+def update(mean, cov, evaluate: Callable, max_iterations: int = 8, tol: float = 0.05) -> Update:
     """The posterior after one record whose weighted residuals and their Jacobian at ``z`` are
     ``evaluate(z) -> (r, J)`` (numpy arrays, ``(n,)`` and ``(n, p)``), from the prior ``(mean, cov)``.
-    Gauss-Newton from the prior mean until a step is below ``tol`` times the posterior's standard
-    deviations (a change no estimate could tell from its error; or ``max_iterations``); ValueError
+    Gauss-Newton from the prior mean (a step that turns back on the one before it halved) until a step is below ``tol`` times the posterior's standard deviations (a change no estimate could tell from its error; or ``max_iterations``). The default,
+    1/20 of a standard error, is above the jitter a step-size-controlled solve puts into the residuals:
+    on the shipped example at the solver's default tolerances the steps after the second iteration
+    wander by 0.002-0.02 standard errors without settling, so a tighter ``tol`` spends iterations on
+    the solver's noise (and ends at ``max_iterations``, not converged). ValueError
     where the record's residuals are not finite."""
     m, P = np.asarray(mean, dtype=float), np.asarray(cov, dtype=float)
     Pinv = np.linalg.inv(P)
@@ -109,20 +112,27 @@ def update(mean, cov, evaluate: Callable, max_iterations: int = 8, tol: float = 
     Je = J.T @ r
     nis = float(r @ r - Je @ np.linalg.solve(Pinv + J.T @ J, Je))
     dof = int(r.size)
-    iterations, converged = 0, False
-    while iterations < max_iterations:
-        iterations += 1
+    iterations, converged, previous = 0, False, None
+    while True:
         A = J.T @ J + Pinv
         g = J.T @ r + Pinv @ (z - m)
         step = np.linalg.solve(A, g)
-        scale = np.sqrt(np.diag(np.linalg.inv(A)))
+        if np.all(np.abs(step) <= tol * np.sqrt(np.diag(np.linalg.inv(A)))):
+            z, converged = z - step, True  # a step no estimate could tell from its error: taken unevaluated
+            break
+        if iterations == max_iterations:
+            break
+        if previous is not None and step @ A @ previous < 0:
+            # The step turns back on the last one: Gauss-Newton overshot, as it does where the record's
+            # likelihood is far from quadratic (a parameter the record barely sees, like the air of a
+            # healthy unit, in its log) and would swing about the maximum: half of it.
+            step = 0.5 * step
+        iterations += 1
         z = z - step
         r, J = (np.asarray(x, dtype=float) for x in evaluate(z))
         if not (np.all(np.isfinite(r)) and np.all(np.isfinite(J))):
             raise ValueError("the record's residuals are not finite at the updated parameters")
-        if np.all(np.abs(step) <= tol * scale):
-            converged = True
-            break
+        previous = step
     post = np.linalg.inv(J.T @ J + Pinv)
     return Update(mean=z, cov=0.5 * (post + post.T), iterations=iterations, converged=converged, cost=0.5 * float(r @ r), nis=nis,
                   dof=dof)
