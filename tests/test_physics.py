@@ -179,9 +179,10 @@ def stall_run():
 def test_pilot_natural_frequency_formula():
     e = Actuator().ehsv
     assert float(ehsv_mod.natural_frequency_pilot(e)) == pytest.approx(501.3, rel=1e-12)
-    # K_h Av^2 / Mv = w_hp^2, computed by hand from the 4 mm spool and its 12 g.
-    av = np.pi * 4e-3**2 / 4
-    assert np.sqrt(float(ehsv_mod.pilot_stiffness(e)) * av**2 / 0.012) == pytest.approx(501.3, rel=1e-12)
+    # K_h Av^2 / Mv = w_hp^2, computed by hand from the 6 mm spool and its 5.21 g.
+    av = np.pi * 6e-3**2 / 4
+    mv = 0.75 * 7850 * 0.030 * av + 0.5 * 2 * 0.25e-6 * 850
+    assert np.sqrt(float(ehsv_mod.pilot_stiffness(e)) * av**2 / mv) == pytest.approx(501.3, rel=1e-12)
     assert float(ehsv_mod.damping_ratio_pilot(e)) == pytest.approx(0.5, rel=1e-9)
 
 

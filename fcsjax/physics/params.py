@@ -37,8 +37,13 @@ def param(default, unit: str, doc: str, *, lo: float | None = None, hi: float | 
 # --------------------------------------------------------------------------------------------------
 
 _BETA = 1.4e9  # Pa
-_AV = math.pi * (4e-3) ** 2 / 4  # m^2, 4 mm spool
-_MV = 0.012  # kg
+# The spool (issue 38): 6 mm diameter, so that its 18.8 mm circumference carries the 15 mm ported
+# periphery (area_gradient; 80 % ported, the rest bridges between the bushing's slots); 30 mm long.
+# Its mass: the lands and necks take 3/4 of the solid steel cylinder's (7850 kg/m^3; assumed), plus
+# half the oil of its two 0.25 cm^3 end chambers (850 kg/m^3), the oil pushed along with it.
+_D_SPOOL, _L_SPOOL, _RHO_STEEL, _V_END = 6e-3, 30e-3, 7850.0, 0.25e-6  # m, m, kg/m^3, m^3 per end chamber
+_AV = math.pi * _D_SPOOL**2 / 4  # m^2, the spool's end area
+_MV = 0.75 * _RHO_STEEL * _L_SPOOL * _AV + 0.5 * 2 * _V_END * 850.0  # kg: 5.21 g
 _W_HP = 501.3  # rad/s, the paper's eq. (16)
 _PUMP_G = (20e-3 / 60) / (150 * units.PSI)  # m^3/s/Pa: 20 L/min over 150 psi of compensator droop
 # Piston clearance seal: 64 mm bore (2.5e-3 m^2 of annulus about a 30 mm rod), 10 mm land, concentric,
@@ -161,21 +166,27 @@ class Ehsv(eqx.Module):
         2 * 0.5 * _AV**2 / (_W_HP * _MV), "m^3/s/Pa", "Kcp: pilot damping ratio 0.5", lo=0.0, strict=False
     )
     pilot_reference_dp: float = param(20e6, "Pa", "pressure drop at which Kqp is quoted", lo=0.0)
-    spool_area: float = param(_AV, "m^2", "Av: 4 mm spool end", lo=0.0)
-    spool_mass: float = param(_MV, "kg", "Mv: spool with half the end-chamber fluid", lo=0.0)
+    spool_area: float = param(
+        _AV, "m^2", "Av: 6 mm spool end; its circumference 18.8 mm carries the 15 mm ported periphery w (80 %)", lo=0.0)
+    spool_mass: float = param(
+        _MV, "kg", "Mv: 5.21 g: 3/4 of a solid 6 mm x 30 mm steel cylinder (lands and necks; assumed) and half the oil "
+        "of its two 0.25 cm^3 end chambers", lo=0.0)
     pilot_natural_frequency: float = param(
         _W_HP, "rad/s", "w_hp: the paper's eq. 16, 79.8 Hz, the pilot stage's stated response (not a fluid volume)",
         lo=0.0,
     )
     # Second stage (metering lands, Fig. 3-13).
-    area_gradient: float = param(0.015, "m", "w: ported periphery; 12.4 L/min at 1000 psi at rated opening", lo=0.0)
+    area_gradient: float = param(
+        0.015, "m", "w: ported periphery (within the spool's circumference); 12.4 L/min at 1000 psi at rated opening",
+        lo=0.0)
     lap: float = param(0.0, "m", "land lap, + overlap, - underlap; 0 = critically lapped", lo=-1e-3, hi=1e-3)
     radial_clearance: float = param(2.5e-6, "m", "spool-bore radial clearance: land leakage", lo=0.0, strict=False)
     pilot_leak_area: float = param(5e-8, "m^2", "always-open P->T pilot path, 0.4 L/min at 3000 psi", lo=0.0, strict=False)
     cd: float = param(0.61, "1", "sharp-edged metering orifice (Merritt, sec. 3.2)", lo=0.0, hi=1.0)
     spool_stroke: float = param(3e-4, "m", "spool end stops at +-0.3 mm", lo=0.0)
     stop_stiffness: float = param(1e8, "N/m", "spool end stop contact", lo=0.0)
-    stop_damping: float = param(600.0, "N s/m", "spool end stop, damping ratio ~0.3", lo=0.0, strict=False)
+    stop_damping: float = param(
+        2 * 0.3 * math.sqrt(1e8 * _MV), "N s/m", "spool end stop, damping ratio 0.3 with Mv", lo=0.0, strict=False)
     null_bias: float = param(0.0, "A", "current offset of the valve null", lo=-0.01, hi=0.01)
     rated_current: float = param(0.01, "A", "10 mA rated current (for scaling and data sheets)", lo=0.0)
     jam_time_constant: float = param(1e-3, "s", "how fast a jammed spool's velocity dies", lo=0.0)
