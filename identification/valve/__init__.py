@@ -91,6 +91,15 @@ from identification.valve.curves import (
                                          read_curve,
                                          write_curve_csv,
 )
+from identification.valve.dynamic import (
+                                         UNITS as DYNAMIC_PARAMETER_UNITS,
+                                         DynamicFit,
+                                         FrequencyResponse,
+                                         fit_frequency_response,
+                                         read_frequency_response,
+                                         synthetic_frequency_response,
+                                         write_frequency_response_csv,
+)
 from identification.valve.features import (
                                          flow_one_sided,
                                          leakage_peak,
@@ -104,6 +113,8 @@ from identification.valve.fit import FIGURE_CURVES, FIGURES, ValveFit, check_cur
 from identification.valve.output import parameter_file_text, plot_curve, result_json, write_model_csv, write_outputs
 
 __all__ = [
+    "DYNAMIC_PARAMETER_UNITS", "DynamicFit", "FrequencyResponse", "fit_frequency_response", "read_frequency_response",
+    "synthetic_frequency_response", "write_frequency_response_csv",
     "COLUMNS", "CURVES", "FIGURE_CURVES", "FIGURES", "FLOW_GAIN", "FLOW_VS_DP", "LEAKAGE", "LPM", "MA", "MIN_POINTS",
     "PRESSURE_GAIN", "PSI", "SWEPT", "Conditions", "Curve", "ValveDataError", "ValveFit", "check_curves", "fit_valve",
     "flow_one_sided", "leakage_peak", "leakage_without_peak", "null_and_hysteresis", "parameter_file_text",

@@ -44,7 +44,7 @@ TITLES = {FLOW_GAIN: "flow gain (no-load flow)", PRESSURE_GAIN: "pressure gain (
 
 # name_unit headers: the suffix spellings read, and the fcsjax.physics.units name of each
 _SUFFIX = {"a": "A", "ma": "mA", "gpm": "gpm", "lpm": "lpm", "psi": "psi", "bar": "bar", "pa": "Pa", "kpa": "kPa",
-           "mpa": "MPa", "m3s": "m^3/s"}
+           "mpa": "MPa", "m3s": "m^3/s", "hz": "Hz", "khz": "kHz", "db": "dB", "deg": "deg", "rad": "rad"}
 
 
 @dataclasses.dataclass
@@ -66,7 +66,7 @@ class Curve:
         return int(self.x.size)
 
 
-def _header_cell(cell: str) -> tuple[str, str | None]:
+def header_cell(cell: str) -> tuple[str, str | None]:
     """``(name, unit)`` of a header cell ``name [unit]`` or ``name_unit`` (unit None if neither)."""
     bracketed = records.header_cell(cell)
     if bracketed is not None:
@@ -98,7 +98,7 @@ def read_curve(path, kind: str) -> Curve:
     if not lines or not lines[0].strip():
         raise ValveDataError(f"{path}:1: empty file, expected a header such as {COLUMNS[kind][0].example}")
     cells = [c.strip() for c in lines[0].split(",")]
-    parsed = [_header_cell(c) for c in cells]
+    parsed = [header_cell(c) for c in cells]
     picked = []
     for col in COLUMNS[kind]:
         k = next((j for j, (name, _) in enumerate(parsed) if name in col.names and j not in picked), None)

@@ -181,6 +181,7 @@ class ValveFit:
     not_determined: dict = dataclasses.field(default_factory=dict)  # figure or null_current* -> why it is None
     warnings: list = dataclasses.field(default_factory=list)  # what the curves cannot determine (check_curves)
     one_sided: tuple = ()  # the curves on one side of null (fitted, with a warning)
+    dynamic: object = None  # identification.valve.dynamic.DynamicFit of --frequency-response, or None
 
     def parameters(self) -> dict:
         return {n: dict(estimate=float(x), unit=_unit(n), std_error=float(s), initial=float(i), lower=float(lo),
@@ -360,9 +361,17 @@ def _lm(value_jac, u0, max_iterations, rtol, progress):
 
 
 def fit_valve(curves: dict, cond: Conditions, *, ehsv=None, fluid=None, max_iterations: int = 100,
-              rtol: float = 1e-10, passes: int = 2, progress: Callable | None = None) -> ValveFit:
+              rtol: float = 1e-10, passes: int = 2, progress: Callable | None = None,
+              frequency_response=None) -> ValveFit:
     """Fit the EHSV to the static curves ``{kind: Curve}`` measured under ``cond`` (see
-    :mod:`identification.valve`).
+    :mod:`identification.valve`), and its pilot stage's dynamics to ``frequency_response`` (an
+    :class:`identification.valve.dynamic.FrequencyResponse`, or None; either may be given alone).
+
+    The two are separate least-squares problems: the normalised frequency response does not see the
+    metering lands, the static curves do not see the pilot's dynamics (only its end-stop balance, where
+    the spool reaches its stops). The frequency response is fitted first
+    (:func:`~identification.valve.dynamic.fit_frequency_response`), the static curves then on the EHSV
+    with the fitted dynamics; ``dynamic`` holds its result.
 
     ``ehsv`` and ``fluid`` (default: the parameter tree's defaults) give the fixed parameters; the
     rated current comes from ``cond`` and the torque constant from ``cond.rated_opening``.
@@ -379,16 +388,29 @@ def fit_valve(curves: dict, cond: Conditions, *, ehsv=None, fluid=None, max_iter
 
     t0 = time.perf_counter()
     kinds = tuple(k for k in CURVES if k in curves)
-    if not kinds:
-        raise ValveDataError("no curve given: name at least one of --flow-gain, --pressure-gain, --leakage, --flow-vs-dp")
+    if not kinds and frequency_response is None:
+        raise ValveDataError("no curve given: name at least one of --flow-gain, --pressure-gain, --leakage, "
+                             "--flow-vs-dp, --frequency-response")
+    if not kinds and cond.fit_static_gain:
+        raise ValveDataError("--fit-static-gain needs a static curve (--flow-gain, --pressure-gain, --leakage or "
+                             "--flow-vs-dp): the normalised frequency response does not see the static gain")
     e = Ehsv() if ehsv is None else ehsv
     fluid = Fluid() if fluid is None else fluid
     cond.check(float(e.spool_stroke))
+    dynamic = None
+    if frequency_response is not None:
+        from identification.valve.dynamic import fit_frequency_response
+
+        dynamic = fit_frequency_response(frequency_response, cond, ehsv=e, fluid=fluid, max_iterations=max_iterations,
+                                         passes=passes, progress=progress)
+        e = dynamic.ehsv
     rb = float(e.flapper_length) + float(e.feedback_length)
     kt = cond.rated_opening / cond.rated_current * rb * float(e.feedback_spring)
     e0 = dataclasses.replace(e, rated_current=float(cond.rated_current), torque_constant=kt)
     e0 = jax.tree.map(float, e0)
     fluid = jax.tree.map(float, fluid)
+    if not kinds:
+        return _dynamic_only(dynamic, cond, e0, fluid, rb, t0)
 
     warnings = check_curves(curves, cond, float(e0.lap))
     one_sided = tuple(k for k in kinds if k in SWEPT and k not in _through_null(curves))
@@ -482,8 +504,32 @@ def fit_valve(curves: dict, cond: Conditions, *, ehsv=None, fluid=None, max_iter
         iterations=iterations, converged=converged, stopped=stopped.message,
         identifiability=identifiability_report(names, x, se, corr), wall_s=time.perf_counter() - t0,
         fvd_current=float(fvd_current), unfitted=unfitted, not_determined=not_determined, warnings=warnings,
-        one_sided=one_sided,
+        one_sided=one_sided, dynamic=dynamic,
     )
+
+
+def _dynamic_only(dynamic, cond: Conditions, e0, fluid, rb: float, t0: float) -> ValveFit:
+    """The :class:`ValveFit` of a frequency response without static curves: no static parameter fitted,
+    every static figure not determined."""
+    spec = _Spec((), (), e0, fluid, cond, (), float(cond.rated_current))
+    why = "no static curve given (--flow-gain, --pressure-gain, --leakage, --flow-vs-dp)"
+    nd = {f: f"no {k.replace('_', '-')} curve given ({OPTIONS[k]})" for f, k in FIGURE_CURVES.items()}
+    nd["null_current_ma"] = nd["null_current_measured_ma"] = why
+    fixed = {"torque_constant": (float(e0.torque_constant), "N m/A"),
+             "static_gain": (float(e0.torque_constant) / (rb * float(e0.feedback_spring)), "m/A"),
+             "rated_current": (float(e0.rated_current), "A"), "cd": (float(e0.cd), "1"),
+             "spool_stroke": (float(e0.spool_stroke), "m"), "tare_leakage": (cond.tare, "m^3/s")}
+    for name in ("area_gradient", "lap", "radial_clearance", "pilot_leak_area", "null_bias"):
+        fixed[name] = (float(getattr(e0, name)), _UNITS[name])
+    empty = np.zeros(0)
+    return ValveFit(
+        names=[], estimates=empty, initial=empty, lower=empty, upper=empty, std_errors=empty,
+        correlation=np.zeros((0, 0)), figures=dict.fromkeys(FIGURES), figure_std_errors=dict.fromkeys(FIGURES),
+        rms={}, sigma={}, polarity={}, hysteresis_measured={}, null_current_measured=None, model={}, mid_curve={},
+        ehsv=e0, fixed=fixed, spec=spec, curves={}, cost_initial=dynamic.cost_initial, cost_final=dynamic.cost_final,
+        iterations=dynamic.iterations, converged=dynamic.converged, stopped=dynamic.stopped, identifiability=[],
+        wall_s=time.perf_counter() - t0, fvd_current=float(cond.rated_current), unfitted={}, not_determined=nd,
+        dynamic=dynamic)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -65,8 +65,60 @@ def result_json(res: ValveFit) -> dict:
         cost_initial=res.cost_initial, cost_final=res.cost_final, iterations=res.iterations,
         converged=res.converged, stopped=res.stopped, wall_s=res.wall_s,
         n_points=int(sum(cv.n for cv in res.curves.values())),
+        frequency_response=None if res.dynamic is None else dynamic_json(res.dynamic),
     )
     return output.jsonable(out)
+
+
+def dynamic_json(d) -> dict:
+    """The ``frequency_response`` entry of ``valve_fit.json`` (a DynamicFit)."""
+    return dict(
+        file=d.data.path, points=d.data.n, columns=list(d.data.columns), pilot_drop_psi=d.dp_pilot / PSI,
+        parameters=d.parameters(), figures=dict(d.figures), figure_std_errors=dict(d.figure_std_errors),
+        measured_figures=dict(d.measured_figures), rms_db=d.rms_db, rms_deg=d.rms_deg,
+        correlation=dict(names=list(d.names), matrix=np.asarray(d.correlation)),
+        identifiability=list(d.identifiability), cost_initial=d.cost_initial, cost_final=d.cost_final,
+        iterations=d.iterations, converged=d.converged, stopped=d.stopped, wall_s=d.wall_s)
+
+
+def write_dynamic_csv(path: Path, d) -> None:
+    """Measured and fitted amplitude and phase at the measured frequencies."""
+    fr = d.data
+    with open(path, "w", newline="\n") as f:
+        f.write("frequency [Hz],amplitude_measured [dB],amplitude_model [dB],phase_measured [deg],phase_model [deg]\n")
+        f.writelines(f"{a!r},{b!r},{c!r},{e!r},{g!r}\n" for a, b, c, e, g in zip(
+            fr.frequency_hz.tolist(), fr.amplitude_db.tolist(), d.model_amplitude_db.tolist(), fr.phase_deg.tolist(),
+            d.model_phase_deg.tolist()))
+
+
+def plot_dynamic(path: Path, d) -> None:
+    """Bode plot of the measured response and the fitted model."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from identification.valve.dynamic import FR_TITLE
+
+    fr = d.data
+    fig = Figure(figsize=(7.5, 6.0), layout="constrained")
+    FigureCanvasAgg(fig)
+    ax, axp = fig.subplots(2, 1, sharex=True)
+    gf, ga, gp = d.grid
+    measured_phase = np.degrees(np.unwrap(np.radians(fr.phase_deg)))
+    shift = 360.0 * np.round((np.interp(fr.frequency_hz[0], gf, gp) - measured_phase[0]) / 360.0)
+    ax.semilogx(fr.frequency_hz, fr.amplitude_db, "o", ms=3, color="0.4", label="measured")
+    ax.semilogx(gf, ga, "-", lw=1.2, color="C3", label="model, fitted")
+    axp.semilogx(fr.frequency_hz, measured_phase + shift, "o", ms=3, color="0.4", label="measured")
+    axp.semilogx(gf, gp, "-", lw=1.2, color="C3", label="model, fitted")
+    ax.set_ylabel("amplitude ratio [dB]")
+    axp.set_ylabel("phase [deg]")
+    axp.set_xlabel("frequency [Hz]")
+    for a in (ax, axp):
+        a.grid(True, which="both", lw=0.3)
+    ax.legend(loc="best", fontsize="small")
+    w = d.figures["pilot_natural_frequency_hz"]
+    ax.set_title(f"{FR_TITLE}\npilot {w:.4g} Hz, damping {d.estimates[1]:.3g}; rms {d.rms_db:.3g} dB, "
+                 f"{d.rms_deg:.3g} deg", fontsize="medium")
+    fig.savefig(path, format="png", dpi=100)
 
 
 def _display_x(curve: Curve) -> tuple[str, str]:
@@ -134,9 +186,11 @@ def parameter_file_text(res: ValveFit, base=None) -> str:
     p = Params() if base is None else base
     p = eqx.tree_at(lambda t: (t.actuator_1.ehsv, t.actuator_2.ehsv), p, (res.ehsv, res.ehsv))
     validate(p)
-    return ("# fitted by fcsjax fit-valve from the static curves "
-            f"{', '.join(str(c.path) for c in res.curves.values())}: the parameter tree with both actuators' EHSV "
-            "replaced by the fitted one\n" + dumps(p))
+    sources = [f"the static curves {', '.join(str(c.path) for c in res.curves.values())}"] if res.curves else []
+    if res.dynamic is not None:
+        sources.append(f"the frequency response {res.dynamic.data.path}")
+    return (f"# fitted by fcsjax fit-valve from {' and '.join(sources)}: the parameter tree with both actuators' "
+            "EHSV replaced by the fitted one\n" + dumps(p))
 
 
 def write_outputs(out, res: ValveFit, base=None) -> list[str]:
@@ -152,4 +206,8 @@ def write_outputs(out, res: ValveFit, base=None) -> list[str]:
             write_model_csv(tmp / f"{k}_model.csv", res, k)
             plot_curve(tmp / f"{k}.png", res, k)
             names += [f"{k}_model.csv", f"{k}.png"]
+        if res.dynamic is not None:
+            write_dynamic_csv(tmp / "frequency_response_model.csv", res.dynamic)
+            plot_dynamic(tmp / "frequency_response.png", res.dynamic)
+            names += ["frequency_response_model.csv", "frequency_response.png"]
     return names
