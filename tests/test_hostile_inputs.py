@@ -101,6 +101,27 @@ def test_a_hostile_valve_curve_gets_one_line_and_exit_2(tmp_path, capsys, case):
     assert "flow.csv" in line, line
 
 
+HOSTILE_FR = {
+    "no phase column": b"frequency [Hz],amplitude [dB]\n1,0\n2,0\n3,0\n4,0\n5,0\n",
+    "unknown column": b"frequency [Hz],amplitude [dB],lag [deg]\n1,0,0\n2,0,0\n3,0,0\n4,0,0\n5,0,0\n",
+    "non-monotone frequency": b"frequency [Hz],amplitude [dB],phase [deg]\n1,0,0\n2,0,0\n5,0,0\n4,0,0\n6,0,0\n",
+    "non-finite": b"frequency [Hz],amplitude [dB],phase [deg]\n1,0,0\n2,inf,0\n3,0,0\n4,0,0\n5,0,0\n",
+    "frequency <= 0": b"frequency [Hz],amplitude [dB],phase [deg]\n-1,0,0\n2,0,0\n3,0,0\n4,0,0\n5,0,0\n",
+    "amplitude not in dB": b"frequency [Hz],amplitude [1],phase [deg]\n1,1,0\n2,1,0\n3,1,0\n4,1,0\n5,1,0\n",
+}
+
+
+@pytest.mark.parametrize("case", list(HOSTILE_CSV) + list(HOSTILE_FR))
+def test_a_hostile_valve_frequency_response_gets_one_line_and_exit_2(tmp_path, capsys, case):
+    path = tmp_path / "fr.csv"
+    path.write_bytes(HOSTILE_CSV.get(case, HOSTILE_FR.get(case)))
+    out = tmp_path / "out"
+    argv = ["fit-valve", "--frequency-response", str(path), "--supply-psi", "3000", "--rated-current-ma", "10",
+            "--out", str(out)]
+    line = _one_line_and_nothing_written(capsys, argv, out, main(argv))
+    assert "fr.csv" in line, line
+
+
 def test_the_table_covers_every_command_that_reads_a_file():
     from fcsjax.cli import COMMANDS
 
