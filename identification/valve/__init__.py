@@ -4,7 +4,7 @@
 ::
 
     fcsjax fit-valve [--flow-gain F.csv] [--pressure-gain P.csv] [--leakage L.csv] [--flow-vs-dp D.csv]
-                     --supply-psi 2980 --rated-current-ma 25 [--flow-gain-dp-psi 1000]
+                     [--frequency-response FR.csv] --supply-psi 2980 --rated-current-ma 25 [--flow-gain-dp-psi 1000]
                      [--tare-leakage-lpm 0.64] [--return-psi 0] --out DIR
 
 Curves (any subset of the four static tests of SAE ARP490, each a CSV of two columns in the order the
@@ -67,9 +67,16 @@ fitted with a warning where it is a slope away from null (flow gain, rated flow)
 is then not measured, and without a curve through null neither is the null current (one side sees
 only ``null_bias + lap / Ks``: the lap is held, the null bias fitted as that sum).
 
+The dynamic test (``--frequency-response``, :mod:`~identification.valve.dynamic`): the amplitude
+ratio (dB, relative to the static value) and phase (deg) of the spool or no-load flow against current;
+fitted to the valve's own linearised response (:mod:`fcsjax.analysis.valve_dynamic`):
+``pilot_natural_frequency``, the pilot damping (``pilot_flow_pressure`` set from it) and
+``pilot_flow_gain``. It is fitted first, the static curves (if any) then on the EHSV with its result.
+
 The room: :mod:`~identification.valve.curves` (reading the curves, the test conditions),
 :mod:`~identification.valve.features` (what the data say without the model),
-:mod:`~identification.valve.fit` (the model fit, synthetic curves) and
+:mod:`~identification.valve.fit` (the model fit, synthetic curves),
+:mod:`~identification.valve.dynamic` (the frequency response: reading, fit, synthetic response) and
 :mod:`~identification.valve.output` (the files).
 """
 
