@@ -141,7 +141,7 @@ def _fit(monkeypatch):
 def _fit_valve(monkeypatch):
     from identification.valve import output as valve_output
 
-    res = types.SimpleNamespace(curves={"flow_gain": None})
+    res = types.SimpleNamespace(curves={"flow_gain": None}, dynamic=None)
     stand_in(monkeypatch, valve_output, "result_json", lambda res: {"n_points": 0})
     stand_in(monkeypatch, valve_output, "parameter_file_text", lambda res, base: "# parameters\n")
     stand_in(monkeypatch, valve_output, "plot_curve", lambda path, res, kind: path.write_bytes(b"png"))
