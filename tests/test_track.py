@@ -360,6 +360,34 @@ def test_the_command_writes_the_track_and_its_alarms(track_dir, capsys, monkeypa
     assert (out / "track.png").stat().st_size > 1000
 
 
+def test_a_record_the_model_cannot_follow_is_named_and_nothing_is_written(track_dir, capsys, monkeypatch):
+    """The second record's solve fails (its evaluation stood in for, bound to record_evaluator's
+    signature, raising as the real one does): one line naming the record and flight, exit 2, no
+    output folder."""
+    from standins import stand_in
+
+    from fcsjax.cli import main
+    from identification.track import run as track_run
+
+    calls = []
+
+    def evaluator(experiments, paths, distributions, centre, spread, config=None):
+        calls.append(len(calls))
+        if len(calls) == 2:
+            def fails(z):
+                raise ValueError("the model could not follow the record (the solver failed)")
+            return fails
+        return lambda z: (np.asarray(z) - np.asarray(centre), np.eye(len(paths)))
+
+    stand_in(monkeypatch, track_run, "record_evaluator", evaluator)
+    out = track_dir / "out"
+    assert main(["track", str(track_dir / "track.toml"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("fcsjax: error: "), err
+    assert "records[2] (SN0001.csv, flight 2): the model could not follow the record" in err[0]
+    assert not out.exists()
+
+
 @pytest.mark.slow  # the record's residuals and Jacobian to compile
 def test_the_command_tracks_a_bench_record_through_the_model(track_dir, capsys):
     """``fcsjax track`` for real on the example fleet's unit SN0001's bench record, its three fitted
