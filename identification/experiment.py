@@ -214,7 +214,23 @@ def _fit_parameter(r: _Reader, key: str, path: str, raw, rig: str, tree) -> FitP
         raise ExperimentParameterError(f"{r.source}: {key}: {msg}") from None
     meta = metas[0]
     unit = meta.get("unit", "1")
-    r.table(key, raw, ("initial", "lower", "upper"), ("initial", "lower", "upper"))
+    r.table(key, raw, ("initial", "lower", "upper", "tied"), ("initial", "lower", "upper"))
+    if "tied" in raw:  # other parameters that take the same value (one fitted value for all of them)
+        tied = raw["tied"]
+        if not (isinstance(tied, list) and tied and all(isinstance(t, str) for t in tied)):
+            raise r.error(_join(key, "tied"), f"expected a list of parameter paths, got {_describe(tied)}")
+        for t in tied:
+            for tp in _tree_paths(rig, t):
+                try:
+                    tmeta = _params.field_meta(tree, tp)
+                except _params.ParameterError as e:
+                    raise ExperimentParameterError(f"{r.source}: {_join(key, 'tied')}: {e}") from None
+                if tmeta.get("unit", "1") != unit:
+                    raise r.error(_join(key, "tied"), f"{t} is in {tmeta.get('unit', '1')}, {path} in {unit}: "
+                                                      "a tied parameter takes the same value in the same unit")
+                if tp in paths:
+                    raise r.error(_join(key, "tied"), f"{t} is tied twice")
+                paths = paths + (tp,)
     v = {k: r.quantity(_join(key, k), raw[k], unit) for k in ("initial", "lower", "upper")}
     if not v["lower"] < v["upper"]:
         raise r.error(key, f"lower {raw['lower']!r} must be below upper {raw['upper']!r}")

@@ -7,7 +7,8 @@ paper's model, are checked by the rest of the suite):
 - the annular-clearance laminar leak of the piston (``cylinder.laminar_leak`` = 1) against
   Hagen-Poiseuille's formula, linear in dp where the orifice goes with sqrt(dp);
 - Coulomb + Stribeck + viscous seal friction against the curve written out here, and its breakout on
-  the rig under a slowly ramped current;
+  the rig under a slowly ramped current; a record with reversals made with Coulomb friction fitted
+  for its level (within 2 standard errors), where the paper's viscous seal cannot follow it;
 - finite derivatives of a rig simulation with respect to every new parameter.
 """
 
@@ -185,6 +186,51 @@ def test_breakout_on_the_rig():
     ts0, force0, _, v0 = _breakout(0.0)
     on0 = int(np.argmax(v0 > 5 * vw))
     assert abs(force0[on0]) < 0.01 * fs
+
+
+# Two fits of a 0.6 s rig record through the solver with its forward sensitivities: about 70 s.
+@pytest.mark.slow
+def test_a_record_with_reversals_is_fitted_for_its_coulomb_friction():
+    """A held-out-style record: the rig (2e6 N/m load) driven by two sines of valve current (3 Hz and
+    11 Hz, six reversals of the ram in 0.6 s, 0.54 mm peak to peak) with Coulomb seal friction
+    Fc = Fs = 1 kN (2 % of stall, no Stribeck peak) and the paper's viscous Bp = 2000 N s/m, 0.5 %
+    noise on the ram position and both chamber pressures. Fitted from 0.3 kN and 5000 N s/m (Fc and
+    Fs as one parameter: a Coulomb level), the fit ends converged with both within 2 standard errors
+    of the truth. The paper's viscous seal (no Coulomb friction) fitted to the same record for its Bp
+    alone cannot follow it: its residuals fail the noise test by far."""
+    from fcsjax.physics.signals import Sine, Sum
+    from identification.fit import CONVERGED, Experiment, FitParameter, fit, simulate_experiment
+
+    def tree(**more):
+        p = RigParams()
+        for k, v in {"load.stiffness": 2e6, **more}.items():
+            p = replace(p, k, v)
+        return p
+
+    truth = tree(**{"actuator.cylinder.coulomb_friction": 1000.0, "actuator.cylinder.static_friction": 1000.0})
+    ts = jnp.linspace(0.0, 0.6, 601)
+    inputs = RigInputs(current=Sum((Sine(0.4e-3, 3.0, start=0.01), Sine(0.15e-3, 11.0, start=0.01))))
+    tr = simulate_experiment(Experiment(Rig(), truth, inputs, ts, {}, {}), truth, SolverConfig(adjoint="forward"))
+    assert bool(tr.ok)
+    v = np.asarray(tr.outputs["vp_1"])
+    assert int(np.sum(np.diff(np.sign(v)) != 0)) >= 5  # the record reverses
+    rng = np.random.default_rng(7)
+    data, sigma = {}, {}
+    for c in ("xp_1", "p_a_1", "p_b_1"):
+        y = np.asarray(tr.outputs[c])
+        sigma[c] = 0.005 * float(np.ptp(y))
+        data[c] = y + sigma[c] * rng.normal(size=y.shape)
+    record = Experiment(Rig(), tree(), inputs, ts, data, sigma, name="reversals")
+    level = ("actuator.cylinder.coulomb_friction", "actuator.cylinder.static_friction")
+    res = fit([record], [FitParameter(level, 300.0, 1.0, 2e4), FitParameter("actuator.cylinder.friction", 5000.0, 10.0, 1e5)],
+              max_iterations=40)
+    print(res.status, res.reason, res.estimates, res.std_errors)
+    assert res.status == CONVERGED, (res.status, res.reason)
+    assert np.all(np.abs(res.estimates - np.array([1000.0, 2000.0])) <= 2 * res.std_errors), (res.estimates, res.std_errors)
+    viscous = fit([record], [FitParameter("actuator.cylinder.friction", 5000.0, 10.0, 1e5)], max_iterations=40,
+                  global_search="off")
+    print(viscous.status, viscous.reason)
+    assert viscous.status != CONVERGED and viscous.residual_variance > 5 * viscous.noise["variance_limit"]
 
 
 # --------------------------------------------------------------------------------------------------

@@ -373,6 +373,29 @@ def test_a_parameter_fitted_twice_is_refused(capsys, folder):
                     '\\(parameters."actuator.fluid.bulk_modulus" fits it already\\)', folder / "o")
 
 
+def test_a_tied_parameter_takes_the_same_fitted_value(capsys, folder):
+    """``tied`` gives other paths of the same unit the fitted value (a seal's Coulomb level: Fs = Fc);
+    an unknown path, another unit or a path tied twice is refused in one line."""
+    coulomb = ('[parameters."actuator.cylinder.coulomb_friction"]\ninitial = "300 N"\nlower = "1 N"\n'
+               'upper = "20 kN"\ntied = ["actuator.cylinder.static_friction"]\n')
+    text = GOOD.replace("[[experiment]]", coulomb + "\n[[experiment]]", 1)
+    setup = load_experiments(_write(folder, text))
+    fp = setup.shared[1]
+    assert fp.paths == ("actuator.cylinder.coulomb_friction", "actuator.cylinder.static_friction")
+    assert (fp.initial, fp.lower, fp.upper) == (300.0, 1.0, 2e4)
+    fitted = setup.with_estimates(np.array([1.2e9, 950.0]))
+    assert float(fitted.actuator.cylinder.coulomb_friction) == float(fitted.actuator.cylinder.static_friction) == 950.0
+    for tied, pattern in ((r'["actuator.cylinder.stiction"]', r"tied: unknown parameter 'actuator\.cylinder\.stiction'"),
+                          (r'["actuator.cylinder.friction"]', r"tied: actuator\.cylinder\.friction is in N s/m, "
+                                                              r"actuator\.cylinder\.coulomb_friction in N"),
+                          (r'["actuator.cylinder.static_friction", "actuator.cylinder.static_friction"]',
+                           "is tied twice"),
+                          ('"actuator.cylinder.static_friction"', "tied: expected a list of parameter paths")):
+        bad = text.replace('["actuator.cylinder.static_friction"]', tied)
+        _assert_refused(capsys, folder, ["fit", str(_write(folder, bad)), "--out", str(folder / "o")], pattern,
+                        folder / "o")
+
+
 def test_a_csv_with_a_byte_order_mark_is_read(folder):
     """A spreadsheet's UTF-8 byte-order mark before the header is not part of the first column's name."""
     raw = (folder / "rec.csv").read_bytes()
