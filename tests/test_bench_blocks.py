@@ -5,7 +5,8 @@ paper's model, are checked by the rest of the suite):
   accumulator's discharge against the polytropic gas law p V^n = const, the supply pressure's decay
   after a loss against ``spin_down_time``;
 - the annular-clearance laminar leak of the piston (``cylinder.laminar_leak`` = 1) against
-  Hagen-Poiseuille's formula, linear in dp where the orifice goes with sqrt(dp);
+  Hagen-Poiseuille's formula, linear in dp where the orifice goes with sqrt(dp); records made with it
+  fitted for the clearance (within 2 standard errors), and the bias of the orifice law fitted to them;
 - Coulomb + Stribeck + viscous seal friction against the curve written out here, and its breakout on
   the rig under a slowly ramped current; a record with reversals made with Coulomb friction fitted
   for its level (within 2 standard errors), where the paper's viscous seal cannot follow it;
@@ -128,6 +129,60 @@ def test_annular_leak_against_hagen_poiseuille():
     for dp in (200 * PSI, 1000 * PSI):
         assert float(cylinder.internal_leak(lam, FL, 4 * dp, 0.0) / cylinder.internal_leak(lam, FL, dp, 0.0)) == pytest.approx(4.0, rel=1e-12)
         assert float(cylinder.internal_leak(orifice, FL, 4 * dp, 0.0) / cylinder.internal_leak(orifice, FL, dp, 0.0)) == pytest.approx(2.0, rel=0.01)
+
+
+# Two fits of a 0.3 s rig record through the solver with its forward sensitivities: about 2 minutes.
+@pytest.mark.slow
+def test_records_of_a_laminar_leak_are_fitted_for_its_clearance_and_the_orifice_law_is_biased():
+    """A held-out-style record of the rig (a step, an 8-tone 5-150 Hz multisine of valve current and a
+    step back, 0.3 s, 0.5 % noise on the ram position and both chamber pressures) made with the
+    laminar leak at a 20 um clearance (0.46 L/min at 1000 psi, 2.4 times the default's) and a 1.2 GPa
+    bulk modulus. Fitted with the laminar law for the clearance and the bulk modulus: converged, each
+    within 2 standard errors. Fitted with the orifice law (the default) for the leak area instead: the
+    leak it implies at 1000 psi is off the truth by many of its own standard errors, the bias of the
+    law, not the data (issue 38)."""
+    from fcsjax.physics.signals import Multisine, Sum
+    from identification.fit import CONVERGED, Experiment, FitParameter, fit, simulate_experiment
+
+    def tree(**more):
+        p = RigParams()
+        for k, v in {"load.stiffness": 2e6, "actuator.cylinder.laminar_leak": 1.0, **more}.items():
+            p = replace(p, k, v)
+        return p
+
+    truth = tree(**{"actuator.cylinder.clearance": 20e-6, "actuator.fluid.bulk_modulus": 1.2e9})
+    ts = jnp.linspace(0.0, 0.3, 301)
+    inputs = RigInputs(current=Sum((Step(0.0105, 0.6e-3), Multisine(0.2e-3, 5.0, 150.0, 8, 0.02), Step(0.1505, -0.8e-3))))
+    tr = simulate_experiment(Experiment(Rig(), truth, inputs, ts, {}, {}), truth, SolverConfig(adjoint="forward"))
+    assert bool(tr.ok)
+    rng = np.random.default_rng(8)
+    data, sigma = {}, {}
+    for c in ("xp_1", "p_a_1", "p_b_1"):
+        y = np.asarray(tr.outputs[c])
+        sigma[c] = 0.005 * float(np.ptp(y))
+        data[c] = y + sigma[c] * rng.normal(size=y.shape)
+    beta = FitParameter("actuator.fluid.bulk_modulus", 0.8e9, 0.2e9, 5e9)
+    laminar = fit([Experiment(Rig(), tree(), inputs, ts, data, sigma, name="rec")],
+                  [FitParameter("actuator.cylinder.clearance", 10e-6, 1e-6, 1e-4), beta], max_iterations=40)
+    print(laminar.status, laminar.reason, laminar.estimates, laminar.std_errors)
+    assert laminar.status == CONVERGED, laminar.reason
+    assert np.all(np.abs(laminar.estimates - np.array([20e-6, 1.2e9])) <= 2 * laminar.std_errors)
+
+    orifice_tree = replace(tree(), "actuator.cylinder.laminar_leak", 0.0)
+    orifice = fit([Experiment(Rig(), orifice_tree, inputs, ts, data, sigma, name="rec")],
+                  [FitParameter("actuator.cylinder.internal_leak_area", 4e-8, 1e-10, 1e-5), beta], max_iterations=40,
+                  global_search="off")
+    area, se = orifice.estimates[0], orifice.std_errors[0]
+
+    def leak_at_1000_psi(cyl):
+        return float(cylinder.internal_leak(cyl, FL, 1000 * PSI, 0.0))
+
+    true_leak = leak_at_1000_psi(Cylinder(laminar_leak=1.0, clearance=20e-6))
+    fitted_leak = leak_at_1000_psi(Cylinder(internal_leak_area=area))
+    leak_se = fitted_leak * se / area  # the orifice's flow is proportional to its area
+    print(f"leak at 1000 psi: truth {true_leak * 60e3:.3f} L/min, the orifice law's fit {fitted_leak * 60e3:.3f} "
+          f"+- {leak_se * 60e3:.4f} L/min; {orifice.status}: {orifice.reason}")
+    assert abs(fitted_leak - true_leak) > 20 * leak_se
 
 
 # --------------------------------------------------------------------------------------------------
