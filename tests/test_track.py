@@ -266,6 +266,35 @@ def test_a_parameter_the_prior_file_lacks_is_tracked_from_its_own_prior(track_di
     assert t.prior == "" and t.parameters[0].centre == pytest.approx(np.log(1.3e9)) and t.parameters[1].spread == pytest.approx(3e-4)
 
 
+def test_a_population_toml_is_a_prior_as_its_fleet_json_is(track_dir):
+    """fcsjax fit-fleet's population.toml (its tolerance file for the Monte Carlo, with the plant's
+    parameters at the population's centre beside it) gives the same prior as its fleet.json."""
+    from fcsjax.files.parameters import dumps
+    from fcsjax.physics import params as params_tree
+
+    p = params_tree.Params()
+    for k in (1, 2):
+        p = params_tree.replace(p, f"actuator_{k}.fluid.bulk_modulus", 1.3e9)
+        p = params_tree.replace(p, f"actuator_{k}.ehsv.area_gradient", 0.0135)
+    (track_dir / "population_parameters.toml").write_text(dumps(p))
+    (track_dir / "population.toml").write_text(
+        'parameters = "population_parameters.toml"\n\n[[tolerance]]\npath = "actuator.fluid.bulk_modulus"\n'
+        'distribution = "lognormal"\nsigma = 0.05\n\n[[tolerance]]\npath = "actuator.ehsv.area_gradient"\n'
+        'distribution = "normal"\nsigma = "0.0003 m"\n')
+    f = track_dir / "track.toml"
+    from_json = track.load_track(f).parameters
+    f.write_text(TRACK_TOML.replace('prior = "fleet.json"', 'prior = "population.toml"'))
+    from_toml = track.load_track(f).parameters
+    for a, b in zip(from_json, from_toml):
+        assert (a.path, a.distribution, a.unit) == (b.path, b.distribution, b.unit)
+        assert a.centre == pytest.approx(b.centre, rel=1e-12) and a.spread == pytest.approx(b.spread, rel=1e-12)
+    (track_dir / "population.toml").write_text('parameters = "population_parameters.toml"\n[[tolerance]]\n'
+                                               'path = "actuator.fluid.bulk_modulus"\ndistribution = "uniform"\n'
+                                               'half_width = "0.05 GPa"\n')
+    with pytest.raises(track.TrackError, match=r"track\.prior: .*a uniform tolerance is no prior here"):
+        track.load_track(f)
+
+
 def _own(prior: str):
     return lambda t: t.replace("[record]\n", f'[parameters."actuator.fluid.air_fraction"]\nprior = {prior}\n'
                                                'drift = "constant"\n\n[record]\n')

@@ -4,7 +4,7 @@ A track file (TOML; every dimensional value with its unit)::
 
     [track]
     description = "SN0004 in service"
-    prior = "fleet.json"        # fcsjax fit-fleet's fleet.json (its population) or a unit's fit.json
+    prior = "fleet.json"        # fcsjax fit-fleet's fleet.json or population.toml, or a unit's fit.json
     false_alarm = 0.01          # per record and parameter
 
     [parameters."actuator.fluid.bulk_modulus"]
@@ -89,9 +89,37 @@ class Track:
     records: tuple  # Record, in flight order
 
 
+def _population_toml(r, path: Path, where: str) -> dict:
+    """The prior of a ``population.toml`` (``fcsjax fit-fleet``'s tolerance file for the Monte Carlo, read
+    as ``fcsjax montecarlo`` reads it): each parameter's nominal and spread, normal or lognormal, named
+    as the single actuator's tree names it (``actuator.x`` for the plant's ``actuator_1.x``)."""
+    from fcsjax.montecarlo.spec import ToleranceError, load_tolerances
+
+    try:
+        spec = load_tolerances(path)
+    except ToleranceError as e:
+        raise r.error(where, str(e)) from None
+    out = {}
+    for v in spec.variables:
+        if v.distribution not in DISTRIBUTIONS:
+            raise r.error(where, f"{path}: {v.name}: a {v.distribution} tolerance is no prior here "
+                                 f"(normal or lognormal)")
+        name = v.name
+        if name.startswith(("actuator_1.", "actuator_2.")):
+            name = "actuator." + name.split(".", 1)[1]  # each actuator drawn alike: one unit's prior
+        if v.distribution == "lognormal":
+            entry = ("lognormal", float(v.nominal), ("z", float(v.spread)), v.unit)
+        else:
+            entry = ("normal", float(v.nominal), ("si", float(v.sd)), v.unit)
+        out.setdefault(name, entry)
+    return out
+
+
 def _prior(r, path: Path, where: str) -> dict:
-    """path -> (distribution or None, centre in SI, spread: (kind, value), SI unit) from a fleet.json or
-    fit.json."""
+    """path -> (distribution or None, centre in SI, spread: (kind, value), SI unit) from a fleet.json,
+    a population.toml or a fit.json."""
+    if path.suffix == ".toml" and path.is_file():
+        return _population_toml(r, path, where)
     try:
         doc = json.loads(path.read_text())
     except FileNotFoundError:
