@@ -47,6 +47,50 @@ def test_on_a_linear_model_it_is_the_kalman_filter():
     assert np.all(np.abs(ours[0] - truth) < 4 * np.sqrt(np.diag(ours[1])))
 
 
+def test_a_trend_is_the_local_linear_trend_kalman_filter():
+    """A parameter with drift "trend" (its rate a second state) on a linear model, records at uneven
+    flights: the filter's estimates and covariances are the textbook Kalman filter's on the augmented
+    state (F = [[1, gap], [0, 1]], the rate's column of H zero) to 1e-8, its rate converges on the
+    true one, and the forecast is the textbook prediction ``gap`` flights on."""
+    rng = np.random.default_rng(11)
+    drifts = [track.Drift("trend", rate=0.01, trend=0.05, trend_change=0.002), track.Drift("random_walk", 0.02)]
+    m, P = track.initial_state(np.array([0.3, -1.0]), np.diag([0.1**2, 0.2**2]), drifts)
+    assert m.shape == (3,) and P[2, 2] == pytest.approx(0.05**2) and track.trend_index(drifts) == {0: 2}
+    ref_m, ref_P = m.copy(), P.copy()
+    flights = [1.0, 2.0, 4.0, 5.0, 9.0, 10.0, 11.0, 14.0]
+    previous = flights[0]
+    for f in flights:
+        gap = f - previous
+        previous = f
+        F = np.array([[1.0, 0.0, gap], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+        Q = np.diag([0.01**2 * gap, 0.02**2 * gap, 0.002**2 * gap])
+        ref_m, ref_P = F @ ref_m, F @ ref_P @ F.T + Q
+        m, P = track.predict(m, P, drifts, records=gap)
+        np.testing.assert_allclose(m, ref_m, atol=1e-12)
+        np.testing.assert_allclose(P, ref_P, atol=1e-14)
+        H = np.zeros((20, 3))
+        H[:, :2] = rng.normal(size=(20, 2)) * 30.0
+        y = H[:, :2] @ np.array([0.3 + 0.04 * f, -1.0]) + rng.normal(size=20)
+        S = H @ ref_P @ H.T + np.eye(20)
+        K = ref_P @ H.T @ np.linalg.inv(S)
+        ref_m, ref_P = ref_m + K @ (y - H @ ref_m), (np.eye(3) - K @ H) @ ref_P
+        up = track.update(m, P, lambda v, H=H, y=y: (H @ v - y, H), max_iterations=1)
+        np.testing.assert_allclose(up.mean, ref_m, rtol=0, atol=1e-8)
+        np.testing.assert_allclose(up.cov, ref_P, rtol=0, atol=1e-8 * np.max(np.abs(ref_P)))
+        m, P = up.mean, up.cov
+    assert abs(m[2] - 0.04) < 3 * np.sqrt(P[2, 2]) and np.sqrt(P[2, 2]) < 0.02
+    zf, sf = track.forecast(m, P, 0, drifts[0], 6.0, 2)
+    F = np.array([[1.0, 0.0, 6.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    assert zf == pytest.approx((F @ m)[0], rel=1e-12)
+    # the rate's random walk over the span adds trend_change^2 h^3 / 3 to the parameter's variance
+    var = (F @ P @ F.T)[0, 0] + 0.01**2 * 6.0 + 0.002**2 * 6.0**3 / 3.0
+    assert sf == pytest.approx(np.sqrt(var), rel=1e-12)
+    with pytest.raises(ValueError, match="a trend drift needs its trend's prior spread"):
+        track.Drift("trend", 0.01)
+    with pytest.raises(ValueError, match="only a trend drift has a trend"):
+        track.Drift("random_walk", 0.01, trend=0.1)
+
+
 def test_the_innovation_statistic_follows_its_chi_squared_law():
     """NIS = e^T (J P J^T + I)^-1 e at the prior mean: mean dof and variance 2 dof over many records
     of a model whose prior and noise are what they say."""
@@ -315,6 +359,15 @@ BAD = {
     "no prior file and none of its own": (lambda t: t.replace('prior = "fleet.json"\n', ""),
                                           r"track\.prior: missing \(required\): the prior file, or a prior table for "
                                           r"actuator\.ehsv\.area_gradient, actuator\.fluid\.bulk_modulus"),
+    "trend of a random walk": (lambda t: t.replace('rate = "3 %"', 'rate = "3 %"\ntrend = "1 %"'),
+                               r'bulk_modulus"\.trend: only a drift = "trend" parameter has it'),
+    "trend without its spread": (lambda t: t.replace('drift = "random_walk"\nrate = "3 %"', 'drift = "trend"'),
+                                 r'bulk_modulus"\.trend: missing \(required\)'),
+    "forecast without a limit": (lambda t: t.replace('drift = "constant"', 'drift = "trend"\ntrend = "0.1 mm"\nhorizon = 5'),
+                                 r'area_gradient"\.horizon: a forecast needs a lower_limit or upper_limit'),
+    "zero horizon": (lambda t: t.replace('rate = "3 %"', 'rate = "3 %"').replace('drift = "random_walk"\nrate = "3 %"',
+                                                                               'drift = "trend"\ntrend = "2 %"\nhorizon = 0'),
+                     r'bulk_modulus"\.horizon: 0 must be positive'),
     "prior lacks a parameter": (lambda t: t.replace("actuator.ehsv.area_gradient", "actuator.cylinder.internal_leak_area"),
                                 r'parameters\."actuator\.cylinder\.internal_leak_area": the prior .*fleet\.json does not '
                                 r"name actuator\.cylinder\.internal_leak_area"),
@@ -389,6 +442,48 @@ def test_the_command_writes_the_track_and_its_alarms(track_dir, capsys, monkeypa
     assert (out / "track.png").stat().st_size > 1000
 
 
+def test_a_trend_forecasts_its_limit_before_it_is_reached(track_dir, capsys, monkeypatch):
+    """The bulk modulus falling 5 % a flight from 1.3 GPa (the records' evaluation stood in for, bound to
+    record_evaluator's signature, by a linear model of it), tracked as a trend with a 5-flight horizon
+    against its 0.9 GPa lower limit (reached at flight 7.35): the forecast alarm comes flights before the
+    limit's own, track.json gives the trend (about -0.05 a flight in the log) and the flight the limit
+    is expected at, and the command prints both alarms."""
+    import json
+
+    from standins import stand_in
+
+    from fcsjax.cli import main
+    from identification.track import run as track_run
+
+    calls = []
+
+    def evaluator(experiments, paths, distributions, centre, spread, config=None):
+        calls.append(len(calls))
+        truth = np.array([np.log(1.3e9) - 0.05 * len(calls), 0.0135])  # flight k has 1.3 GPa x exp(-0.05 k)
+        H = np.diag([200.0, 1e5])
+        return lambda z: (H @ (np.asarray(z) - truth), H)
+
+    stand_in(monkeypatch, track_run, "record_evaluator", evaluator)
+    text = TRACK_TOML.replace('drift = "random_walk"\nrate = "3 %"\nlower_limit = "0.9 GPa"',
+                              'drift = "trend"\ntrend = "10 %"\nlower_limit = "0.9 GPa"\nhorizon = 5')
+    text = text.split("[[records]]")[0] + "".join(f'[[records]]\ncsv = "SN0001.csv"\nflight = {k}\n\n' for k in range(1, 13))
+    f = track_dir / "track.toml"
+    f.write_text(text)
+    out = track_dir / "out"
+    assert main(["track", str(f), "--out", str(out)]) == 0, capsys.readouterr().err
+    printed = capsys.readouterr().out
+    doc = json.loads((out / "track.json").read_text())
+    bm = "actuator.fluid.bulk_modulus"
+    first = {a["kind"]: a["flight"] for a in reversed(doc["alarms"]) if a["parameter"] == bm}
+    assert {"forecast_lower_limit", "lower_limit"} <= set(first), first
+    assert first["forecast_lower_limit"] <= first["lower_limit"] - 3 and first["lower_limit"] >= 7.35, first
+    last = doc["records"][-1]["parameters"][bm]
+    assert last["trend_per_flight"] == pytest.approx(-0.05, abs=3 * last["trend_std_error"])
+    at_5 = doc["records"][4]["parameters"][bm]["limit_expected_at_flight"]
+    assert at_5 == pytest.approx(np.log(1.3 / 0.9) / 0.05, abs=1.0)  # 7.35 flights
+    assert "forecast lower limit" in printed and "(trend -" in printed and "its limit expected at flight 7)" in printed
+
+
 def test_a_record_the_model_cannot_follow_is_named_and_nothing_is_written(track_dir, capsys, monkeypatch):
     """The second record's solve fails (its evaluation stood in for, bound to record_evaluator's
     signature, raising as the real one does): one line naming the record and flight, exit 2, no
@@ -452,7 +547,9 @@ def test_the_shipped_example_finds_the_air_and_follows_the_leak(tmp_path, capsys
     """The README's line on the shipped example (identification/example_track/, made by
     make_track.py; 40 closed-loop records): the air's first alarm within 5 records of its onset
     (record 25) and no alarm of any parameter before it; the leak area within 2 standard errors of its
-    truth at every record; the air and the bulk modulus within 3 of theirs from the onset on."""
+    truth at every record; the air and the bulk modulus within 3 of theirs from the onset on; the
+    leak's trend within 2 standard errors of its 1 % a flight at the end, its limit forecast beyond the
+    records."""
     import json
 
     from fcsjax.cli import main
@@ -474,6 +571,10 @@ def test_the_shipped_example_finds_the_air_and_follows_the_leak(tmp_path, capsys
             e = rec["parameters"][p]
             assert abs(e["estimate"] - t[p]) <= bound * e["std_error"], (rec["flight"], p, e, t[p])
         assert rec["converged"], rec["flight"]
+    # the leak's trend (1 % a flight: 0.00995 in its log) and where it meets its limit (flight 96.9)
+    last = doc["records"][-1]["parameters"]["actuator.cylinder.internal_leak_area"]
+    assert abs(last["trend_per_flight"] - np.log(1.01)) <= 2 * last["trend_std_error"], last
+    assert 40 < last["limit_expected_at_flight"] < 200
 
 
 @pytest.mark.slow  # 40 closed-loop records through the model: about 1.5 minutes on 2 cores

@@ -48,7 +48,14 @@ def run(args) -> int:
         for j, p in enumerate(t.parameters):
             x, se = tracking.si_estimate(p, row["mean"][j], row["std_errors"][j])
             unit = "" if p.unit == "1" else f" {p.unit}"
-            parts.append(f"{p.path.rsplit('.', 1)[-1]} {x:.4g} +- {se:.2g}{unit}")
+            part = f"{p.path.rsplit('.', 1)[-1]} {x:.4g} +- {se:.2g}{unit}"
+            if j in row["trends"]:
+                r, r_se = row["trends"][j]
+                part += (f" (trend {100 * r:+.2g} +- {100 * r_se:.2g} % a flight" if p.distribution == "lognormal"
+                         else f" (trend {r:+.3g} +- {r_se:.2g}{unit} a flight")
+                at = row["crossings"].get(j)
+                part += f", its limit expected at flight {at:.0f})" if at is not None else ")"
+            parts.append(part)
         print(f"{PROG}: track: flight {row['flight']:g}: {'; '.join(parts)}; innovation {row['nis']:.0f} on "
               f"{row['dof']} residuals", flush=True)
         if not row["converged"]:

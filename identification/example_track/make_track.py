@@ -95,10 +95,13 @@ drift = "random_walk"
 rate = "2 %"
 lower_limit = "1.2 GPa"
 
+# Seal wear: the leak moves at a rate the filter estimates, so that it can forecast the limit.
 [parameters."actuator.cylinder.internal_leak_area"]
-drift = "random_walk"
-rate = "2 %"
+drift = "trend"
+trend = "2 %"     # the rate's prior spread, per flight
+rate = "0.5 %"    # and a random walk about the trend
 upper_limit = "1.5e-7 m^2"
+horizon = 50      # flights: an alarm once the limit is forecast within them
 
 # The fleet's fits took the oil as bled (no air): the air's prior is an engineering one, 0.1 % free air
 # at atmospheric pressure within a factor of 4.5 (one standard deviation: log_std 1.5); air can come in fast (50 % a flight).

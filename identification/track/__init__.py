@@ -12,10 +12,13 @@ from identification.track.filter import (
     Drift,
     Update,
     band_alarm,
+    forecast,
+    initial_state,
     limit_alarm,
     normal_quantile,
     predict,
     record_evaluator,
+    trend_index,
     update,
 )
 from identification.track.run import (
@@ -29,5 +32,5 @@ from identification.track.run import (
 )
 
 __all__ = ["DISTRIBUTIONS", "DRIFTS", "REACH", "Drift", "Record", "Track", "TrackError", "TrackResult", "Tracked",
-           "Update", "band", "band_alarm", "limit_alarm", "load_track", "normal_quantile", "plot_track", "predict",
-           "record_evaluator", "run_track", "si_estimate", "track_json", "update", "write_track_outputs"]
+           "Update", "band", "band_alarm", "forecast", "initial_state", "limit_alarm", "load_track", "normal_quantile", "plot_track", "predict",
+           "record_evaluator", "run_track", "si_estimate", "track_json", "trend_index", "update", "write_track_outputs"]

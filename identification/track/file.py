@@ -12,6 +12,12 @@ A track file (TOML; every dimensional value with its unit)::
     rate = "3 %"                # per flight: of the value (lognormal) or in the parameter's unit (normal)
     lower_limit = "0.9 GPa"     # optional: an alarm once the estimate is below it with confidence
 
+    [parameters."actuator.cylinder.internal_leak_area"]
+    drift = "trend"             # moves at a rate the filter estimates (and a random walk of `rate`)
+    trend = "2 %"               # the rate's prior spread, per flight; trend_change: its change a flight
+    upper_limit = "1.5e-7 m^2"
+    horizon = 20                # flights: an alarm once the limit is forecast within them with confidence
+
     [parameters."actuator.fluid.air_fraction"]   # one the prior file does not name: its own prior
     prior = { distribution = "lognormal", median = "0.001", log_std = 1.5 }   # or normal: mean, std
     drift = "random_walk"
@@ -54,7 +60,7 @@ class TrackError(ValueError):
 class Tracked:
     """A tracked parameter: its ``path``, ``distribution`` (its ``z`` is the log of a lognormal one),
     prior ``centre`` and ``spread`` in ``z``, ``drift`` per flight (in ``z``), optional limits (SI),
-    its SI ``unit``."""
+    its SI ``unit``, and for a trend the ``horizon`` (flights) of its forecast alarm."""
 
     path: str
     distribution: str
@@ -64,6 +70,7 @@ class Tracked:
     lower_limit: float | None
     upper_limit: float | None
     unit: str
+    horizon: float | None = None  # flights: a trend parameter's forecast against its limits
 
     def to_z(self, x):
         return to_z(x, self.distribution)
@@ -188,7 +195,8 @@ def load_track(path) -> Track:
         key = f'parameters."{p}"'
         if not isinstance(spec, dict):
             raise r.error(key, 'expected a table (quote a dotted path: [parameters."actuator.x.y"])')
-        r.table(key, spec, ("drift", "rate", "lower_limit", "upper_limit", "distribution", "prior"), ("drift",))
+        r.table(key, spec, ("drift", "rate", "lower_limit", "upper_limit", "distribution", "prior", "trend",
+                            "trend_change", "horizon"), ("drift",))
         if "prior" in spec:
             if "distribution" in spec:
                 raise r.error(f"{key}.distribution", "give the distribution in its prior table")
@@ -232,16 +240,28 @@ def load_track(path) -> Track:
         spread_z = spread if kind == "z" else (spread / centre if dist == "lognormal" else spread)
         if not (math.isfinite(spread_z) and spread_z > 0):
             raise r.error("track.prior", f"{p}: the prior's spread {spread_z!r} is not a positive number")
-        kind_d = r.string(f"{key}.drift", spec["drift"], ("random_walk", "constant"))
-        rate = 0.0
+        kind_d = r.string(f"{key}.drift", spec["drift"], ("random_walk", "constant", "trend"))
+
+        def per_flight(name, optional=False):
+            if optional and name not in spec:
+                return 0.0
+            raw = r.get(spec, name, key)
+            return _percent(r, f"{key}.{name}", raw) if dist == "lognormal" else r.quantity(f"{key}.{name}", raw, unit)
+
+        rate, trend, trend_change = 0.0, 0.0, 0.0
         if kind_d == "random_walk":
-            raw = r.get(spec, "rate", key)
-            if dist == "lognormal":
-                rate = _percent(r, f"{key}.rate", raw)
-            else:
-                rate = r.quantity(f"{key}.rate", raw, unit)
+            rate = per_flight("rate")
+        elif kind_d == "trend":
+            rate = per_flight("rate", optional=True)
+            trend = per_flight("trend")
+            trend_change = per_flight("trend_change", optional=True)
+            if not trend > 0:
+                raise r.error(f"{key}.trend", "the trend's prior spread must be above 0")
         elif "rate" in spec:
             raise r.error(f"{key}.rate", "a constant parameter has no drift rate")
+        for name in ("trend", "trend_change", "horizon"):
+            if name in spec and kind_d != "trend":
+                raise r.error(f"{key}.{name}", 'only a drift = "trend" parameter has it')
         limits = {}
         for side in ("lower_limit", "upper_limit"):
             if side in spec:
@@ -249,9 +269,14 @@ def load_track(path) -> Track:
                 if dist == "lognormal" and not v > 0:
                     raise r.error(f"{key}.{side}", "a lognormal parameter's limit must be positive")
                 limits[side] = v
+        horizon = None
+        if "horizon" in spec:
+            horizon = float(r.number(f"{key}.horizon", spec["horizon"], positive=True))
+            if not limits:
+                raise r.error(f"{key}.horizon", "a forecast needs a lower_limit or upper_limit to forecast against")
         params.append(Tracked(path=p, distribution=dist, centre=centre_z, spread=spread_z,
-                              drift=Drift(kind_d, rate), lower_limit=limits.get("lower_limit"),
-                              upper_limit=limits.get("upper_limit"), unit=unit))
+                              drift=Drift(kind_d, rate, trend, trend_change), lower_limit=limits.get("lower_limit"),
+                              upper_limit=limits.get("upper_limit"), unit=unit, horizon=horizon))
     return Track(source=str(path), description=description, prior="" if prior_file is None else str(prior_file),
                  false_alarm=false_alarm,
                  parameters=tuple(params), records=tuple(records))

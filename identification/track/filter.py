@@ -38,37 +38,91 @@ from collections.abc import Callable
 
 import numpy as np
 
-DRIFTS = ("random_walk", "constant")
+DRIFTS = ("random_walk", "constant", "trend")
 
 
 @dataclasses.dataclass(frozen=True)
 class Drift:
-    """How a parameter may change between two records: ``random_walk`` with ``rate`` the standard
-    deviation of its change per record in ``z`` (for a lognormal parameter 0.02 is about 2 % per
-    record), or ``constant``."""
+    """How a parameter may change between two records, in ``z`` per flight (for a lognormal parameter
+    0.02 is about 2 % a flight): ``random_walk`` with ``rate`` the standard deviation of its change;
+    ``constant``; or ``trend``: it moves at a rate of its own that the filter estimates (a second state,
+    its prior ``N(0, trend^2)``, itself a random walk of ``trend_change`` a flight), plus a random walk
+    of ``rate``: the local linear trend model, whose rate lets the filter forecast when the parameter
+    will reach a limit."""
 
     kind: str = "constant"
     rate: float = 0.0
+    trend: float = 0.0
+    trend_change: float = 0.0
 
     def __post_init__(self):
         if self.kind not in DRIFTS:
             raise ValueError(f"drift {self.kind!r}: one of {', '.join(DRIFTS)}")
-        if not (math.isfinite(self.rate) and self.rate >= 0.0):
-            raise ValueError(f"drift rate {self.rate!r}: a finite value >= 0")
+        for name in ("rate", "trend", "trend_change"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"drift {name} {v!r}: a finite value >= 0")
         if self.kind == "constant" and self.rate != 0.0:
             raise ValueError("a constant parameter has no drift rate")
+        if self.kind != "trend" and (self.trend or self.trend_change):
+            raise ValueError("only a trend drift has a trend")
+        if self.kind == "trend" and not self.trend > 0.0:
+            raise ValueError("a trend drift needs its trend's prior spread (> 0)")
 
     def variance(self, records: float = 1.0) -> float:
-        return self.rate**2 * records if self.kind == "random_walk" else 0.0
+        return self.rate**2 * records if self.kind in ("random_walk", "trend") else 0.0
+
+
+def trend_index(drifts) -> dict:
+    """Where each trend parameter's rate sits in the filter's state: ``{parameter index: state index}``
+    (the rates after the parameters, in order)."""
+    p = len(drifts)
+    out = {}
+    for j, d in enumerate(drifts):
+        if d.kind == "trend":
+            out[j] = p + len(out)
+    return out
+
+
+def initial_state(mean, cov, drifts):
+    """The filter's state and covariance at the prior: the parameters' ``(mean, cov)`` and each trend
+    parameter's rate at 0 with variance ``trend^2``."""
+    mean, cov = np.asarray(mean, dtype=float), np.asarray(cov, dtype=float)
+    idx = trend_index(drifts)
+    n = len(drifts) + len(idx)
+    m, P = np.zeros(n), np.zeros((n, n))
+    m[: len(drifts)], P[: len(drifts), : len(drifts)] = mean, cov
+    for j, k in idx.items():
+        P[k, k] = drifts[j].trend ** 2
+    return m, P
 
 
 def predict(mean, cov, drifts, records: float = 1.0):
-    """The prior at the next record: the mean kept, each parameter's variance grown by its drift over
-    ``records`` records (the gap: 1 for the next one)."""
+    """The prior at the next record, ``records`` flights on (1 for the next one): each parameter's
+    variance grown by its random walk, and a trend parameter moved by its rate (``z += records r``),
+    its rate's variance grown by ``trend_change^2 records``. Without trend parameters the mean is kept."""
     mean, cov = np.asarray(mean, dtype=float), np.array(cov, dtype=float)
     if records < 0:
         raise ValueError(f"records {records}: a record cannot come before the one it follows")
-    return mean, cov + np.diag([d.variance(records) for d in drifts])
+    idx = trend_index(drifts)
+    q = [d.variance(records) for d in drifts] + [0.0] * len(idx)
+    F = np.eye(mean.size)
+    for j, k in idx.items():
+        F[j, k] = records
+        q[k] = drifts[j].trend_change ** 2 * records
+    return F @ mean, F @ cov @ F.T + np.diag(q)
+
+
+def forecast(mean, cov, j: int, drift: Drift, flights: float, k: int | None) -> tuple[float, float]:
+    """Parameter ``j``'s ``z`` expected ``flights`` on and its standard deviation, from the filter's
+    state (its rate at state index ``k``, None for none): ``m_j + flights m_k``, with the variance of
+    both, their covariance, and the random walks over the span."""
+    m, P = np.asarray(mean, dtype=float), np.asarray(cov, dtype=float)
+    h = float(flights)
+    if k is None:
+        return float(m[j]), math.sqrt(P[j, j] + drift.variance(h))
+    var = P[j, j] + 2 * h * P[j, k] + h * h * P[k, k] + drift.variance(h) + drift.trend_change**2 * h**3 / 3.0
+    return float(m[j] + h * m[k]), math.sqrt(var)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -9,7 +9,17 @@ import time
 import numpy as np
 
 from identification.track.file import Track, TrackError
-from identification.track.filter import band_alarm, limit_alarm, normal_quantile, predict, record_evaluator, update
+from identification.track.filter import (
+    band_alarm,
+    forecast,
+    initial_state,
+    limit_alarm,
+    normal_quantile,
+    predict,
+    record_evaluator,
+    trend_index,
+    update,
+)
 
 
 @dataclasses.dataclass
@@ -23,16 +33,21 @@ class TrackResult:
 def run_track(track: Track, *, config=None, progress=None, stop=None) -> TrackResult:
     """The estimate of every tracked parameter after each record, from the prior (the first record is
     taken at the prior's time: no drift before it; then each parameter drifts for the flights between
-    two records), and the alarms: a parameter outside its prior's band (:func:`band_alarm`) or beyond a
-    stated limit (:func:`limit_alarm`), each at the file's false-alarm probability per record and
-    parameter. ``progress(index, row)`` after each record; ``stop`` (an Event) interrupts
+    two records), and the alarms: a parameter outside its prior's band (:func:`band_alarm`), beyond a
+    stated limit (:func:`limit_alarm`), or for a trend with a ``horizon`` forecast beyond it within
+    that many flights (:func:`~identification.track.filter.forecast`), each at the file's false-alarm
+    probability per record and test. A trend's row carries its rate (``trends``) and the flight its
+    trend line meets a limit (``crossings``). ``progress(index, row)`` after each record; ``stop`` (an Event) interrupts
     (KeyboardInterrupt). TrackError naming the record where the model cannot follow one."""
     t0 = time.perf_counter()
     ps = track.parameters
     paths, dists = [p.path for p in ps], [p.distribution for p in ps]
     centre = np.array([p.centre for p in ps])
     spread = np.array([p.spread for p in ps])
-    m, P = centre.copy(), np.diag(spread**2)
+    drifts = [p.drift for p in ps]
+    rates = trend_index(drifts)
+    m, P = initial_state(centre, np.diag(spread**2), drifts)
+    n_p = len(ps)
     alpha = track.false_alarm
     rows, alarms, previous = [], [], None
     for k, rec in enumerate(track.records):
@@ -40,22 +55,33 @@ def run_track(track: Track, *, config=None, progress=None, stop=None) -> TrackRe
             raise KeyboardInterrupt
         gap = 0.0 if previous is None else rec.flight - previous
         previous = rec.flight
-        m, P = predict(m, P, [p.drift for p in ps], records=gap)
+        m, P = predict(m, P, drifts, records=gap)
         try:
-            up = update(m, P, record_evaluator(rec.experiments, paths, dists, centre, spread, config))
+            up = update(m, P, _with_rates(record_evaluator(rec.experiments, paths, dists, centre, spread, config),
+                                          n_p, len(rates)))
         except ValueError as e:
             raise TrackError(f"{track.source}: records[{k + 1}] ({rec.csv}, flight {rec.flight:g}): {e}") from None
         m, P = up.mean, up.cov
-        se = up.std_errors
-        row = dict(flight=rec.flight, csv=rec.csv, mean=m.copy(), std_errors=se.copy(), nis=up.nis, dof=up.dof,
-                   iterations=up.iterations, converged=up.converged, alarms=[])
+        se_all = up.std_errors
+        se = se_all[:n_p]
+        row = dict(flight=rec.flight, csv=rec.csv, mean=m[:n_p].copy(), std_errors=se.copy(), nis=up.nis,
+                   dof=up.dof, iterations=up.iterations, converged=up.converged, alarms=[],
+                   trends={j: (float(m[i]), float(se_all[i])) for j, i in rates.items()}, crossings={})
         for j, p in enumerate(ps):
             checks = [("band", band_alarm(m[j], se[j], p.centre, p.spread, alpha))]
-            if p.lower_limit is not None:
-                checks.append(("lower_limit", limit_alarm(m[j], se[j], float(p.to_z(p.lower_limit)), alpha,
-                                                          upper=False)))
-            if p.upper_limit is not None:
-                checks.append(("upper_limit", limit_alarm(m[j], se[j], float(p.to_z(p.upper_limit)), alpha)))
+            for side, limit in (("lower_limit", p.lower_limit), ("upper_limit", p.upper_limit)):
+                if limit is None:
+                    continue
+                upper, lz = side == "upper_limit", float(p.to_z(limit))
+                checks.append((side, limit_alarm(m[j], se[j], lz, alpha, upper=upper)))
+                if j in rates:
+                    r = m[rates[j]]
+                    toward = (r > 0) if upper else (r < 0)
+                    beyond = (m[j] >= lz) if upper else (m[j] <= lz)
+                    row["crossings"][j] = rec.flight if beyond else (rec.flight + (lz - m[j]) / r if toward else None)
+                    if p.horizon is not None:
+                        zf, sf = forecast(m, P, j, p.drift, p.horizon, rates[j])
+                        checks.append((f"forecast_{side}", limit_alarm(zf, sf, lz, alpha, upper=upper)))
             for kind, (on, stat, threshold) in checks:
                 if on:
                     a = dict(parameter=p.path, flight=rec.flight, record=k + 1, kind=kind,
@@ -66,6 +92,20 @@ def run_track(track: Track, *, config=None, progress=None, stop=None) -> TrackRe
         if progress is not None:
             progress(k, row)
     return TrackResult(track=track, rows=rows, alarms=alarms, wall_s=time.perf_counter() - t0)
+
+
+def _with_rates(evaluate, n_params: int, n_rates: int):
+    """``evaluate`` on the filter's state: the record sees the parameters, not their rates (zero
+    columns of the Jacobian for them)."""
+    if n_rates == 0:
+        return evaluate
+
+    def on_state(state):
+        r, J = evaluate(np.asarray(state, dtype=float)[:n_params])
+        J = np.asarray(J, dtype=float)
+        return r, np.concatenate([J, np.zeros((J.shape[0], n_rates))], axis=1)
+
+    return on_state
 
 
 def si_estimate(p, z, se_z):
@@ -87,7 +127,10 @@ def track_json(res: TrackResult) -> dict:
     t, alpha = res.track, res.track.false_alarm
     n = len(t.records)
     params = {p.path: dict(distribution=p.distribution, unit=p.unit, band=list(band(p, alpha)),
-                           drift=dict(kind=p.drift.kind, rate_per_flight=p.drift.rate),
+                           drift=dict(kind=p.drift.kind, rate_per_flight=p.drift.rate,
+                                      **({"trend_prior_per_flight": p.drift.trend,
+                                          "trend_change_per_flight": p.drift.trend_change,
+                                          "horizon_flights": p.horizon} if p.drift.kind == "trend" else {})),
                            lower_limit=p.lower_limit, upper_limit=p.upper_limit) for p in t.parameters}
     records = []
     for row in res.rows:
@@ -99,6 +142,10 @@ def track_json(res: TrackResult) -> dict:
             entry["parameters"][p.path] = dict(
                 estimate=x, std_error=se,
                 alarms=[a["kind"] for a in row["alarms"] if a["parameter"] == p.path])
+            if j in row["trends"]:  # the rate per flight, in z (of the log of a lognormal parameter)
+                r, r_se = row["trends"][j]
+                entry["parameters"][p.path].update(trend_per_flight=r, trend_std_error=r_se,
+                                                   limit_expected_at_flight=row["crossings"].get(j))
         records.append(entry)
     first = {}
     for a in res.alarms:
