@@ -29,6 +29,15 @@ input impedance Zc tanh(Gamma L) and 0.51 dB / 1.0 deg on the blocked-end transf
 tuned to the band up to ``F_MAX``; lines with more resonances below it (soft or aerated oil, long
 lines: at 0.2 GPa the 6 m line has 8 quarter-wave modes below 300 Hz) are exact at DC and at their
 first M modes and lose accuracy above.
+
+An option, off by default (the paper's laminar line), structural (a static argument, so that the
+default's Jacobian keeps its sparsity pattern):
+
+- ``turbulent=True`` (the systems' ``line_friction="blended"``): the steady friction R' follows the
+  Reynolds number of the line's mean flow (the mean of its two ends' flows), R'(Q) = R'_lam f(Re) Re /
+  64, with the Darcy factor f laminar (64 / Re) below :data:`RE_LAMINAR`, Blasius's smooth-pipe 0.316
+  Re^-0.25 above :data:`RE_TURBULENT` and a cubic blend between (:func:`friction_factor`), so that the
+  steady drop is Darcy-Weisbach's. The frequency-dependent part dR_i stays the laminar line's.
 """
 
 from __future__ import annotations
@@ -36,11 +45,39 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from fcsjax.physics.smooth import contact_depth
+from fcsjax.physics.smooth import contact_depth, smoothstep
 
 F_MAX = 300.0  # Hz, the top of the band the tail mode is fitted for
 PHI = 0.3  # friction pole of each mode, as a fraction of its frequency
 N_MODES = 3  # default number of quarter-wave modes (plus the tail): 12 states per line
+# The line frictions a system may be built with: the paper's laminar line, or the blend across regimes.
+FRICTIONS = ("laminar", "blended")
+# The blended friction's transition (Reynolds numbers): laminar below, Blasius above, as the laminar and
+# turbulent limits of Simscape Fluids' pipes (2000 and 4000 by default) bound their interpolation.
+RE_LAMINAR = 2000.0
+RE_TURBULENT = 4000.0
+
+
+def _turbulence(re):
+    """The blend's weight of the turbulent law at Reynolds number ``re``: 0 up to RE_LAMINAR, 1 from
+    RE_TURBULENT, the C1 cubic smoothstep between."""
+    return smoothstep((re - RE_LAMINAR) / (RE_TURBULENT - RE_LAMINAR))
+
+
+def friction_factor(re):
+    """Darcy friction factor of a smooth pipe at Reynolds number ``re`` > 0: 64 / Re (laminar, exact
+    up to RE_LAMINAR), 0.316 Re^-0.25 (Blasius, exact from RE_TURBULENT; good to Re 1e5), the two
+    blended by a C1 cubic in Re between, so that it and its derivative are continuous."""
+    w = _turbulence(re)
+    return (1.0 - w) * 64.0 / re + w * 0.316 * jnp.maximum(re, RE_LAMINAR) ** -0.25
+
+
+def friction_ratio(re):
+    """f(Re) Re / 64 (:func:`friction_factor`): the steady friction over the laminar line's, 1 at and
+    below RE_LAMINAR, finite with a finite derivative at Re = 0 (the Blasius branch is evaluated at
+    Re >= RE_LAMINAR only, where its weight is not zero)."""
+    w = _turbulence(re)
+    return 1.0 + w * (0.316 / 64.0 * jnp.maximum(re, RE_LAMINAR) ** 0.75 - 1.0)
 
 
 def _cmul(a, b):
@@ -133,14 +170,25 @@ def coefficients(length, diameter, density, viscosity, beta, n_modes: int = N_MO
     dr = (zr - r_steady) * (1.0 + PHI**2)
     lm = (zi - PHI * (zr - r_steady)) / w
     return dict(kap=kap, h=h, e=e, g=g, d=d, w=w, sig=sig, dr=dr, lm=lm, r_steady=r_steady, area=area, beta=beta,
-                impedance=density * c / area)
+                impedance=density * c / area, reynolds=density * diameter / (viscosity * area))
 
 
-def rates(k: dict, state, p0, q_out):
-    """d state / dt; ``state`` is (3, M + 1): rows a (Pa), b and z (m^3/s); ``q_out`` the port flow."""
+def steady_resistance(k: dict, flow, turbulent: bool = False):
+    """R'(Q) (Pa s/m^4): the steady friction per unit length and flow at a mean flow ``flow``
+    (m^3/s): the laminar R' = 128 mu / (pi D^4), times f(Re) Re / 64 (:func:`friction_ratio`) where
+    ``turbulent`` (static)."""
+    if not turbulent:
+        return k["r_steady"]
+    return k["r_steady"] * friction_ratio(k["reynolds"] * jnp.abs(flow))
+
+
+def rates(k: dict, state, p0, q_out, turbulent: bool = False):
+    """d state / dt; ``state`` is (3, M + 1): rows a (Pa), b and z (m^3/s); ``q_out`` the port flow;
+    ``turbulent`` (static): the steady friction blended across regimes at the line's mean flow."""
     a, b, z = state[0], state[1], state[2]
+    r = steady_resistance(k, 0.5 * (source_flow(k, state) + q_out), turbulent)
     da = k["beta"] / k["area"] * (k["kap"] * b - k["h"] * q_out)
-    db = (-k["kap"] * a + k["e"] * p0 - (k["r_steady"] + k["dr"]) * b + k["dr"] * z) / k["lm"]
+    db = (-k["kap"] * a + k["e"] * p0 - (r + k["dr"]) * b + k["dr"] * z) / k["lm"]
     dz = k["sig"] * (b - z)
     return jnp.stack([da, db, dz])
 
@@ -172,10 +220,11 @@ def cavity_flow(k: dict, p_port, p_floor):
     return CAVITY_ADMITTANCE / k["impedance"] * contact_depth(p_floor - p_port, CAVITY_WIDTH)
 
 
-def steady_state(k: dict, p0, q_out=0.0):
-    """The state at rest with source pressure ``p0`` and port flow ``q_out`` (exact, closed form)."""
+def steady_state(k: dict, p0, q_out=0.0, turbulent: bool = False):
+    """The state at rest with source pressure ``p0`` and port flow ``q_out`` (exact, closed form;
+    ``turbulent`` as :func:`rates`')."""
     b = k["h"] / k["kap"] * q_out
-    a = (k["e"] * p0 - k["r_steady"] * b) / k["kap"]
+    a = (k["e"] * p0 - steady_resistance(k, q_out, turbulent) * b) / k["kap"]
     return jnp.stack([a, b, b])
 
 

@@ -39,10 +39,15 @@ def pump_pressure(s: Supply, fluid: Fluid, q, stagnation):
     return stagnation - 0.5 * fluid.density * v * jnp.abs(v)
 
 
-def static_pressure(s: Supply, fluid: Fluid, q, stagnation):
+def static_pressure(s: Supply, fluid: Fluid, q, stagnation, friction: str = "laminar"):
     """Pressure (Pa) at the actuator port when flow ``q`` (m^3/s) is drawn in steady state: the pump's
-    (eq. 1) less the laminar line loss (eq. 2-4). The line model's steady state, exactly."""
-    return pump_pressure(s, fluid, q, stagnation) - line_resistance(s, fluid) * q
+    (eq. 1) less the line loss (eq. 2-4): laminar, or with ``friction`` "blended" (static) times the
+    blend's f(Re) Re / 64 (:func:`fcsjax.physics.components.line.friction_ratio`). The line model's
+    steady state, exactly."""
+    loss = line_resistance(s, fluid) * q
+    if friction == "blended":
+        loss = loss * line.friction_ratio(fluid.density * jnp.abs(q) * s.line_diameter / (fluid.viscosity * line_area(s)))
+    return pump_pressure(s, fluid, q, stagnation) - loss
 
 
 def _modes(state, n_modes):
