@@ -5,7 +5,12 @@
   from Re 4000, a C1 cubic blend between. The line's steady drop, found here by solving its rates for
   rest (not from its closed-form steady state), against Hagen-Poiseuille and against Darcy-Weisbach
   with Blasius's factor, both written out here; continuous and differentiable across the transition;
-- a rig simulation with the option on runs, and its derivatives are finite.
+- ``Rig/ActiveActive(line_modulus="local")`` (``line.rates(..., beta=supply.line_modulus(...))``): each
+  line's capacitance from the oil's modulus with entrained air at the line's mean pressure, against
+  the isothermal entrained-air law written out here, and the line's resonances against the exact
+  laminar line's at that modulus (scipy's Bessel functions, tests/test_line.py); without air it
+  changes nothing;
+- a rig simulation with the options on runs, and its derivatives are finite.
 """
 
 from __future__ import annotations
@@ -18,7 +23,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.optimize as so
+from jax.flatten_util import ravel_pytree
 from jax.test_util import check_grads
+from test_line import exact
 
 from fcsjax import Rig, RigInputs, RigParams, simulate
 from fcsjax.physics.components import line, supply
@@ -149,7 +156,7 @@ def test_friction_factor_is_continuous_and_differentiable_across_the_transition(
 # On the rig
 # --------------------------------------------------------------------------------------------------
 
-PATHS = ("fluid.viscosity", "fluid.density", "supply.line_diameter", "supply.line_length")
+PATHS = ("fluid.viscosity", "fluid.density", "fluid.air_fraction", "supply.line_diameter", "supply.line_length")
 
 
 def test_rig_with_the_options_runs_and_its_derivatives_are_finite():
@@ -157,8 +164,9 @@ def test_rig_with_the_options_runs_and_its_derivatives_are_finite():
     the run succeeds; while the ram draws its full flow (Re above 4000 at its peak), from 15 ms (the
 flow's rise and a round trip of the line's waves) on, the port sits lower
     than with the laminar line by the turbulent drop's excess (more than 100 kPa, where the laminar
-    line's whole drop is about 250 kPa); forward-mode derivatives of the ram's position and the
-    port pressure with respect to the oil's and the line's parameters are finite and felt."""
+    line's whole drop is about 250 kPa). With both options on and 5 % air in the oil, forward-mode
+    derivatives of the ram's position and the port pressure with respect to the oil's and the line's
+    parameters are finite and felt."""
     inputs = RigInputs(current=Step(time=1e-3, after=10e-3))
     ts = np.linspace(0.0, 0.05, 51)
     runs = {}
@@ -176,7 +184,7 @@ flow's rise and a round trip of the line's waves) on, the port sits lower
     print(f"peak Re {re:.0f}; the blended line's port lower by {excess.min() / 1e3:.0f}-{excess.max() / 1e3:.0f} kPa")
     assert excess.min() > 1e5
 
-    p = as_arrays(RigParams())
+    p = as_arrays(replace(RigParams(), "actuator.fluid.air_fraction", 0.05))
     x0 = jnp.stack([get(p, f"actuator.{path}") for path in PATHS])
     arrays = as_arrays(inputs)
 
@@ -184,7 +192,7 @@ flow's rise and a round trip of the line's waves) on, the port sits lower
         q = p
         for k, path in enumerate(PATHS):
             q = replace(q, f"actuator.{path}", x[k])
-        tr = simulate_arrays(Rig(line_friction="blended"), q, arrays, jnp.asarray(ts), None,
+        tr = simulate_arrays(Rig(line_friction="blended", line_modulus="local"), q, arrays, jnp.asarray(ts), None,
                              SolverConfig(adjoint="forward"))
         return jnp.stack([tr.outputs["xp_1"][-1] / 0.05, tr.outputs["p_supply_1"][-1] / 2e7])
 
@@ -194,6 +202,113 @@ flow's rise and a round trip of the line's waves) on, the port sits lower
     assert np.all(np.abs(jac).max(axis=0) > 1e-6)
 
 
-def test_an_unknown_friction_is_refused():
+def test_an_unknown_line_option_is_refused():
     with pytest.raises((ValueError, eqx.EquinoxRuntimeError)):
         Rig(line_friction="turbulent")
+    with pytest.raises((ValueError, eqx.EquinoxRuntimeError)):
+        Rig(line_modulus="mean")
+
+
+# --------------------------------------------------------------------------------------------------
+# The lines' modulus at their own pressure
+# --------------------------------------------------------------------------------------------------
+
+AIR = Fluid(air_fraction=0.1)
+
+
+def _aerated(p_gauge, fluid=AIR):
+    """The isothermal entrained-air modulus (Merritt sec. 2.5), written out: a volume a0 of free air at
+    atmospheric pressure pa per unit of liquid, at absolute pressure P: (1 + a0 pa / P) / (1 / beta_f +
+    a0 pa / P^2)."""
+    pa = fluid.atmospheric_pressure
+    big_p = p_gauge + pa
+    x = fluid.air_fraction * pa / big_p
+    return (1 + x) / (1 / fluid.bulk_modulus + x / big_p)
+
+
+@pytest.mark.parametrize("psi", [20.0, 200.0, 500.0, 3000.0])
+def test_the_return_lines_modulus_and_capacitance_follow_its_pressure(psi):
+    """The return line (nominal modulus at its 50 psi: 0.02 GPa with 10 % air) at rest at another
+    pressure, carrying 10 L/min back: its modulus is the aerated oil's at its mean pressure, the source's
+    less half the laminar drop, and the capacitance in its rates is A / that modulus (the port flow's
+    entry in the modal pressures' rates is -beta h / A)."""
+    s = Supply()
+    k = supply.return_line(s, AIR)
+    # fluid.bulk_modulus floors the absolute pressure smoothly at 1 kPa, over 1 kPa: P rises by
+    # (1 kPa)^2 / (4 P), under 1.1 Pa here, and the modulus by twice that relative, under 1e-5
+    assert float(k["beta"]) == pytest.approx(_aerated(s.return_pressure), rel=1e-5)
+    p0, q = psi * PSI, 10e-3 / 60
+    x = line.steady_state(k, p0, q)
+    mean = p0 - 0.5 * 128 * AIR.viscosity * s.return_line_length * q / (math.pi * s.return_line_diameter**4)
+    beta = float(supply.line_modulus(AIR, k, x, p0))
+    assert beta == pytest.approx(_aerated(mean), rel=1e-5)
+    if psi != 50.0:
+        assert abs(beta / float(k["beta"]) - 1) > 0.3  # far from the nominal modulus
+
+    def da(qq):
+        return line.rates(k, x, p0, qq, False, supply.line_modulus(AIR, k, x, p0))[0]
+
+    entry = np.asarray(jax.jacfwd(da)(q))
+    np.testing.assert_allclose(entry, -beta * np.asarray(k["h"]) / float(k["area"]), rtol=1e-12)
+
+
+def _peaks(f, z):
+    m = np.abs(z)
+    i = np.flatnonzero((m[1:-1] > m[:-2]) & (m[1:-1] > m[2:])) + 1
+    return f[i][:3]
+
+
+@pytest.mark.parametrize("psi", [200.0, 500.0, 3000.0])
+def test_the_resonances_follow_the_local_modulus(psi):
+    """The return line with 10 % air, nominal at 50 psi, held at a higher pressure: the first three peaks
+    of its input impedance (the linearised rates, as tests/test_line.py takes them) against the exact
+    laminar line's at the aerated modulus of that pressure, within 4 %: the modes' inertance and
+    friction stay those tuned at the nominal modulus's lower frequencies, which puts each peak 0.6 to 2.9 %
+    low here. At the nominal modulus the peaks are 3 to 9 times too low."""
+    s = Supply()
+    k = supply.return_line(s, AIR)
+    p0 = psi * PSI
+    x0 = line.steady_state(k, p0).reshape(-1)
+    f = np.linspace(1.0, 300.0, 6000)
+
+    def model(local):
+        def field(x, q):
+            st = x.reshape(3, -1)
+            return line.rates(k, st, p0, q, False, supply.line_modulus(AIR, k, st, p0) if local else None).reshape(-1)
+
+        a, b = (np.asarray(m) for m in jax.jacfwd(field, (0, 1))(x0, 0.0))
+        c = np.zeros(x0.size)
+        c[: x0.size // 3] = 1.0
+        return np.array([-(c @ np.linalg.solve(2j * np.pi * fi * np.eye(x0.size) - a, b)) for fi in f])
+
+    ref = _peaks(f, exact(f, rho=AIR.density, mu=AIR.viscosity, beta=_aerated(p0), length=s.return_line_length,
+                          diameter=s.return_line_diameter)[0])
+    local, nominal = _peaks(f, model(True)), _peaks(f, model(False))
+    print(f"{psi:g} psi: exact {ref.round(1)}, local {local.round(1)}, nominal {nominal.round(1)} Hz")
+    assert len(ref) == 3 and len(local) == 3
+    np.testing.assert_allclose(local, ref, rtol=0.04)
+    assert np.all(nominal < ref / 2.5)
+
+
+def test_without_air_the_local_modulus_changes_nothing():
+    """With no entrained air the modulus is the same at every pressure: the plant's field with each line's
+    modulus at its local pressure equals the default's to rounding, at random states about the
+    equilibrium's guess (pressures from vacuum to above the supply's)."""
+    p, inputs = RigParams(), RigInputs(current=Step(time=1e-3, after=5e-3))
+    base = Rig().prepare(p)
+    y0 = base.guess(0.0, p, inputs)
+    z0, unravel = ravel_pytree(y0)
+    scale, _ = ravel_pytree(base.scales(p))
+    local = Rig(line_modulus="local").prepare(p)
+    rng = np.random.default_rng(5)
+    for _ in range(5):
+        y = unravel(z0 + 0.3 * np.asarray(scale) * rng.normal(size=z0.size))
+        r0, _ = ravel_pytree(base.rates(0.01, y, p, inputs))
+        r1, _ = ravel_pytree(local.rates(0.01, y, p, inputs))
+        np.testing.assert_allclose(np.asarray(r1), np.asarray(r0), rtol=1e-13, atol=1e-13 * np.abs(np.asarray(r0)).max())
+    # and with air it does change the field (the lines' rates at these states)
+    pa = replace(p, "actuator.fluid.air_fraction", 0.1)
+    y = unravel(z0 + 0.3 * np.asarray(scale) * rng.normal(size=z0.size))
+    r0, _ = ravel_pytree(Rig().prepare(pa).rates(0.01, y, pa, inputs))
+    r1, _ = ravel_pytree(Rig(line_modulus="local").prepare(pa).rates(0.01, y, pa, inputs))
+    assert not np.allclose(np.asarray(r1), np.asarray(r0), rtol=1e-3)

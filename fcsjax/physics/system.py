@@ -65,9 +65,11 @@ def drive(a: Actuator, failures: Failures, k: int, t, current, accumulator: bool
     return Drive(current=current * (1.0 - elec), stagnation=p0, solenoid=1.0 - elec, jam=jam)
 
 
-def _check_line_friction(name):
-    if name not in line.FRICTIONS:
-        raise ValueError(f"line_friction must be one of {line.FRICTIONS}, not {name!r}")
+def _check_line_options(friction, modulus):
+    if friction not in line.FRICTIONS:
+        raise ValueError(f"line_friction must be one of {line.FRICTIONS}, not {friction!r}")
+    if modulus not in line.MODULI:
+        raise ValueError(f"line_modulus must be one of {line.MODULI}, not {modulus!r}")
 
 
 def line_coefficients(a: Actuator, n_modes: int = line.N_MODES) -> tuple[dict, dict]:
@@ -77,14 +79,16 @@ def line_coefficients(a: Actuator, n_modes: int = line.N_MODES) -> tuple[dict, d
             supply.return_line(a.supply, a.fluid, n_modes=n_modes))
 
 
-def actuator_rates(a: Actuator, s: ActuatorState, d: Drive, x_att, v_att, lines=None, line_friction: str = "laminar"):
+def actuator_rates(a: Actuator, s: ActuatorState, d: Drive, x_att, v_att, lines=None, line_friction: str = "laminar",
+                   line_modulus: str = "nominal"):
     """Time derivative of one actuator's state, and its named flows and forces (all SI).
 
     ``x_att``, ``v_att``: position and velocity of the structure the rod end's lug is attached to;
     ``lines``: :func:`line_coefficients` of ``a``, computed here where not given; ``line_friction``
-    (static): the lines' steady friction, "laminar" or "blended" across regimes (components/line.py).
+    (static): the lines' steady friction, "laminar" or "blended" across regimes (components/line.py);
+    ``line_modulus`` (static): the lines' oil modulus at their "nominal" pressures or their "local" ones.
     """
-    turbulent = line_friction == "blended"
+    turbulent, local = line_friction == "blended", line_modulus == "local"
     fl = a.fluid
     rho, dpt = fl.density, fl.laminar_transition
 
@@ -104,7 +108,9 @@ def actuator_rates(a: Actuator, s: ActuatorState, d: Drive, x_att, v_att, lines=
     p_port = line.port_pressure(ks, s.supply_line, p_pump)
     q_supply = check_valves.flow(a.inlet_check, fl, p_port, s.p_inlet)
     p_vapour = fluid.vapour_pressure(fl)
-    d_supply_line = line.rates(ks, s.supply_line, p_pump, q_supply - line.cavity_flow(ks, p_port, p_vapour), turbulent)
+    beta_line = supply.line_modulus(fl, ks, s.supply_line, p_pump) if local else None
+    d_supply_line = line.rates(ks, s.supply_line, p_pump, q_supply - line.cavity_flow(ks, p_port, p_vapour), turbulent,
+                               beta_line)
 
     # Mode select valve: in series with the EHSV's control ports, or interconnecting the chambers.
     m_target = mode_valve.target(a.mode_valve, d.solenoid, s.p_inlet, s.p_return)
@@ -127,8 +133,9 @@ def actuator_rates(a: Actuator, s: ActuatorState, d: Drive, x_att, v_att, lines=
     # Return side: check valve to the system's return, anti-cavitation valves, compensator.
     p_return_port = line.port_pressure(kr, s.return_line, a.supply.return_pressure)
     q_return = check_valves.flow(a.return_check, fl, s.p_return, p_return_port)
+    beta_return = supply.line_modulus(fl, kr, s.return_line, a.supply.return_pressure) if local else None
     d_return_line = line.rates(kr, s.return_line, a.supply.return_pressure,
-                               -q_return - line.cavity_flow(kr, p_return_port, p_vapour), turbulent)
+                               -q_return - line.cavity_flow(kr, p_return_port, p_vapour), turbulent, beta_return)
     q_ac_a = check_valves.flow(a.anticavitation, fl, s.p_return, s.p_a)
     q_ac_b = check_valves.flow(a.anticavitation, fl, s.p_return, s.p_b)
     q_res = reservoir.flow(a.reservoir, s.p_return, s.v_reservoir)
@@ -248,8 +255,10 @@ class ActiveActive(eqx.Module):
     system's pump spins down after a loss and feeds its line through a gas-charged accumulator
     (components/supply.py; one more state per actuator), instead of the paper's fixed-pressure pump.
     ``line_friction``: the lines' steady friction, "laminar" (the paper's) or "blended" across laminar,
-    transitional and turbulent flow (components/line.py); structural, so that the default's Jacobian
-    keeps its sparsity pattern.
+    transitional and turbulent flow (components/line.py). ``line_modulus``: each line's oil modulus
+    taken at its "nominal" pressure (the pump's, the return's: the paper's) or at its "local" mean
+    pressure, entrained air included. Both structural, so that the default's Jacobian keeps its
+    sparsity pattern.
     """
 
     line_modes: int = eqx.field(static=True, default=line.N_MODES)
@@ -258,9 +267,10 @@ class ActiveActive(eqx.Module):
     lines: tuple | None = None
     accumulator: bool = eqx.field(static=True, default=False)
     line_friction: str = eqx.field(static=True, default="laminar")
+    line_modulus: str = eqx.field(static=True, default="nominal")
 
     def __check_init__(self):
-        _check_line_friction(self.line_friction)
+        _check_line_options(self.line_friction, self.line_modulus)
 
     def prepare(self, params: Params) -> ActiveActive:
         """This system with its lines' coefficients computed for ``params``: they depend on the
@@ -268,7 +278,7 @@ class ActiveActive(eqx.Module):
         evaluation of the field, and compiles them once."""
         acts = stack([params.actuator_1, params.actuator_2])
         return ActiveActive(self.line_modes, jax.vmap(lambda a: line_coefficients(a, self.line_modes))(acts),
-                            self.accumulator, self.line_friction)
+                            self.accumulator, self.line_friction, self.line_modulus)
 
     def drives(self, t, params: Params, inputs: PlantInputs) -> Drive:
         ds = [drive(a, inputs.failures, k, t, inputs.current[k](t), self.accumulator)
@@ -278,7 +288,8 @@ class ActiveActive(eqx.Module):
     def _parts(self, t, y: State, params: Params, inputs: PlantInputs):
         acts = stack([params.actuator_1, params.actuator_2])
         x_att, v_att = jax.vmap(surface.attachment_motion, (0, None, None))(acts.attachment, y.surface.theta, y.surface.omega)
-        rates, aux = jax.vmap(lambda *u: actuator_rates(*u, line_friction=self.line_friction))(
+        rates, aux = jax.vmap(lambda *u: actuator_rates(*u, line_friction=self.line_friction,
+                                                  line_modulus=self.line_modulus))(
             acts, y.actuators, self.drives(t, params, inputs), x_att, v_att, self.lines)
         arm = jax.vmap(surface.effective_arm, (0, None))(acts.attachment, y.surface.theta)
         torque = jnp.sum(aux["force"] * arm)
@@ -356,25 +367,27 @@ class RigInputs(eqx.Module):
 
 class Rig(eqx.Module):
     """One actuator with its hydraulic system driving a mass/spring load on a test rig (``line_modes``,
-    ``accumulator`` and ``line_friction`` as :class:`ActiveActive`'s)."""
+    ``accumulator``, ``line_friction`` and ``line_modulus`` as :class:`ActiveActive`'s)."""
 
     line_modes: int = eqx.field(static=True, default=line.N_MODES)
     lines: tuple | None = None  # as ActiveActive's
     accumulator: bool = eqx.field(static=True, default=False)
     line_friction: str = eqx.field(static=True, default="laminar")
+    line_modulus: str = eqx.field(static=True, default="nominal")
 
     def __check_init__(self):
-        _check_line_friction(self.line_friction)
+        _check_line_options(self.line_friction, self.line_modulus)
 
     def prepare(self, params: RigParams) -> Rig:
         """As :meth:`ActiveActive.prepare`."""
         return Rig(self.line_modes, line_coefficients(params.actuator, self.line_modes), self.accumulator,
-                   self.line_friction)
+                   self.line_friction, self.line_modulus)
 
     def _parts(self, t, y: RigState, params: RigParams, inputs: RigInputs):
         a = params.actuator
         d = drive(a, inputs.failures, 0, t, inputs.current(t), self.accumulator)
-        rates, aux = actuator_rates(a, y.actuator, d, y.x_load, y.v_load, self.lines, self.line_friction)
+        rates, aux = actuator_rates(a, y.actuator, d, y.x_load, y.v_load, self.lines, self.line_friction,
+                                    self.line_modulus)
         L = params.load
         f_ext = inputs.force(t)
         acc = (aux["force"] + f_ext - L.damping * y.v_load - L.stiffness * y.x_load) / L.mass

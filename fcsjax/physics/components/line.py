@@ -30,14 +30,18 @@ tuned to the band up to ``F_MAX``; lines with more resonances below it (soft or 
 lines: at 0.2 GPa the 6 m line has 8 quarter-wave modes below 300 Hz) are exact at DC and at their
 first M modes and lose accuracy above.
 
-An option, off by default (the paper's laminar line), structural (a static argument, so that the
-default's Jacobian keeps its sparsity pattern):
+Two options, off by default (the paper's laminar line at its nominal modulus), structural (static
+arguments, so that the default's Jacobian keeps its sparsity pattern):
 
 - ``turbulent=True`` (the systems' ``line_friction="blended"``): the steady friction R' follows the
   Reynolds number of the line's mean flow (the mean of its two ends' flows), R'(Q) = R'_lam f(Re) Re /
   64, with the Darcy factor f laminar (64 / Re) below :data:`RE_LAMINAR`, Blasius's smooth-pipe 0.316
   Re^-0.25 above :data:`RE_TURBULENT` and a cubic blend between (:func:`friction_factor`), so that the
   steady drop is Darcy-Weisbach's. The frequency-dependent part dR_i stays the laminar line's.
+- ``beta`` given to :func:`rates` (the systems' ``line_modulus="local"``, :func:`supply.line_modulus`):
+  the line's capacitance A / beta at that modulus (the oil's, with its entrained air, at the line's
+  :func:`mean_pressure`) instead of the coefficients' nominal one. The wave speed follows the
+  pressure; the modes' inertance and friction stay those tuned at the nominal modulus's frequencies.
 """
 
 from __future__ import annotations
@@ -52,6 +56,8 @@ PHI = 0.3  # friction pole of each mode, as a fraction of its frequency
 N_MODES = 3  # default number of quarter-wave modes (plus the tail): 12 states per line
 # The line frictions a system may be built with: the paper's laminar line, or the blend across regimes.
 FRICTIONS = ("laminar", "blended")
+# Where a line's oil modulus is taken: at its nominal pressure (the coefficients'), or at its mean one.
+MODULI = ("nominal", "local")
 # The blended friction's transition (Reynolds numbers): laminar below, Blasius above, as the laminar and
 # turbulent limits of Simscape Fluids' pipes (2000 and 4000 by default) bound their interpolation.
 RE_LAMINAR = 2000.0
@@ -182,12 +188,14 @@ def steady_resistance(k: dict, flow, turbulent: bool = False):
     return k["r_steady"] * friction_ratio(k["reynolds"] * jnp.abs(flow))
 
 
-def rates(k: dict, state, p0, q_out, turbulent: bool = False):
+def rates(k: dict, state, p0, q_out, turbulent: bool = False, beta=None):
     """d state / dt; ``state`` is (3, M + 1): rows a (Pa), b and z (m^3/s); ``q_out`` the port flow;
-    ``turbulent`` (static): the steady friction blended across regimes at the line's mean flow."""
+    ``turbulent`` (static): the steady friction blended across regimes at the line's mean flow;
+    ``beta`` (Pa): the oil's modulus in the line's capacitance, the coefficients' where not given."""
     a, b, z = state[0], state[1], state[2]
+    beta = k["beta"] if beta is None else beta
     r = steady_resistance(k, 0.5 * (source_flow(k, state) + q_out), turbulent)
-    da = k["beta"] / k["area"] * (k["kap"] * b - k["h"] * q_out)
+    da = beta / k["area"] * (k["kap"] * b - k["h"] * q_out)
     db = (-k["kap"] * a + k["e"] * p0 - (r + k["dr"]) * b + k["dr"] * z) / k["lm"]
     dz = k["sig"] * (b - z)
     return jnp.stack([da, db, dz])
@@ -196,6 +204,11 @@ def rates(k: dict, state, p0, q_out, turbulent: bool = False):
 def port_pressure(k: dict, state, p0):
     """p_L (Pa): the pressure at the actuator's end."""
     return k["d"] * p0 + jnp.sum(state[0])
+
+
+def mean_pressure(k: dict, state, p0):
+    """The line's mean pressure (Pa), taken as the mean of its two ends' (source ``p0`` and port)."""
+    return 0.5 * (p0 + port_pressure(k, state, p0))
 
 
 def source_flow(k: dict, state):

@@ -69,6 +69,15 @@ def return_line(s: Supply, fluid: Fluid, state=None, n_modes=None) -> dict:
                              _modes(state, n_modes))
 
 
+def line_modulus(fluid: Fluid, k: dict, state, p0):
+    """The oil's effective modulus (Pa) in a line at its mean pressure (the mean of its ends', with
+    source pressure ``p0``; :func:`fcsjax.physics.components.line.mean_pressure`), entrained air
+    included (:func:`fcsjax.physics.components.fluid.bulk_modulus`): the capacitance of a line whose
+    modulus follows its pressure (the systems' ``line_modulus="local"``), where ``k``'s is taken at the
+    line's nominal pressure."""
+    return fluid_model.bulk_modulus(fluid, line.mean_pressure(k, state, p0))
+
+
 # --------------------------------------------------------------------------------------------------
 # Pump spin-down and accumulator (systems built with accumulator=True)
 # --------------------------------------------------------------------------------------------------
