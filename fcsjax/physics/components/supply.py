@@ -39,10 +39,15 @@ def pump_pressure(s: Supply, fluid: Fluid, q, stagnation):
     return stagnation - 0.5 * fluid.density * v * jnp.abs(v)
 
 
-def static_pressure(s: Supply, fluid: Fluid, q, stagnation):
+def static_pressure(s: Supply, fluid: Fluid, q, stagnation, friction: str = "laminar"):
     """Pressure (Pa) at the actuator port when flow ``q`` (m^3/s) is drawn in steady state: the pump's
-    (eq. 1) less the laminar line loss (eq. 2-4). The line model's steady state, exactly."""
-    return pump_pressure(s, fluid, q, stagnation) - line_resistance(s, fluid) * q
+    (eq. 1) less the line loss (eq. 2-4): laminar, or with ``friction`` "blended" (static) times the
+    blend's f(Re) Re / 64 (:func:`fcsjax.physics.components.line.friction_ratio`). The line model's
+    steady state, exactly."""
+    loss = line_resistance(s, fluid) * q
+    if friction == "blended":
+        loss = loss * line.friction_ratio(fluid.density * jnp.abs(q) * s.line_diameter / (fluid.viscosity * line_area(s)))
+    return pump_pressure(s, fluid, q, stagnation) - loss
 
 
 def _modes(state, n_modes):
@@ -62,6 +67,15 @@ def return_line(s: Supply, fluid: Fluid, state=None, n_modes=None) -> dict:
     beta = fluid_model.bulk_modulus(fluid, s.return_pressure)
     return line.coefficients(s.return_line_length, s.return_line_diameter, fluid.density, fluid.viscosity, beta,
                              _modes(state, n_modes))
+
+
+def line_modulus(fluid: Fluid, k: dict, state, p0):
+    """The oil's effective modulus (Pa) in a line at its mean pressure (the mean of its ends', with
+    source pressure ``p0``; :func:`fcsjax.physics.components.line.mean_pressure`), entrained air
+    included (:func:`fcsjax.physics.components.fluid.bulk_modulus`): the capacitance of a line whose
+    modulus follows its pressure (the systems' ``line_modulus="local"``), where ``k``'s is taken at the
+    line's nominal pressure."""
+    return fluid_model.bulk_modulus(fluid, line.mean_pressure(k, state, p0))
 
 
 # --------------------------------------------------------------------------------------------------
