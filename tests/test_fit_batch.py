@@ -32,6 +32,9 @@ def _unit(seed, scale):
     return [Experiment(Rig(), nominal, INPUTS, TS, data, sigma, name="record")], fps, truth
 
 
+# Two fits through the solver (116 s of a 2-core default run): slow. The default run checks the batch
+# path's routing with the fits stood in for (tests/test_fleet_cli.py) and the fit itself elsewhere.
+@pytest.mark.slow
 def test_two_units_in_one_vmapped_program_get_their_single_fits(monkeypatch):
     units = [_unit(3, (1.0, 1.0, 1.0)), _unit(4, (0.85, 1.3, 1.05))]
     single = [fit(es, fps, max_iterations=40) for es, fps, _ in units]

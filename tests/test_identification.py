@@ -183,6 +183,9 @@ def test_sampled_signal_interpolates_a_logged_column():
     assert s.jump_times().shape == (0,)
 
 
+# 65 s of a 2-core default run: slow. The default run checks the forward-mode Jacobian against finite
+# differences in tests/test_shooting.py (the assembled Jacobian) and tests/test_transforms.py.
+@pytest.mark.slow
 def test_jacobian_matches_central_differences():
     """The forward-mode Jacobian of the residuals against central differences in the fitted coordinates
     (at rtol 1e-9, where the differences are accurate to ~1e-5 of the column)."""

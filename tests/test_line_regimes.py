@@ -159,6 +159,9 @@ def test_friction_factor_is_continuous_and_differentiable_across_the_transition(
 PATHS = ("fluid.viscosity", "fluid.density", "fluid.air_fraction", "supply.line_diameter", "supply.line_length")
 
 
+# 49 s of a 2-core default run (a rig solve with both options and its forward derivatives): slow. The
+# default run checks each option against its formula above and the default field unchanged.
+@pytest.mark.slow
 def test_rig_with_the_options_runs_and_its_derivatives_are_finite():
     """The rig under rated current (10 mA) for 50 ms, its pressure line with the blended friction:
     the run succeeds; while the ram draws its full flow (Re above 4000 at its peak), from 15 ms (the
