@@ -79,6 +79,20 @@ def header_cell(cell: str) -> tuple[str, str | None]:
     return cell.lower(), None
 
 
+def csv_lines(path: str) -> list[str]:
+    """A valve test CSV's lines (Excel's byte order mark dropped); :class:`ValveDataError` naming the
+    file where it is missing, a folder or not UTF-8 text."""
+    try:
+        with open(path, newline="", encoding=records.ENCODING) as f:
+            return f.read().splitlines()
+    except FileNotFoundError:
+        raise ValveDataError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise ValveDataError(f"{path}: is a folder, expected a CSV file") from None
+    except UnicodeDecodeError:
+        raise ValveDataError(f"{path}: not a UTF-8 text CSV file") from None
+
+
 def read_curve(path, kind: str) -> Curve:
     """Read one test's CSV to SI. Raises :class:`ValveDataError` naming the file, line and column for a
     missing column or unit, a unit of the wrong kind, a non-number or NaN, too few points, or (for the
@@ -86,15 +100,7 @@ def read_curve(path, kind: str) -> Curve:
     if kind not in COLUMNS:
         raise ValueError(f"unknown curve {kind!r} (one of {', '.join(CURVES)})")
     path = str(path)
-    try:
-        with open(path, newline="", encoding=records.ENCODING) as f:  # Excel's byte order mark dropped
-            lines = f.read().splitlines()
-    except FileNotFoundError:
-        raise ValveDataError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise ValveDataError(f"{path}: is a folder, expected a CSV file") from None
-    except UnicodeDecodeError:
-        raise ValveDataError(f"{path}: not a UTF-8 text CSV file") from None
+    lines = csv_lines(path)
     if not lines or not lines[0].strip():
         raise ValveDataError(f"{path}:1: empty file, expected a header such as {COLUMNS[kind][0].example}")
     cells = [c.strip() for c in lines[0].split(",")]

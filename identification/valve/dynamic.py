@@ -20,7 +20,7 @@ import numpy as np
 
 from fcsjax.files import records
 from fcsjax.physics import units
-from identification.valve.curves import Conditions, ValveDataError, header_cell
+from identification.valve.curves import Conditions, ValveDataError, csv_lines, header_cell
 
 MIN_FR_POINTS = 5
 FR_TITLE = "frequency response (current to spool, normalised)"
@@ -59,15 +59,7 @@ def read_frequency_response(path) -> FrequencyResponse:
     the wrong kind, a non-number or non-finite value, too few points, a frequency that is not positive
     or not strictly increasing."""
     path = str(path)
-    try:
-        with open(path, newline="", encoding=records.ENCODING) as f:
-            lines = f.read().splitlines()
-    except FileNotFoundError:
-        raise ValveDataError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise ValveDataError(f"{path}: is a folder, expected a CSV file") from None
-    except UnicodeDecodeError:
-        raise ValveDataError(f"{path}: not a UTF-8 text CSV file") from None
+    lines = csv_lines(path)
     if not lines or not lines[0].strip():
         raise ValveDataError(f"{path}:1: empty file, expected a header such as 'frequency [Hz],amplitude [dB],"
                              "phase [deg]'")
