@@ -482,6 +482,12 @@ def test_a_trend_forecasts_its_limit_before_it_is_reached(track_dir, capsys, mon
     at_5 = doc["records"][4]["parameters"][bm]["limit_expected_at_flight"]
     assert at_5 == pytest.approx(np.log(1.3 / 0.9) / 0.05, abs=1.0)  # 7.35 flights
     assert "forecast lower limit" in printed and "(trend -" in printed and "its limit expected at flight 7)" in printed
+    # with an upper limit beside it, the crossing is still the lower one's, the limit the trend heads for
+    f.write_text(text.replace('lower_limit = "0.9 GPa"', 'lower_limit = "0.9 GPa"\nupper_limit = "2 GPa"'))
+    calls.clear()
+    assert main(["track", str(f), "--out", str(track_dir / "out2")]) == 0, capsys.readouterr().err
+    both = json.loads((track_dir / "out2" / "track.json").read_text())
+    assert both["records"][4]["parameters"][bm]["limit_expected_at_flight"] == pytest.approx(at_5, rel=1e-12)
 
 
 def test_a_record_the_model_cannot_follow_is_named_and_nothing_is_written(track_dir, capsys, monkeypatch):

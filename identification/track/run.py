@@ -78,7 +78,10 @@ def run_track(track: Track, *, config=None, progress=None, stop=None) -> TrackRe
                     r = m[rates[j]]
                     toward = (r > 0) if upper else (r < 0)
                     beyond = (m[j] >= lz) if upper else (m[j] <= lz)
-                    row["crossings"][j] = rec.flight if beyond else (rec.flight + (lz - m[j]) / r if toward else None)
+                    if beyond or toward:  # with both limits: the one the trend is at or heads for
+                        row["crossings"][j] = rec.flight if beyond else rec.flight + (lz - m[j]) / r
+                    else:
+                        row["crossings"].setdefault(j, None)
                     if p.horizon is not None:
                         zf, sf = forecast(m, P, j, p.drift, p.horizon, rates[j])
                         checks.append((f"forecast_{side}", limit_alarm(zf, sf, lz, alpha, upper=upper)))
