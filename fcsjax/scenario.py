@@ -29,7 +29,7 @@ import numpy as np
 
 from fcsjax.files import parameters as parameter_files, records as _io, toml as _toml
 from fcsjax.physics import params as _params, units
-from fcsjax.physics.components import line
+from fcsjax.physics.components import line, supply
 from fcsjax.physics.signals import NEVER, Chirp, Constant, Failures, Multisine, Sampled, Sequence, Sine, Step, Sum
 from fcsjax.physics.system import ActiveActive, PlantInputs, Rig, RigInputs, RigParams
 from fcsjax.solve.closed_loop import (
@@ -554,23 +554,79 @@ def _time_axis(r: _Reader, sim: dict) -> np.ndarray:
     return np.arange(n + 1, dtype=float) * dt
 
 
-def system_for(rig: str, line_modes: int = line.N_MODES):
-    """The system a rig kind names (one of :data:`RIGS`), its lines with ``line_modes`` modes each."""
-    if rig == ACTIVE_ACTIVE:
-        return ActiveActive(line_modes=line_modes)
-    if rig == CLOSED_LOOP:
-        return ClosedLoop(held=HeldPlant(ActiveActive(line_modes=line_modes)))
-    if rig == RIG_CLOSED_LOOP:
-        return rig_loop(plant=Rig(line_modes=line_modes))
-    return Rig(line_modes=line_modes)
+def system_for(rig: str, line_modes: int = line.N_MODES, **options):
+    """The system a rig kind names (one of :data:`RIGS`), its lines with ``line_modes`` modes each and
+    the plant's other structural ``options`` (``accumulator``, ``line_friction``, ``line_modulus``:
+    :class:`fcsjax.ActiveActive`'s)."""
+    if rig in (ACTIVE_ACTIVE, CLOSED_LOOP):
+        plant = ActiveActive(line_modes=line_modes, **options)
+        return plant if rig == ACTIVE_ACTIVE else ClosedLoop(held=HeldPlant(plant))
+    plant = Rig(line_modes=line_modes, **options)
+    return rig_loop(plant=plant) if rig == RIG_CLOSED_LOOP else plant
 
 
 def line_modes(r: _toml.Reader, key: str, raw) -> int:
     """A ``line_modes`` value from a file: the number of quarter-wave modes of each line, 1 to 32."""
     n = r.positive_integer(key, raw)
-    if n > 32:
-        raise r.error(key, f"{raw!r}: at most 32 modes per line")
+    if n > line.MAX_MODES:
+        raise r.error(key, f"{raw!r}: at most {line.MAX_MODES} modes per line")
     return n
+
+
+# The plant's structural settings a file may give, beside its other keys: in a scenario's
+# [simulation], in an experiment file's [[experiment]] (docs/files.md, docs/model.md).
+SYSTEM_KEYS = ("line_modes", "line_band", "line_friction", "line_modulus", "accumulator")
+
+
+def modes_for_params(params, band: float = line.F_MAX) -> int:
+    """The fewest line modes that every line of ``params`` (a :class:`fcsjax.Params` or
+    :class:`fcsjax.RigParams`) needs for the default accuracy up to ``band`` (Hz):
+    :func:`fcsjax.physics.components.supply.modes_for` of each actuator's lines, the most of them."""
+    acts = (params.actuator,) if isinstance(params, RigParams) else (params.actuator_1, params.actuator_2)
+    return max(supply.modes_for(a.supply, a.fluid, band) for a in acts)
+
+
+def read_system(r: _toml.Reader, where: str, raw: dict, rig: str, params):
+    """The system of rig kind ``rig`` that table ``raw`` (at key ``where``) sets up with its
+    :data:`SYSTEM_KEYS` (other keys are the caller's): ``line_modes`` a count, or "auto" (the default):
+    the fewest modes that the lines of ``params`` need up to ``line_band`` (300 Hz by default; only
+    with "auto"); ``line_friction``, ``line_modulus`` one of their choices; ``accumulator`` true or
+    false."""
+    def key(k):
+        return f"{where}.{k}" if where else k
+
+    options = {}
+    if "line_friction" in raw:
+        options["line_friction"] = r.string(key("line_friction"), raw["line_friction"], line.FRICTIONS)
+    if "line_modulus" in raw:
+        options["line_modulus"] = r.string(key("line_modulus"), raw["line_modulus"], line.MODULI)
+    if "accumulator" in raw:
+        if not isinstance(raw["accumulator"], bool):
+            raise r.error(key("accumulator"), f"expected true or false, got {_describe(raw['accumulator'])}")
+        options["accumulator"] = raw["accumulator"]
+    given = raw.get("line_modes", "auto")
+    if given != "auto":
+        if isinstance(given, str):
+            raise r.error(key("line_modes"), f"{given!r}: give a number of modes (1 to {line.MAX_MODES}) or \"auto\"")
+        if "line_band" in raw:
+            raise r.error(key("line_band"), f"chooses the number of modes, which line_modes = {given!r} gives: "
+                                            "drop one of them")
+        return system_for(rig, line_modes(r, key("line_modes"), given), **options)
+    band = line.F_MAX
+    if "line_band" in raw:
+        band = r.quantity(key("line_band"), raw["line_band"], "Hz")
+        if not 0 < band <= MAX_LINE_BAND:
+            raise r.error(key("line_band"), f"{raw['line_band']!r}: give a band above 0 and up to {MAX_LINE_BAND:g} Hz")
+    try:
+        n = modes_for_params(params, band)
+    except ValueError as e:
+        raise r.error(key("line_band" if "line_band" in raw else "line_modes"), f"{e}; give line_modes") from None
+    return system_for(rig, n, **options)
+
+
+# The widest band a line's modes are chosen for: its tail mode is tuned up to line.F_MAX, and the
+# count stays a state count a solve can afford.
+MAX_LINE_BAND = 2000.0
 
 
 def from_table(table: dict, source: str = "<scenario>", base_dir: str | Path | None = None) -> Scenario:
@@ -579,7 +635,7 @@ def from_table(table: dict, source: str = "<scenario>", base_dir: str | Path | N
     r = _Reader(source, Path(base_dir) if base_dir is not None else None)
     r.table("", table, ("simulation", "inputs", "failures", "parameters", "solver", "noise"), ("simulation",))
     sim = r.table("simulation", table["simulation"],
-                  ("duration", "sample_time", "rig", "description", "parameters", "line_modes"), ("duration", "sample_time"))
+                  ("duration", "sample_time", "rig", "description", "parameters") + SYSTEM_KEYS, ("duration", "sample_time"))
     rig = r.string("simulation.rig", sim.get("rig", ACTIVE_ACTIVE), RIGS)
     description = r.string("simulation.description", sim.get("description", ""))
     ts = _time_axis(r, sim)
@@ -599,8 +655,7 @@ def from_table(table: dict, source: str = "<scenario>", base_dir: str | Path | N
     config = _solver(r, table.get("solver"))
     noise = _noise(r, table.get("noise"), rig)
 
-    system = system_for(rig, line_modes(r, "simulation.line_modes", sim["line_modes"]) if "line_modes" in sim
-                        else line.N_MODES)
+    system = read_system(r, "simulation", sim, rig, p)
     if rig == ACTIVE_ACTIVE:
         inputs = PlantInputs(current=(sig["current_1"], sig["current_2"]), hinge_moment=sig["hinge_moment"],
                              failures=failures)

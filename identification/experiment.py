@@ -25,7 +25,6 @@ import numpy as np
 
 from fcsjax.files import parameters as _parameters, records as _io, toml as _toml
 from fcsjax.physics import params as _params, units
-from fcsjax.physics.components import line
 from fcsjax.physics.signals import Constant, Sampled
 from fcsjax.physics.system import PlantInputs, RigInputs, RigParams
 from fcsjax.scenario import (
@@ -36,10 +35,10 @@ from fcsjax.scenario import (
     RIG_TREES,
     RIGS,
     SINGLE_ACTUATOR,
-    line_modes,
+    SYSTEM_KEYS,
     read_signal,
     read_solver,
-    system_for,
+    read_system,
 )
 from fcsjax.solve.closed_loop import ClosedLoopInputs, RigClosedLoopInputs
 from identification.fit import GLOBAL_SEARCH, Experiment, FitParameter
@@ -347,7 +346,7 @@ def _experiment(r: _Reader, k: int, raw, base_dir: Path, names: set) -> tuple:
     names.add(name)
     where = f"experiment.{name}"
     r.table(where, raw, ("name", "csv", "rig", "window", "inputs", "interpolation", "fit", "parameters", "local",
-                         "line_modes", "solver"),
+                         "solver") + SYSTEM_KEYS,
             ("csv", "rig", "fit"))
     rig = r.string(f"{where}.rig", raw["rig"], RIGS)
     interpolation = r.string(f"{where}.interpolation", raw.get("interpolation", "cubic"), INTERPOLATIONS)
@@ -422,8 +421,7 @@ def _experiment(r: _Reader, k: int, raw, base_dir: Path, names: set) -> tuple:
         data[c] = jnp.asarray(y)
         sigma[c] = value
 
-    system = system_for(rig, line_modes(r, f"{where}.line_modes", raw["line_modes"]) if "line_modes" in raw
-                        else line.N_MODES)
+    system = read_system(r, where, raw, rig, params)
     if rig == SINGLE_ACTUATOR:
         inputs = RigInputs(current=signals.get("current_1", Constant(0.0)),
                            force=signals.get("external_force", Constant(0.0)))

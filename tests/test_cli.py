@@ -23,6 +23,7 @@ from fcsjax import scenario
 from fcsjax.cli import main
 from fcsjax.files import records as io
 from fcsjax.files.cache import cacheable_error_checks
+from fcsjax.physics.components import line
 
 EXPECTED_HEADER = (
     ["time [s]", "theta_s [deg]", "omega_s [deg/s]", "hinge_moment [N m]", "force_fight [N]"]
@@ -383,9 +384,52 @@ def test_line_modes_from_the_simulation_table(rig):
     plant = sc.system.held.plant if rig in scenario.LOOPS else sc.system
     assert plant.line_modes == 2
     assert scenario.loads(text.replace("line_modes = 2\n", ""), "s.toml").system == scenario.system_for(rig)
-    for bad, match in (("0", "positive"), ("33", "at most 32"), ('"three"', "integer")):
+    for bad, match in (("0", "positive"), ("33", "at most 32"), ('"three"', "a number of modes"), ("2.5", "integer")):
         with pytest.raises(scenario.ScenarioError, match=rf"^s\.toml: simulation\.line_modes: .*{match}"):
             scenario.loads(text.replace("line_modes = 2", f"line_modes = {bad}"), "s.toml")
+
+
+@pytest.mark.parametrize("rig", scenario.RIGS)
+def test_the_plant_options_from_the_simulation_table(rig):
+    """``[simulation]`` gives the plant's structural settings as the Python systems take them
+    (``line_friction``, ``line_modulus``, ``accumulator``); a wrong value is refused naming the key."""
+    text = scenario_text(replace={'rig = "active-active"': f'rig = "{rig}"\nline_friction = "blended"\n'
+                                                            'line_modulus = "local"\naccumulator = true',
+                                  'sample_time = "0.1 ms"': 'sample_time = "1 ms"'})
+    text = text.split("[inputs")[0]
+    plant = scenario.loads(text, "s.toml").system
+    plant = plant.held.plant if rig in scenario.LOOPS else plant
+    assert (plant.line_friction, plant.line_modulus, plant.accumulator) == ("blended", "local", True)
+    assert type(plant).__name__ == ("Rig" if rig in scenario.RIG_TREES else "ActiveActive")
+    for old, bad, key, match in (('"blended"', '"turbulent"', "line_friction", "'turbulent' is not one of laminar, blended"),
+                                 ('"local"', "1", "line_modulus", "expected a string"),
+                                 ("true", '"yes"', "accumulator", "expected true or false")):
+        with pytest.raises(scenario.ScenarioError, match=rf"^s\.toml: simulation\.{key}: {match}"):
+            scenario.loads(text.replace(f"{key} = {old}", f"{key} = {bad}"), "s.toml")
+
+
+def test_the_line_modes_are_chosen_from_the_oil_and_the_band():
+    """Without ``line_modes`` a scenario's lines get the fewest modes within 1.5 dB / 15 deg of the
+    exact line up to ``line_band`` (300 Hz by default): the paper's 3 for its 6 m lines at 1.4 GPa,
+    1 up to 100 Hz, more for soft oil (0.2 GPa: 8 quarter-wave frequencies below 300 Hz, and 8
+    modes), each the count :func:`fcsjax.physics.components.line.modes_for` gives the stiffer of
+    the lines; ``line_band`` beside a count, or a band no count reaches, is refused naming the key."""
+    text = scenario_text().split("[inputs")[0]
+
+    def modes(extra="", band=None, params=""):
+        t = text.replace('rig = "active-active"', 'rig = "active-active"' + (f'\nline_band = "{band}"' if band else "") + extra)
+        return scenario.loads(t + params, "s.toml").system.line_modes
+
+    assert modes() == line.N_MODES == 3
+    assert modes(band="100 Hz") == 1
+    soft = '\n[parameters.actuator_1.fluid]\nbulk_modulus = "0.2 GPa"\n'
+    assert modes(params=soft) == 8 == line.modes_for(6.0, 7.9e-3, 850.0, 0.012, 0.2e9)
+    with pytest.raises(scenario.ScenarioError, match=r"^s\.toml: simulation\.line_band: chooses the number of modes"):
+        modes(extra="\nline_modes = 2", band="100 Hz")
+    with pytest.raises(scenario.ScenarioError, match=r"^s\.toml: simulation\.line_band: .*up to 2000 Hz"):
+        modes(band="5 kHz")
+    with pytest.raises(scenario.ScenarioError, match=r"^s\.toml: simulation\.line_band: no line of 1 to 32 modes"):
+        modes(band="2000 Hz", params=soft)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -131,6 +131,19 @@ def test_line_modes_per_experiment(folder):
                                                      'rig = "single-actuator"\nline_modes = 40\n')))
 
 
+def test_the_plant_options_per_experiment(folder):
+    """An experiment gives its rig's structural settings as a scenario does (``line_band`` choosing
+    the modes, ``line_friction``, ``line_modulus``, ``accumulator``); a wrong one is refused naming
+    the experiment's key."""
+    opts = 'line_band = "100 Hz"\nline_friction = "blended"\nline_modulus = "local"\naccumulator = true\n'
+    setup = load_experiments(_write(folder, GOOD.replace('rig = "single-actuator"\n', 'rig = "single-actuator"\n' + opts)))
+    assert setup.experiments[0].system == Rig(line_modes=1, line_friction="blended", line_modulus="local",
+                                              accumulator=True)
+    with pytest.raises(ExperimentError, match=r"experiment\.step\.accumulator: expected true or false"):
+        load_experiments(_write(folder, GOOD.replace('rig = "single-actuator"\n',
+                                                     'rig = "single-actuator"\naccumulator = 1\n')))
+
+
 def test_active_active_ties_both_actuators(folder):
     text = GOOD.replace('rig = "single-actuator"', 'rig = "active-active"').replace(
         'inputs = { current_1 = "current_1" }',

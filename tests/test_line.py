@@ -193,3 +193,35 @@ def test_a_vapour_cavity_floors_the_port_after_the_source_is_lost():
     assert run(True).min() > floor - 0.002 * 2e7
     assert float(line.cavity_flow(k, floor + 1.0, floor)) == 0.0
     assert float(line.cavity_flow(k, 2e7, floor)) == 0.0
+
+
+def test_the_closed_form_input_impedance_is_the_rates_own():
+    """line.input_impedance (each mode's b and z eliminated by hand) against the state matrices of
+    the rates taken by jax.jacfwd, and line.exact_input_impedance (the package's Bessel series)
+    against scipy's J-form, at 1-300 Hz."""
+    f = grid()[::40]
+    for m in (1, 3, 8):
+        k = line.coefficients(L, D, RHO, MU, BETA, m)
+        np.testing.assert_allclose(line.input_impedance(k, f), model(f, m)[0], rtol=1e-9)
+    np.testing.assert_allclose(line.exact_input_impedance(f, L, D, RHO, MU, BETA), exact(f)[0], rtol=1e-7)
+
+
+@pytest.mark.parametrize("beta, length, band, expected", [(BETA, L, 300.0, 3), (BETA, L, 100.0, 1), (0.7e9, L, 300.0, 5),
+                                                          (BETA, 2.0, 300.0, 1)])
+def test_the_modes_chosen_are_the_fewest_within_the_accuracy(beta, length, band, expected):
+    """line.modes_for's count M meets 1.5 dB / 15 deg against the scipy line on this file's own dense
+    grid up to the band, and M - 1 modes do not (or M is 1): the paper's 3 for its line to 300 Hz, 1
+    for the example's 100 Hz sweeps and for a 2 m bench hose, 5 at half the modulus."""
+    m = line.modes_for(length, D, RHO, MU, beta, band)
+    assert m == expected
+    c = math.sqrt(beta / RHO)
+    f = np.sort(np.concatenate([np.logspace(0, np.log10(band), 3000),
+                                [n * c / (4 * length) for n in range(1, 80) if n * c / (4 * length) <= band]]))
+    ref = exact(f, beta=beta, length=length)[0]
+
+    def within(n):
+        db, deg = errors(model(f, n, beta=beta, length=length)[0], ref)
+        return db <= line.TOLERANCE_DB and deg <= line.TOLERANCE_DEG
+
+    assert within(m)
+    assert m == 1 or not within(m - 1)

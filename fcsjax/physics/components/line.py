@@ -46,8 +46,11 @@ arguments, so that the default's Jacobian keeps its sparsity pattern):
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from fcsjax.physics.smooth import contact_depth, smoothstep
 
@@ -177,6 +180,83 @@ def coefficients(length, diameter, density, viscosity, beta, n_modes: int = N_MO
     lm = (zi - PHI * (zr - r_steady)) / w
     return dict(kap=kap, h=h, e=e, g=g, d=d, w=w, sig=sig, dr=dr, lm=lm, r_steady=r_steady, area=area, beta=beta,
                 impedance=density * c / area, reynolds=density * diameter / (viscosity * area))
+
+
+# --------------------------------------------------------------------------------------------------
+# How many modes a line needs (host-side, concrete numbers: the count is a structural setting)
+# --------------------------------------------------------------------------------------------------
+
+# The accuracy :func:`modes_for` asks for by default: the model's input impedance within this of the
+# exact line's over the band. Not tighter: the modes' one-pole friction leaves a floor of about 1 dB
+# whatever their number (the design study; 1.03 dB for a 2 m, 7.9 mm line).
+TOLERANCE_DB = 1.5
+TOLERANCE_DEG = 15.0
+MAX_MODES = 32
+
+
+def input_impedance(k: dict, f):
+    """The modal line's input impedance Z_in(j 2 pi f) = -p_L / Q_L (Pa s/m^3, complex numpy), the
+    source held at constant pressure, in closed form from :func:`rates`: eliminating each mode's
+    b_i and z_i gives a_i = -(beta/A) h_i Q_L / (s + beta kap_i^2 / (A Z_i(s))) with Z_i(s) = s Lm_i
+    + R' + dR_i s / (s + sig_i), and p_L = sum a_i."""
+    s = 2j * np.pi * np.asarray(f, dtype=float)[:, None]
+    kap, h, lm, dr, sig = (np.asarray(k[n], dtype=float) for n in ("kap", "h", "lm", "dr", "sig"))
+    c = float(k["beta"]) / float(k["area"])
+    z = s * lm + float(k["r_steady"]) + dr * s / (s + sig)
+    return np.sum(c * h / (s + c * kap**2 / z), axis=1)
+
+
+_compiled_series_impedance = jax.jit(lambda *a: series_impedance(*a))
+
+
+def exact_input_impedance(f, length, diameter, density, viscosity, beta):
+    """The dissipative laminar line's input impedance Zc tanh(Gamma L) (complex numpy) at ``f`` (Hz),
+    its pump end at constant pressure: Z = :func:`series_impedance`, Y = j w A / beta, Gamma =
+    sqrt(Z Y), Zc = sqrt(Z / Y)."""
+    w = 2 * np.pi * np.asarray(f, dtype=float)
+    zr, zi = (np.asarray(v) for v in _compiled_series_impedance(jnp.asarray(w), density, viscosity, diameter))
+    z = zr + 1j * zi
+    y = 1j * w * (np.pi * diameter**2 / 4) / beta
+    return np.sqrt(z / y) * np.tanh(np.sqrt(z * y) * length)
+
+
+_compiled_coefficients = jax.jit(lambda *a: coefficients(*a), static_argnums=5)
+
+
+def band_grid(length, density, beta, band):
+    """Frequencies (Hz) an accuracy over 1 Hz to ``band`` is checked on: log-spaced, plus every
+    lossless quarter- and half-wave frequency n c / (4 L) in the band (the input impedance's sharp
+    peaks and deep minima, where a model is hardest to get right)."""
+    c = math.sqrt(beta / density)
+    waves = np.arange(1, int(4 * length * band / c) + 1) * c / (4 * length)
+    return np.sort(np.concatenate([np.logspace(0.0, np.log10(band), 600), waves]))
+
+
+def modes_for(length, diameter, density, viscosity, beta, band=F_MAX, tolerance_db=TOLERANCE_DB,
+              tolerance_deg=TOLERANCE_DEG) -> int:
+    """The fewest quarter-wave modes (1 to :data:`MAX_MODES`) whose line is within ``tolerance_db``
+    in magnitude and ``tolerance_deg`` in phase of the exact line's input impedance from 1 Hz to
+    ``band`` (Hz; :func:`band_grid`); ValueError where none is, naming the best reached. Concrete
+    numbers only (it runs on the host): the count is a structural setting of a system."""
+    length, diameter, density, viscosity, beta = (float(v) for v in (length, diameter, density, viscosity, beta))
+    if not band > 0:
+        raise ValueError(f"band {band!r} Hz: must be positive")
+    f = band_grid(length, density, beta, band)
+    ref = exact_input_impedance(f, length, diameter, density, viscosity, beta)
+    best = (math.inf, math.inf, 0)
+    # From the number of quarter-wave frequencies (2m - 1) c / (4 L) in the band, which fewer modes
+    # cannot resolve; each count tried is one compile of the coefficients.
+    below = int((4.0 * length * band / math.sqrt(beta / density) + 1.0) // 2)
+    for m in range(min(max(below, 1), MAX_MODES), MAX_MODES + 1):
+        k = _compiled_coefficients(length, diameter, density, viscosity, beta, m)
+        ratio = input_impedance(k, f) / ref
+        db, deg = float(np.max(np.abs(20 * np.log10(np.abs(ratio))))), float(np.max(np.abs(np.degrees(np.angle(ratio)))))
+        if db <= tolerance_db and deg <= tolerance_deg:
+            return m
+        if max(db / tolerance_db, deg / tolerance_deg) < max(best[0] / tolerance_db, best[1] / tolerance_deg):
+            best = (db, deg, m)
+    raise ValueError(f"no line of 1 to {MAX_MODES} modes is within {tolerance_db:g} dB and {tolerance_deg:g} deg of "
+                     f"the exact line up to {band:g} Hz (best: {best[2]} modes, {best[0]:.2f} dB, {best[1]:.1f} deg)")
 
 
 def steady_resistance(k: dict, flow, turbulent: bool = False):

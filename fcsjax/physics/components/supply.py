@@ -122,3 +122,21 @@ def outlet_compliance(s: Supply, fluid: Fluid, p):
 def outlet_rate(s: Supply, fluid: Fluid, p_outlet, q_pump, q_line):
     """dp_outlet/dt (Pa/s) of the node: the pump's flow ``q_pump`` in, the line's ``q_line`` out."""
     return (q_pump - q_line) / outlet_compliance(s, fluid, p_outlet)
+
+
+# --------------------------------------------------------------------------------------------------
+# How many modes the lines need (host-side: the count is a structural setting)
+# --------------------------------------------------------------------------------------------------
+
+
+def modes_for(s: Supply, fluid: Fluid, band=line.F_MAX) -> int:
+    """The fewest quarter-wave modes that both of this system's lines need to stay within the default
+    accuracy of the exact line up to ``band`` (Hz) (:func:`fcsjax.physics.components.line.modes_for`),
+    each line's oil modulus at its nominal pressure (entrained air included): the pressure line's at
+    the pump's, the return line's at the return's. Concrete parameters only."""
+    need = []
+    for length, diameter, p in ((s.line_length, s.line_diameter, s.pressure),
+                                (s.return_line_length, s.return_line_diameter, s.return_pressure)):
+        beta = float(fluid_model.bulk_modulus(fluid, p))
+        need.append(line.modes_for(length, diameter, fluid.density, fluid.viscosity, beta, band))
+    return max(need)
