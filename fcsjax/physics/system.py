@@ -42,6 +42,9 @@ class ActuatorState(eqx.Module):
     mode: jax.Array  # 1, mode select valve spool: 1 active, 0 damped/bypass
     # Pa, pump outlet and accumulator: only in a system built with ``accumulator=True``, else None
     p_outlet: jax.Array | None = None
+    # m^3, (2,): the vapour cavities at the pressure and the return line's ports, only in a system built
+    # with ``line_cavity="volume"``, else None (components/line.py, cavity_volume_flow)
+    cavity: jax.Array | None = None
 
 
 class Drive(eqx.Module):
@@ -65,11 +68,13 @@ def drive(a: Actuator, failures: Failures, k: int, t, current, accumulator: bool
     return Drive(current=current * (1.0 - elec), stagnation=p0, solenoid=1.0 - elec, jam=jam)
 
 
-def _check_line_options(friction, modulus):
+def _check_line_options(friction, modulus, cavity="flow"):
     if friction not in line.FRICTIONS:
         raise ValueError(f"line_friction must be one of {line.FRICTIONS}, not {friction!r}")
     if modulus not in line.MODULI:
         raise ValueError(f"line_modulus must be one of {line.MODULI}, not {modulus!r}")
+    if cavity not in line.CAVITIES:
+        raise ValueError(f"line_cavity must be one of {line.CAVITIES}, not {cavity!r}")
 
 
 def line_coefficients(a: Actuator, n_modes: int = line.N_MODES) -> tuple[dict, dict]:
@@ -87,6 +92,9 @@ def actuator_rates(a: Actuator, s: ActuatorState, d: Drive, x_att, v_att, lines=
     ``lines``: :func:`line_coefficients` of ``a``, computed here where not given; ``line_friction``
     (static): the lines' steady friction, "laminar" or "blended" across regimes (components/line.py);
     ``line_modulus`` (static): the lines' oil modulus at their "nominal" pressures or their "local" ones.
+    The ports' vapour cavities are flow sources only (``line.cavity_flow``) where ``s.cavity`` is None,
+    else cavities whose volumes ``s.cavity`` (pressure line, return line) are states
+    (``line.cavity_volume_flow``).
     """
     turbulent, local = line_friction == "blended", line_modulus == "local"
     fl = a.fluid
@@ -108,9 +116,16 @@ def actuator_rates(a: Actuator, s: ActuatorState, d: Drive, x_att, v_att, lines=
     p_port = line.port_pressure(ks, s.supply_line, p_pump)
     q_supply = check_valves.flow(a.inlet_check, fl, p_port, s.p_inlet)
     p_vapour = fluid.vapour_pressure(fl)
+    p_return_port = line.port_pressure(kr, s.return_line, a.supply.return_pressure)
+    if s.cavity is None:
+        q_cavity = (line.cavity_flow(ks, p_port, p_vapour), line.cavity_flow(kr, p_return_port, p_vapour))
+        d_cavity = None
+    else:
+        q_cavity = (line.cavity_volume_flow(ks, p_port, p_vapour, s.cavity[0]),
+                    line.cavity_volume_flow(kr, p_return_port, p_vapour, s.cavity[1]))
+        d_cavity = jnp.stack(q_cavity)
     beta_line = supply.line_modulus(fl, ks, s.supply_line, p_pump) if local else None
-    d_supply_line = line.rates(ks, s.supply_line, p_pump, q_supply - line.cavity_flow(ks, p_port, p_vapour), turbulent,
-                               beta_line)
+    d_supply_line = line.rates(ks, s.supply_line, p_pump, q_supply - q_cavity[0], turbulent, beta_line)
 
     # Mode select valve: in series with the EHSV's control ports, or interconnecting the chambers.
     m_target = mode_valve.target(a.mode_valve, d.solenoid, s.p_inlet, s.p_return)
@@ -131,11 +146,10 @@ def actuator_rates(a: Actuator, s: ActuatorState, d: Drive, x_att, v_att, lines=
     dx_v, dv_v, dp_pilot = ehsv.pilot_rates(e, fl, s.theta, s.x_v, s.v_v, s.p_pilot, s.p_inlet - s.p_return, d.jam)
 
     # Return side: check valve to the system's return, anti-cavitation valves, compensator.
-    p_return_port = line.port_pressure(kr, s.return_line, a.supply.return_pressure)
     q_return = check_valves.flow(a.return_check, fl, s.p_return, p_return_port)
     beta_return = supply.line_modulus(fl, kr, s.return_line, a.supply.return_pressure) if local else None
     d_return_line = line.rates(kr, s.return_line, a.supply.return_pressure,
-                               -q_return - line.cavity_flow(kr, p_return_port, p_vapour), turbulent, beta_return)
+                               -q_return - q_cavity[1], turbulent, beta_return)
     q_ac_a = check_valves.flow(a.anticavitation, fl, s.p_return, s.p_a)
     q_ac_b = check_valves.flow(a.anticavitation, fl, s.p_return, s.p_b)
     q_res = reservoir.flow(a.reservoir, s.p_return, s.v_reservoir)
@@ -167,16 +181,18 @@ def actuator_rates(a: Actuator, s: ActuatorState, d: Drive, x_att, v_att, lines=
         supply_line=d_supply_line, return_line=d_return_line, p_inlet=dp_inlet, p_return=dp_return,
         v_reservoir=q_res, p_a=dp_a, p_b=dp_b,
         x_p=s.v_p, v_p=dv_p, theta=dtheta, omega=domega, x_v=dx_v, v_v=dv_v, p_pilot=dp_pilot,
-        mode=mode_valve.rate(a.mode_valve, s.mode, m_target), p_outlet=dp_outlet,
+        mode=mode_valve.rate(a.mode_valve, s.mode, m_target), p_outlet=dp_outlet, cavity=d_cavity,
     )
     aux = dict(force=f_lug, p_supply=p_port, q_supply=q_supply, q_return=q_return, q_external=q_ep_a + q_ep_b,
                q_internal=q_ip, q_anticavitation=q_ac_a + q_ac_b, q_interconnect=q_inter)
     return rates, aux
 
 
-def actuator_scales(a: Actuator, n_modes: int = line.N_MODES, lines=None, accumulator: bool = False) -> ActuatorState:
+def actuator_scales(a: Actuator, n_modes: int = line.N_MODES, lines=None, accumulator: bool = False,
+                    cavity: bool = False) -> ActuatorState:
     """Reference magnitude of each state, so that the solver sees an O(1) state (``lines``: as
-    :func:`actuator_rates`'; ``accumulator``: with the outlet node's state)."""
+    :func:`actuator_rates`'; ``accumulator``: with the outlet node's state; ``cavity``: with the
+    ports' cavity volumes, each scaled by ``line.cavity_scale``)."""
     ks, kr = line_coefficients(a, n_modes) if lines is None else lines
     e = a.ehsv
     rb = e.flapper_length + e.feedback_length
@@ -191,13 +207,15 @@ def actuator_scales(a: Actuator, n_modes: int = line.N_MODES, lines=None, accumu
         x_p=a.cylinder.half_stroke, v_p=2.0 * a.cylinder.half_stroke * one, theta=theta_ref, omega=theta_ref * w_arm,
         x_v=e.spool_stroke, v_v=250.0 * e.spool_stroke, p_pilot=0.1 * p, mode=one,
         p_outlet=p if accumulator else None,
+        cavity=jnp.stack([line.cavity_scale(ks), line.cavity_scale(kr)]) if cavity else None,
     ))
 
 
 def actuator_guess(a: Actuator, d: Drive, x_att, n_modes: int = line.N_MODES, lines=None,
-                   accumulator: bool = False) -> ActuatorState:
+                   accumulator: bool = False, cavity: bool = False) -> ActuatorState:
     """A state near the powered equilibrium at null: the starting point of the equilibrium solve
-    (``lines``: as :func:`actuator_rates`'; ``accumulator``: with the outlet node's state)."""
+    (``lines``: as :func:`actuator_rates`'; ``accumulator``: with the outlet node's state; ``cavity``:
+    with the ports' cavity volumes, none)."""
     ks, kr = line_coefficients(a, n_modes) if lines is None else lines
     p_s = d.stagnation
     ic, rc = a.inlet_check, a.return_check
@@ -215,6 +233,7 @@ def actuator_guess(a: Actuator, d: Drive, x_att, n_modes: int = line.N_MODES, li
         x_p=x_att + zero, v_p=zero, theta=zero, omega=zero, x_v=x_v, v_v=zero, p_pilot=zero,
         mode=mode_valve.target(a.mode_valve, d.solenoid, p_s, p_r),
         p_outlet=p_s + zero if accumulator else None,
+        cavity=jnp.stack([zero, zero]) if cavity else None,
     )
 
 
@@ -257,8 +276,10 @@ class ActiveActive(eqx.Module):
     ``line_friction``: the lines' steady friction, "laminar" (the paper's) or "blended" across laminar,
     transitional and turbulent flow (components/line.py). ``line_modulus``: each line's oil modulus
     taken at its "nominal" pressure (the pump's, the return's: the paper's) or at its "local" mean
-    pressure, entrained air included. Both structural, so that the default's Jacobian keeps its
-    sparsity pattern.
+    pressure, entrained air included. ``line_cavity``: the vapour cavity at each line's port a
+    "flow" source only, whose flow is never given back (the paper's), or a "volume" state, which the
+    line refills and whose collapse is a water hammer (two more states per actuator). All structural, so
+    that the default's Jacobian keeps its sparsity pattern.
     """
 
     line_modes: int = eqx.field(static=True, default=line.N_MODES)
@@ -268,9 +289,10 @@ class ActiveActive(eqx.Module):
     accumulator: bool = eqx.field(static=True, default=False)
     line_friction: str = eqx.field(static=True, default="laminar")
     line_modulus: str = eqx.field(static=True, default="nominal")
+    line_cavity: str = eqx.field(static=True, default="flow")
 
     def __check_init__(self):
-        _check_line_options(self.line_friction, self.line_modulus)
+        _check_line_options(self.line_friction, self.line_modulus, self.line_cavity)
 
     def prepare(self, params: Params) -> ActiveActive:
         """This system with its lines' coefficients computed for ``params``: they depend on the
@@ -278,7 +300,7 @@ class ActiveActive(eqx.Module):
         evaluation of the field, and compiles them once."""
         acts = stack([params.actuator_1, params.actuator_2])
         return ActiveActive(self.line_modes, jax.vmap(lambda a: line_coefficients(a, self.line_modes))(acts),
-                            self.accumulator, self.line_friction, self.line_modulus)
+                            self.accumulator, self.line_friction, self.line_modulus, self.line_cavity)
 
     def drives(self, t, params: Params, inputs: PlantInputs) -> Drive:
         ds = [drive(a, inputs.failures, k, t, inputs.current[k](t), self.accumulator)
@@ -302,14 +324,16 @@ class ActiveActive(eqx.Module):
 
     def scales(self, params: Params) -> State:
         acts = stack([params.actuator_1, params.actuator_2])
-        scales = jax.vmap(lambda a, k: actuator_scales(a, self.line_modes, k, self.accumulator))(acts, self.lines)
+        cavity = self.line_cavity == "volume"
+        scales = jax.vmap(lambda a, k: actuator_scales(a, self.line_modes, k, self.accumulator, cavity))(acts, self.lines)
         return State(scales, SurfaceState(jnp.asarray(0.5), jnp.asarray(1.0)))
 
     def guess(self, t, params: Params, inputs: PlantInputs) -> State:
         acts = stack([params.actuator_1, params.actuator_2])
         x_att, _ = jax.vmap(surface.attachment_motion, (0, None, None))(acts.attachment, 0.0, 0.0)
         d = self.drives(t, params, inputs)
-        a = jax.vmap(lambda a, d, x, k: actuator_guess(a, d, x, self.line_modes, k, self.accumulator))(
+        cavity = self.line_cavity == "volume"
+        a = jax.vmap(lambda a, d, x, k: actuator_guess(a, d, x, self.line_modes, k, self.accumulator, cavity))(
             acts, d, x_att, self.lines)
         return State(a, SurfaceState(jnp.asarray(0.0), jnp.asarray(0.0)))
 
@@ -367,21 +391,22 @@ class RigInputs(eqx.Module):
 
 class Rig(eqx.Module):
     """One actuator with its hydraulic system driving a mass/spring load on a test rig (``line_modes``,
-    ``accumulator``, ``line_friction`` and ``line_modulus`` as :class:`ActiveActive`'s)."""
+    ``accumulator``, ``line_friction``, ``line_modulus`` and ``line_cavity`` as :class:`ActiveActive`'s)."""
 
     line_modes: int = eqx.field(static=True, default=line.N_MODES)
     lines: tuple | None = None  # as ActiveActive's
     accumulator: bool = eqx.field(static=True, default=False)
     line_friction: str = eqx.field(static=True, default="laminar")
     line_modulus: str = eqx.field(static=True, default="nominal")
+    line_cavity: str = eqx.field(static=True, default="flow")
 
     def __check_init__(self):
-        _check_line_options(self.line_friction, self.line_modulus)
+        _check_line_options(self.line_friction, self.line_modulus, self.line_cavity)
 
     def prepare(self, params: RigParams) -> Rig:
         """As :meth:`ActiveActive.prepare`."""
         return Rig(self.line_modes, line_coefficients(params.actuator, self.line_modes), self.accumulator,
-                   self.line_friction, self.line_modulus)
+                   self.line_friction, self.line_modulus, self.line_cavity)
 
     def _parts(self, t, y: RigState, params: RigParams, inputs: RigInputs):
         a = params.actuator
@@ -397,12 +422,13 @@ class Rig(eqx.Module):
         return self._parts(t, y, params, inputs)[0]
 
     def scales(self, params: RigParams) -> RigState:
-        a = actuator_scales(params.actuator, self.line_modes, self.lines, self.accumulator)
+        a = actuator_scales(params.actuator, self.line_modes, self.lines, self.accumulator, self.line_cavity == "volume")
         return RigState(a, a.x_p, a.v_p)
 
     def guess(self, t, params: RigParams, inputs: RigInputs) -> RigState:
         d = drive(params.actuator, inputs.failures, 0, t, inputs.current(t), self.accumulator)
-        guess = actuator_guess(params.actuator, d, jnp.asarray(0.0), self.line_modes, self.lines, self.accumulator)
+        guess = actuator_guess(params.actuator, d, jnp.asarray(0.0), self.line_modes, self.lines, self.accumulator,
+                               self.line_cavity == "volume")
         return RigState(guess, jnp.asarray(0.0), jnp.asarray(0.0))
 
     def outputs(self, t, y: RigState, params: RigParams, inputs: RigInputs) -> dict:

@@ -233,6 +233,35 @@ def cavity_flow(k: dict, p_port, p_floor):
     return CAVITY_ADMITTANCE / k["impedance"] * contact_depth(p_floor - p_port, CAVITY_WIDTH)
 
 
+# The port cavity whose volume is a state (the systems' ``line_cavity="volume"``): the cavity closes
+# its last CAVITY_CLOSING_LENGTH of the line's bore smoothly (its volume width A * this), and its
+# volume is scaled by A * CAVITY_SCALE_LENGTH.
+CAVITY_CLOSING_LENGTH = 1e-5  # m
+CAVITY_SCALE_LENGTH = 0.05  # m
+# The ways a system may take a port's vapour cavity: a flow source only (the paper's), or a volume state.
+CAVITIES = ("flow", "volume")
+
+
+def cavity_volume_flow(k: dict, p_port, p_floor, volume):
+    """Flow (m^3/s) into the line from a discrete vapour cavity of volume ``volume`` (m^3, a state,
+    d volume / dt = this flow) at the port: the systems' ``line_cavity="volume"``. Below the floor it
+    is :func:`cavity_flow`'s, so the cavity grows as the column leaves the port; while the cavity
+    exists (``volume`` above A :data:`CAVITY_CLOSING_LENGTH`) the port is held at the floor in the
+    other direction too, the line refilling the cavity through the same conductance, and once it is
+    gone the port's flow is the actuator's alone again: the cavity's collapse, and its water hammer.
+    The last A :data:`CAVITY_CLOSING_LENGTH` of the cavity closes under a C1 smoothstep of its volume
+    (exactly 0 at and below zero volume, so the volume stays >= 0)."""
+    g = CAVITY_ADMITTANCE / k["impedance"]
+    present = smoothstep(volume / (k["area"] * CAVITY_CLOSING_LENGTH))
+    return g * (contact_depth(p_floor - p_port, CAVITY_WIDTH) - present * contact_depth(p_port - p_floor, CAVITY_WIDTH))
+
+
+def cavity_scale(k: dict):
+    """Reference magnitude (m^3) of a port cavity's volume for the solver's scaling: A
+    :data:`CAVITY_SCALE_LENGTH`, the line's bore over 5 cm."""
+    return k["area"] * CAVITY_SCALE_LENGTH
+
+
 def steady_state(k: dict, p0, q_out=0.0, turbulent: bool = False):
     """The state at rest with source pressure ``p0`` and port flow ``q_out`` (exact, closed form;
     ``turbulent`` as :func:`rates`')."""
