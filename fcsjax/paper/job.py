@@ -203,7 +203,8 @@ def _first(t, mask, t0):
 def failure_case(params: Params, *, loop: ClosedLoop | None = None, duration: float = 2.0,
                  failure_time: float = 0.75, amplitude_deg: float = 5.0, frequency_hz: float = 1.0) -> dict:
     """Hydraulic loss of system 1 at ``failure_time`` during a sine command: actuator 1 goes to damped
-    mode, actuator 2 holds the surface. Returns the histories and a summary."""
+    mode, actuator 2 holds the surface. Returns the histories, a summary and
+    ``outputs``, all the closed loop's outputs at its samples (SI)."""
     inputs = ClosedLoopInputs(theta_cmd=Sine(amplitude=amplitude_deg * DEG, frequency=frequency_hz),
                               failures=Failures(hydraulic_loss=(failure_time, NEVER)))
     tr = _checked(simulate_closed_loop(params, inputs, duration, loop=loop, config=CONFIG))
@@ -231,7 +232,7 @@ def failure_case(params: Params, *, loop: ClosedLoop | None = None, duration: fl
     }
     return dict(t=t, reference_deg=ref, theta_deg=theta, force_1=o["force_1"], force_2=o["force_2"],
                 p_a_1=o["p_a_1"] / PSI, p_b_1=o["p_b_1"] / PSI, p_a_2=o["p_a_2"] / PSI, p_b_2=o["p_b_2"] / PSI,
-                mode_1=o["mode_1"], failure_time=failure_time, summary=summary,
+                mode_1=o["mode_1"], failure_time=failure_time, summary=summary, outputs=o,
                 description=f"hydraulic loss of system 1 at {failure_time:g} s during a {amplitude_deg:g} deg, "
                             f"{frequency_hz:g} Hz sine command")
 

@@ -346,6 +346,8 @@ class ActiveActive(eqx.Module):
         per = dict(current=d.current, xp=s.x_p, vp=s.v_p, xv=s.x_v, p_a=s.p_a, p_b=s.p_b, p_supply=aux["p_supply"],
                    p_inlet=s.p_inlet, p_return=s.p_return, q_supply=aux["q_supply"], q_return=aux["q_return"],
                    force=aux["force"], mode=s.mode)
+        if s.cavity is not None:  # m^3, the ports' vapour cavities (line_cavity="volume")
+            per.update(cavity_supply=s.cavity[:, 0], cavity_return=s.cavity[:, 1])
         for name, v in per.items():
             out[f"{name}_1"], out[f"{name}_2"] = v[0], v[1]
         return out
@@ -434,10 +436,13 @@ class Rig(eqx.Module):
     def outputs(self, t, y: RigState, params: RigParams, inputs: RigInputs) -> dict:
         _, aux, d, f_ext = self._parts(t, y, params, inputs)
         s = y.actuator
-        return dict(current_1=d.current, xp_1=s.x_p, vp_1=s.v_p, xv_1=s.x_v, p_a_1=s.p_a, p_b_1=s.p_b,
-                    p_supply_1=aux["p_supply"], p_inlet_1=s.p_inlet, p_return_1=s.p_return, q_supply_1=aux["q_supply"],
-                    q_return_1=aux["q_return"], force_1=aux["force"], mode_1=s.mode, x_load=y.x_load,
-                    external_force=f_ext)
+        out = dict(current_1=d.current, xp_1=s.x_p, vp_1=s.v_p, xv_1=s.x_v, p_a_1=s.p_a, p_b_1=s.p_b,
+                   p_supply_1=aux["p_supply"], p_inlet_1=s.p_inlet, p_return_1=s.p_return, q_supply_1=aux["q_supply"],
+                   q_return_1=aux["q_return"], force_1=aux["force"], mode_1=s.mode, x_load=y.x_load,
+                   external_force=f_ext)
+        if s.cavity is not None:  # m^3, the ports' vapour cavities (line_cavity="volume")
+            out.update(cavity_supply_1=s.cavity[0], cavity_return_1=s.cavity[1])
+        return out
 
     def jump_times(self, inputs: RigInputs):
         return inputs.jump_times()
