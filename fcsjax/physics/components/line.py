@@ -42,6 +42,12 @@ arguments, so that the default's Jacobian keeps its sparsity pattern):
   the line's capacitance A / beta at that modulus (the oil's, with its entrained air, at the line's
   :func:`mean_pressure`) instead of the coefficients' nominal one. The wave speed follows the
   pressure; the modes' inertance and friction stay those tuned at the nominal modulus's frequencies.
+
+A vapour cavity at the port floors its pressure at the oil's vapour pressure: by default a flow source
+(:func:`cavity_flow`) whose flow is never given back; with the systems' ``line_cavity="volume"`` a
+cavity whose volume is a state (:func:`cavity_volume_flow`), which the line refills and whose collapse
+is a water hammer (``tests/test_line_cavity.py``: within 3 % of Joukowsky's rho c v on the port's mean;
+the tail mode rings on so sudden a stop, about doubling the peak whatever M).
 """
 
 from __future__ import annotations
@@ -228,8 +234,8 @@ def cavity_flow(k: dict, p_port, p_floor):
     conductance :data:`CAVITY_ADMITTANCE` times the line's wave admittance A / (rho c): a wave of
     pressure swing dp carries the flow dp A / (rho c), so the port stays within about 0.1 % of the
     swing of the floor (tests/test_line.py: 27 kPa below it after a 20 MPa drop of the source). The
-    cavity's volume is not a state, so the flow it lets in is not given back when it collapses (the
-    collapse's water hammer is not modelled)."""
+    cavity's volume is not a state here, so the flow it lets in is not given back when it collapses
+    (the collapse's water hammer is not modelled): :func:`cavity_volume_flow` gives it back."""
     return CAVITY_ADMITTANCE / k["impedance"] * contact_depth(p_floor - p_port, CAVITY_WIDTH)
 
 
