@@ -82,9 +82,9 @@ def test_the_collapse_surge_against_joukowsky_and_the_rigid_column():
     """16 modes (the surge converges, below). The cavity opens as the port shuts and grows while the
     source's P0 - floor decelerates the column; it lives many transit times, so the line moves as a rigid
     column: the largest volume within 5 % of rho L A v0^2 / (2 dp) and the life within 8 % of
-    2 rho L v0 / dp (the rigid column neglects the oil's compressibility, the laminar friction, 2 % of
-    dp here, and the frequency-dependent inertance, 1 + 2 / alpha ~ 1.03 at the first mode's Womersley
-    number alpha = 66: measured +2.7 % and +4.9 %). While it exists the port stays within 10 kPa
+    2 rho L v0 / dp (the rigid column neglects the oil's compressibility, the friction, 2 % of dp in
+    steady flow and several times that at the waves' frequencies, and the laminar line's inertance,
+    1.5 % above rho / A at the first mode: measured +2.7 % and +4.9 %). While it exists the port stays within 10 kPa
     of the floor. When it collapses the port's flow stops at once: the port pressure jumps to the floor
     plus rho c v_c, v_c the column's speed then (the cavity's shrink rate over A), within 3 %, taken as
     its mean over three periods of the tail mode from one period after the collapse, once the modes have
