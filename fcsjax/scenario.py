@@ -556,8 +556,8 @@ def _time_axis(r: _Reader, sim: dict) -> np.ndarray:
 
 def system_for(rig: str, line_modes: int = line.N_MODES, **options):
     """The system a rig kind names (one of :data:`RIGS`), its lines with ``line_modes`` modes each and
-    the plant's other structural ``options`` (``accumulator``, ``line_friction``, ``line_modulus``:
-    :class:`fcsjax.ActiveActive`'s)."""
+    the plant's other structural ``options`` (``accumulator``, ``line_friction``, ``line_modulus``,
+    ``line_cavity``: :class:`fcsjax.ActiveActive`'s)."""
     if rig in (ACTIVE_ACTIVE, CLOSED_LOOP):
         plant = ActiveActive(line_modes=line_modes, **options)
         return plant if rig == ACTIVE_ACTIVE else ClosedLoop(held=HeldPlant(plant))
@@ -575,7 +575,7 @@ def line_modes(r: _toml.Reader, key: str, raw) -> int:
 
 # The plant's structural settings a file may give, beside its other keys: in a scenario's
 # [simulation], in an experiment file's [[experiment]] (docs/files.md, docs/model.md).
-SYSTEM_KEYS = ("line_modes", "line_band", "line_friction", "line_modulus", "accumulator")
+SYSTEM_KEYS = ("line_modes", "line_band", "line_friction", "line_modulus", "line_cavity", "accumulator")
 
 
 def modes_for_params(params, band: float = line.F_MAX) -> int:
@@ -590,8 +590,8 @@ def read_system(r: _toml.Reader, where: str, raw: dict, rig: str, params):
     """The system of rig kind ``rig`` that table ``raw`` (at key ``where``) sets up with its
     :data:`SYSTEM_KEYS` (other keys are the caller's): ``line_modes`` a count, or "auto" (the default):
     the fewest modes that the lines of ``params`` need up to ``line_band`` (300 Hz by default; only
-    with "auto"); ``line_friction``, ``line_modulus`` one of their choices; ``accumulator`` true or
-    false."""
+    with "auto"); ``line_friction``, ``line_modulus``, ``line_cavity`` one of their choices;
+    ``accumulator`` true or false."""
     def key(k):
         return f"{where}.{k}" if where else k
 
@@ -600,6 +600,8 @@ def read_system(r: _toml.Reader, where: str, raw: dict, rig: str, params):
         options["line_friction"] = r.string(key("line_friction"), raw["line_friction"], line.FRICTIONS)
     if "line_modulus" in raw:
         options["line_modulus"] = r.string(key("line_modulus"), raw["line_modulus"], line.MODULI)
+    if "line_cavity" in raw:
+        options["line_cavity"] = r.string(key("line_cavity"), raw["line_cavity"], line.CAVITIES)
     if "accumulator" in raw:
         if not isinstance(raw["accumulator"], bool):
             raise r.error(key("accumulator"), f"expected true or false, got {_describe(raw['accumulator'])}")

@@ -185,6 +185,36 @@ def test_records_of_a_laminar_leak_are_fitted_for_its_clearance_and_the_orifice_
     assert abs(fitted_leak - true_leak) > 20 * leak_se
 
 
+@pytest.mark.slow
+def test_the_shipped_example_fitted_with_the_laminar_law_is_not_called_converged():
+    """The shipped example's records (identification/example: made with the orifice law, at 3000 and
+    2000 psi) fitted for the clearance of the laminar law instead of the leak area, the same file
+    otherwise: the law's pressure scaling (linear in dp, the records' sqrt(dp)) cannot follow both
+    pressures, and the verdict says so rather than ``converged``: residual variance many times what
+    the noise allows, and the 2000 psi record alone disagreeing with the joint estimate. (Run in full,
+    with its global step, ``fcsjax fit`` on this file ends ``model_error_suspected``: docs/model.md.)"""
+    from pathlib import Path
+
+    from identification.experiment import loads
+    from identification.fit import CONVERGED
+
+    folder = Path(__file__).resolve().parents[1] / "identification" / "example"
+    text = (folder / "experiment.toml").read_text()
+    for old, new in (('[parameters."actuator.cylinder.internal_leak_area"]\ninitial = "3.5e-8 m^2"          # truth - 30 %\n'
+                      'lower = "1e-9 m^2"\nupper = "1e-6 m^2"',
+                      '[parameters."actuator.cylinder.clearance"]\ninitial = "14.9 um"\nlower = "1 um"\nupper = "100 um"'),
+                     ("actuator.supply.pressure", "actuator.cylinder.laminar_leak = 1\nactuator.supply.pressure"),
+                     ('method = "lm"', 'method = "lm"\nglobal_search = "off"')):
+        assert old in text
+        text = text.replace(old, new)
+    setup = loads(text, "laminar.toml", folder)
+    res = setup.fit()
+    print(res.status, res.reason, res.estimates, res.identifiability)
+    assert res.status != CONVERGED
+    assert res.residual_variance > 10 * res.noise["variance_limit"]
+    assert any("sweep_2000psi alone" in line and "clearance" in line for line in res.identifiability)
+
+
 # --------------------------------------------------------------------------------------------------
 # Seal friction
 # --------------------------------------------------------------------------------------------------

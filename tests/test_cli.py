@@ -394,18 +394,35 @@ def test_the_plant_options_from_the_simulation_table(rig):
     """``[simulation]`` gives the plant's structural settings as the Python systems take them
     (``line_friction``, ``line_modulus``, ``accumulator``); a wrong value is refused naming the key."""
     text = scenario_text(replace={'rig = "active-active"': f'rig = "{rig}"\nline_friction = "blended"\n'
-                                                            'line_modulus = "local"\naccumulator = true',
+                                                            'line_modulus = "local"\nline_cavity = "volume"\naccumulator = true',
                                   'sample_time = "0.1 ms"': 'sample_time = "1 ms"'})
     text = text.split("[inputs")[0]
     plant = scenario.loads(text, "s.toml").system
     plant = plant.held.plant if rig in scenario.LOOPS else plant
-    assert (plant.line_friction, plant.line_modulus, plant.accumulator) == ("blended", "local", True)
+    assert (plant.line_friction, plant.line_modulus, plant.line_cavity, plant.accumulator) == ("blended", "local", "volume",
+                                                                                               True)
     assert type(plant).__name__ == ("Rig" if rig in scenario.RIG_TREES else "ActiveActive")
     for old, bad, key, match in (('"blended"', '"turbulent"', "line_friction", "'turbulent' is not one of laminar, blended"),
                                  ('"local"', "1", "line_modulus", "expected a string"),
+                                 ('"volume"', '"state"', "line_cavity", "'state' is not one of flow, volume"),
                                  ("true", '"yes"', "accumulator", "expected true or false")):
         with pytest.raises(scenario.ScenarioError, match=rf"^s\.toml: simulation\.{key}: {match}"):
             scenario.loads(text.replace(f"{key} = {old}", f"{key} = {bad}"), "s.toml")
+
+
+@pytest.mark.parametrize("rig", scenario.RIGS)
+def test_every_output_of_every_plant_option_has_a_csv_channel(rig):
+    """A system built with every structural option writes all its outputs to a CSV (the cavity
+    volumes of ``line_cavity = "volume"`` among them): each has a channel with its unit."""
+    options = dict(line_cavity="volume", accumulator=True, line_friction="blended", line_modulus="local")
+    system = scenario.system_for(rig, 1, **options)
+    plant = system.held.plant if rig in scenario.LOOPS else system
+    params = fcsjax.RigParams() if rig in scenario.RIG_TREES else fcsjax.Params()
+    inputs = fcsjax.RigInputs() if rig in scenario.RIG_TREES else fcsjax.PlantInputs()
+    plant = plant.prepare(params)
+    names = jax.eval_shape(lambda: plant.outputs(0.0, plant.guess(0.0, params, inputs), params, inputs)).keys()
+    assert {"cavity_supply_1", "cavity_return_1"} <= set(names)
+    assert [c.name for c in io.columns(names)] == [n for n in io.CHANNELS if n in names]
 
 
 def test_the_line_modes_are_chosen_from_the_oil_and_the_band():

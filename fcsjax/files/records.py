@@ -66,6 +66,9 @@ def _table() -> dict[str, Channel]:
         ("q_return", "m^3/s", "gpm", "flow back to the hydraulic system"),
         ("force", "N", "N", "lug force"),
         ("mode", "1", "1", "mode select valve: 1 active, 0 damped/bypass"),
+        # systems built with line_cavity="volume" only
+        ("cavity_supply", "m^3", "mL", "vapour cavity at the pressure line's port"),
+        ("cavity_return", "m^3", "mL", "vapour cavity at the return line's port"),
     ]
     for k in (1, 2):
         rows += [(f"{n}_{k}", si, u, f"actuator {k} {d}") for n, si, u, d in per]
