@@ -33,6 +33,7 @@ def test_metrics_json_has_the_documented_keys(job):
         assert set(STEP_KEYS) <= set(m[case]), case
     for key in ("delay_s", "gain_margin_db", "phase_margin_deg", "bandwidth_hz", "ehsv_natural_frequency_hz"):
         assert isinstance(m[key], float), key
+    assert m["physics"] == "paper"
 
 
 @pytest.mark.parametrize("case", list(paper.CASES))
@@ -107,3 +108,45 @@ def test_paper_bad_parameter_file(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and err.count("\n") == 1 and "kp" in err
     assert not (tmp_path / "out").exists()
+
+
+def test_the_bench_model_switches_every_bench_block_on():
+    """``--physics bench`` runs the job on :func:`fcsjax.paper.job.bench_model`: both pistons' leaks
+    laminar (at the clearance that leaks as the default orifice does at 1000 psi), and the plant with
+    the accumulator supply, the blended line friction, the local line modulus and the cavity volumes;
+    the rest of the parameters as given."""
+    from fcsjax.physics.components import cylinder
+    from fcsjax.physics.params import Fluid, get, replace
+
+    base = replace(Params(), "surface.inertia", 3.0)
+    params, loop = paper.bench_model(base)
+    plant = loop.held.plant
+    assert (plant.accumulator, plant.line_friction, plant.line_modulus, plant.line_cavity) == (True, "blended", "local",
+                                                                                               "volume")
+    assert get(params, "surface.inertia") == 3.0
+    for k in (1, 2):
+        c = getattr(params, f"actuator_{k}").cylinder
+        assert c.laminar_leak == 1.0
+        orifice = getattr(Params(), f"actuator_{k}").cylinder
+        dp = 1000 * 6894.757293168361
+        # both the documented 0.19 L/min (the clearance's 14.9 um leaks 0.1900, the orifice 0.1865)
+        assert float(cylinder.internal_leak(c, Fluid(), dp, 0.0)) == pytest.approx(
+            float(cylinder.internal_leak(orifice, Fluid(), dp, 0.0)), rel=0.025)
+    with pytest.raises(ValueError, match="physics must be one of"):
+        paper.compute(physics="real")
+    with pytest.raises(ValueError, match="builds its own loop"):
+        paper.compute(physics="bench", loop=loop)
+
+
+@pytest.mark.slow
+def test_the_paper_job_on_the_bench_model_says_so(tmp_path):
+    """``fcsjax paper --quick --physics bench`` runs every analysis on the bench model and its report and
+    metrics say which model they are of (docs/paper.md has what it moves)."""
+    out = tmp_path / "out"
+    assert main(["paper", "--quick", "--physics", "bench", "--out", str(out)]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["physics"] == "bench" and m["acceptance_total"] >= 30
+    text = (out / "report.md").read_text()
+    assert "**The bench model**" in text and "The bench model, not the paper's" in text
+    fail = m["failure_hydraulic_loss_1"]  # the accumulator holds actuator 1 active through the 2 s record
+    assert fail["mode_1_final"] > 0.9 and fail["time_to_damped_s"] is None

@@ -2,7 +2,7 @@
 
     fcsjax simulate [SCENARIO.toml] --csv OUT.csv [--plot OUT.png]   # fcsjax.cli.simulate
     fcsjax scenario                                                   # fcsjax.cli.scenario
-    fcsjax paper --out DIR [--quick] [--parameters P.toml]            # fcsjax.cli.paper
+    fcsjax paper --out DIR [--quick] [--parameters P.toml] [--physics bench]   # fcsjax.cli.paper
     fcsjax fit EXPERIMENT.toml --out DIR                              # fcsjax.cli.fit
     fcsjax fit-fleet FLEET.toml --out DIR                             # fcsjax.cli.fit_fleet
     fcsjax design-test SPACE.toml --out DIR [--verify N]              # fcsjax.cli.design_test

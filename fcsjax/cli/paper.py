@@ -23,6 +23,9 @@ def add_parser(sub, common) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (created; files in it replaced)")
     p.add_argument("--quick", action="store_true", help="fewer frequencies and shorter sine records")
     p.add_argument("--parameters", metavar="P.toml", help="parameter file (default: the built-in defaults)")
+    p.add_argument("--physics", choices=("paper", "bench"), default="paper",
+                   help="the paper's model (default), or the bench model: accumulator supplies, lines across flow "
+                        "regimes at their own modulus, collapsing port cavities, laminar piston leaks")
     p.set_defaults(func=run)
 
 
@@ -38,7 +41,7 @@ def run(args) -> int:
     # are written together at the end, so an interrupted run leaves none.
     with cacheable_error_checks():
         try:
-            results = in_worker(lambda: job.run(out, params=params, quick=args.quick,
+            results = in_worker(lambda: job.run(out, params=params, quick=args.quick, physics=args.physics,
                                                 progress=lambda m: print(f"{PROG}: {m}", flush=True)),
                                 threading.Event())
         except KeyboardInterrupt:
@@ -46,7 +49,8 @@ def run(args) -> int:
             print(f"{PROG}: interrupted", file=sys.stderr)
             return exit_now(130) if in_worker.abandoned else 130
     m = results["metrics"]
-    print(f"{PROG}: {m['acceptance_passed']} of {m['acceptance_total']} paper figures within tolerance; "
+    model = " (the bench model)" if args.physics == "bench" else ""
+    print(f"{PROG}: {m['acceptance_passed']} of {m['acceptance_total']} paper figures within tolerance{model}; "
           f"GM {m['gain_margin_db']:.2f} dB, PM {m['phase_margin_deg']:.1f} deg, bandwidth {m['bandwidth_hz']:.2f} Hz")
     for r in results["checks"]:
         if not r["ok"]:

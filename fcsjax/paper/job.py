@@ -261,11 +261,44 @@ UNITS = dict(td_s="s", tr1_s="s", tr2_s="s", tp_s="s", ts_s="s", mp_percent="%",
              delay_s="s")
 
 
-def compute(params: Params | None = None, *, quick: bool = False, progress=print) -> dict:
-    """Every analysis of the paper job; ``quick`` uses fewer frequencies and shorter sine records."""
+# The models the job can run: the paper's (the defaults, which its figures were calibrated on), or
+# with the bench-real blocks of docs/model.md's "Bench options" switched on.
+PHYSICS = ("paper", "bench")
+BENCH_PHYSICS = ("each pump spins down into its accumulator after a loss; the lines' friction blended across "
+                 "laminar, transitional and turbulent flow, their oil modulus at their own pressure, their "
+                 "ports' vapour cavities as volumes that collapse; the piston's internal leak the laminar flow "
+                 "of its clearance (the same 0.19 L/min at 1000 psi)")
+
+
+def bench_model(params: Params) -> tuple[Params, ClosedLoop]:
+    """``params`` with both pistons' internal leak laminar (``cylinder.laminar_leak`` = 1, at the
+    clearance that leaks as the orifice does at 1000 psi), and the closed loop whose plant has every
+    bench option on (:data:`BENCH_PHYSICS`). Seal friction stays the paper's viscous one: a Coulomb
+    level is a unit's, fitted to its bench (docs/model.md)."""
+    from fcsjax.physics.system import ActiveActive
+    from fcsjax.solve.closed_loop import HeldPlant
+
+    for k in (1, 2):
+        params = replace(params, f"actuator_{k}.cylinder.laminar_leak", 1.0)
+    plant = ActiveActive(accumulator=True, line_friction="blended", line_modulus="local", line_cavity="volume")
+    return params, ClosedLoop(held=HeldPlant(plant))
+
+
+def compute(params: Params | None = None, *, quick: bool = False, progress=print, physics: str = "paper",
+            loop: ClosedLoop | None = None) -> dict:
+    """Every analysis of the paper job; ``quick`` uses fewer frequencies and shorter sine records;
+    ``physics`` (:data:`PHYSICS`): the paper's model, or the bench model of :func:`bench_model`;
+    ``loop``: another closed loop to run them on (the paper's model's, ``ClosedLoop()``, by default)."""
     params = Params() if params is None else params
-    loop = ClosedLoop()
-    results: dict = {"steps": {}, "checks": [], "notes": []}
+    if physics not in PHYSICS:
+        raise ValueError(f"physics must be one of {PHYSICS}, not {physics!r}")
+    if physics == "bench":
+        if loop is not None:
+            raise ValueError("physics='bench' builds its own loop: give one or the other")
+        params, loop = bench_model(params)
+    elif loop is None:
+        loop = ClosedLoop()
+    results: dict = {"steps": {}, "checks": [], "notes": [], "physics": physics}
     metrics: dict = {}
     n_tasks = 5
     t_job = time.perf_counter()
@@ -334,6 +367,11 @@ def compute(params: Params | None = None, *, quick: bool = False, progress=print
     results["failure"] = fail
 
     results["notes"] = _notes(metrics, fa, loop)
+    if physics == "bench":
+        results["notes"].insert(0, f"The bench model, not the paper's: {BENCH_PHYSICS}. The paper's figures were "
+                                   "reproduced with the paper's model (`fcsjax paper` without `--physics`); a figure "
+                                   "outside its tolerance here is what the bench physics moves (docs/paper.md).")
+    metrics["physics"] = physics
     n_ok = sum(r["ok"] for r in results["checks"])
     metrics["acceptance"] = {r["figure"]: r["ok"] for r in results["checks"]}
     metrics["acceptance_passed"], metrics["acceptance_total"] = n_ok, len(results["checks"])
@@ -371,7 +409,8 @@ def _notes(m: dict, fa: dict, loop: ClosedLoop) -> list[str]:
     ]
 
 
-def run(out: str | Path, *, params: Params | None = None, quick: bool = False, progress=print) -> dict:
+def run(out: str | Path, *, params: Params | None = None, quick: bool = False, progress=print,
+        physics: str = "paper") -> dict:
     """Compute everything and write ``out/metrics.json``, ``out/report.md`` and the figures.
 
     Everything is written into a temporary folder first and moved into ``out`` at the end, so a run
@@ -380,7 +419,7 @@ def run(out: str | Path, *, params: Params | None = None, quick: bool = False, p
     from fcsjax.paper import figures, report
 
     check_output_folder(out)
-    results = compute(params, quick=quick, progress=progress)
+    results = compute(params, quick=quick, progress=progress, physics=physics)
     with output_folder(out) as tmp:
         names = figures.write_figures(results, tmp)
         report.write_report(results, tmp, names)

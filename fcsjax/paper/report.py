@@ -236,6 +236,8 @@ def render_report(results: Mapping[str, Any], figures: Sequence[str]) -> str:
         "Simulated results of the active-active hydraulic flight-control actuation model compared with "
         "the published figures of Constantino, Góes and Moreira (Section 4). "
     )
+    if results.get("physics") == "bench":
+        summary += "**The bench model** (every bench option of docs/model.md on; see the notes), not the paper's. "
     if checks:
         summary += f"**{passed} of {len(checks)} checks pass** within their tolerance"
         if failed:
