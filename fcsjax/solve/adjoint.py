@@ -144,6 +144,13 @@ def _hermite(s):
 def _loop_bwd(residuals, grad_obj, perturbed, y_args_terms, *, self, solver, stepsize_controller, saveat, t0,
               init_state, **kwargs):
     del perturbed, self, init_state, kwargs
+    reuse = getattr(solver, "jacobian_reuse", 1)
+    if reuse > 1:
+        # The backward pass recomputes each step's W from the Jacobian at that step's start: with a
+        # Jacobian kept over steps it would differentiate another map than the one that ran.
+        raise ValueError(f"jacobian_reuse={reuse}: the discrete adjoint (reverse mode, adjoint 'checkpoint') "
+                         "recomputes each step's Jacobian, so its gradient would not be that of the solve that ran; "
+                         "use jacobian_reuse=1, forward mode (adjoint 'forward'), or adjoint 'recursive'")
     z0, args, terms = y_args_terms
     theta = (args, terms)
     next_t0, V1, K = residuals

@@ -127,6 +127,18 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
     # (The W-method takes that value from its Jacobian's pass, and the tangents from the step before
     # with or without this flag: see :meth:`_step`.)
     fsal: bool = eqx.field(static=True, default=False)
+    # The W-method only: the most steps one Jacobian (and df/dt) serves, as CVODES keeps its own; 1 (the
+    # default) evaluates it at every step's start, as before. Kept in the solver's state with its age,
+    # and evaluated afresh when the age reaches this or after a jump; W is factorised with each step's
+    # own h either way. See :meth:`_step`.
+    jacobian_reuse: int = eqx.field(static=True, default=1)
+
+    def __check_init__(self):
+        if not isinstance(self.jacobian_reuse, int) or self.jacobian_reuse < 1:
+            raise ValueError(f"jacobian_reuse must be an integer >= 1, not {self.jacobian_reuse!r}")
+        if self.jacobian_reuse > 1 and not self.w_method:
+            raise ValueError(f"jacobian_reuse={self.jacobian_reuse} needs a W-method (Ros34pw2): "
+                             f"{type(self).__name__} is third order only with the Jacobian of each step's start")
 
     def order(self, terms):
         return 3
@@ -136,8 +148,16 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
 
     def init(self, terms, t0, t1, y0, args):
         # The state is the field at the step's start, which the step before evaluated at its end (for
-        # the dense output): with fsal the step reuses it; the W-method reuses its tangents.
-        return ravel_pytree(terms.vf(t0, y0, args))[0] if (self.fsal or self.w_method) else None
+        # the dense output): with fsal the step reuses it; the W-method reuses its tangents. With
+        # jacobian_reuse, also the Jacobian kept, its df/dt and its age in steps (here one past the
+        # limit: the first step evaluates it).
+        if not (self.fsal or self.w_method):
+            return None
+        f0 = ravel_pytree(terms.vf(t0, y0, args))[0]
+        if self.jacobian_reuse == 1:
+            return f0
+        n = f0.size
+        return (f0, jnp.zeros((n, n), f0.dtype), jnp.zeros(n, f0.dtype), jnp.asarray(self.jacobian_reuse, jnp.int32))
 
     def approximate_jacobian(self, jac):
         """The matrix in W, given the exact Jacobian (a W-method would take any; tests perturb it)."""
@@ -168,12 +188,25 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
         if self.w_method:
             # W (and the df/dt column of the autonomised system's W) held fixed: the tangents are the
             # W-method on the sensitivity equations, with this step's factorisation.
-            lin = self.linearise(f, t0, h, v0, args)
+            reuse = self.jacobian_reuse > 1 and solver_state is not None
+            if reuse:
+                # The Jacobian kept from an earlier step (a W-method's order holds with any matrix),
+                # evaluated afresh (a cond: under vmap a select that evaluates it anyway) when its age
+                # reaches the limit or after a jump. Where kept, the field at the step's start is the
+                # step before's f1 (the same point: no jump). A rejected step's state is dropped by
+                # diffrax, so the age counts accepted steps, and a rejected step that evaluated the
+                # Jacobian has its retry evaluate it again at the same point.
+                previous, kept_jac, kept_dfdt, age = solver_state
+                fresh = made_jump | (age >= self.jacobian_reuse)
+                lin = self.linearise(f, t0, h, v0, args, kept=(fresh, previous, kept_jac, kept_dfdt))
+            else:
+                previous = solver_state
+                lin = self.linearise(f, t0, h, v0, args)
             if not fsal:
                 # The field at the step's start: the value of the Jacobian's forward-mode pass (one
                 # evaluation of the field a step fewer), with the field's tangents where differentiated:
                 # those of the step before's end, the same point (solver_state), except after a jump.
-                f0 = _with_tangents(terms, unravel, t0, v0, args, lin.f0, solver_state, made_jump)
+                f0 = _with_tangents(terms, unravel, t0, v0, args, lin.f0, previous, made_jump)
             ok = lin.ok
             solve = lin.solve
             dfdt = lin.dfdt
@@ -220,16 +253,23 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
             f1 = f(t1, v1)
         y1 = unravel(v1)
         dense_info = dict(y0=y0, y1=y1, k0=unravel(h * f0), k1=unravel(h * f1))
-        return y1, unravel(err), dense_info, f1 if (self.fsal or self.w_method) else None, diffrax.RESULTS.successful
+        state = f1 if (self.fsal or self.w_method) else None
+        if self.w_method and self.jacobian_reuse > 1:
+            age = jnp.asarray(1, jnp.int32) if not reuse else jnp.where(fresh, 1, age + 1).astype(jnp.int32)
+            state = (f1, lin.jac, lin.dfdt, age)
+        return y1, unravel(err), dense_info, state, diffrax.RESULTS.successful
 
     def func(self, terms, t0, y0, args):
         return terms.vf(t0, y0, args)
 
-    def linearise(self, f, t0, h, v0, args) -> Linearisation:
+    def linearise(self, f, t0, h, v0, args, kept=None) -> Linearisation:
         """A W-method step's constants at (t0, v0) with step ``h``, for the flat field ``f(t, v, args)``:
         the exact Jacobian df/dv and df/dt (one compressed forward-mode pass over (v, t), on values cut
         off from differentiation: fcsjax.solve.sparsity) and the factors of W = I/(h gamma) - J, J the
-        :meth:`approximate_jacobian` of the exact one. All held fixed under differentiation."""
+        :meth:`approximate_jacobian` of the exact one. All held fixed under differentiation.
+
+        ``kept``: ``(fresh, f0, jac, dfdt)``, a Jacobian, df/dt and the field at (t0, v0) already known,
+        used (a ``cond``) where ``fresh`` is False instead of the pass (``jacobian_reuse``)."""
         n = v0.size
         t0_, v0_, args_ = jax.lax.stop_gradient((t0, v0, args))
 
@@ -240,8 +280,16 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
         # active-active plant), the same matrix.
         vt = jnp.concatenate([v0_, jnp.zeros((1,), v0.dtype)])
         pat = sparsity.pattern(g, vt, t0_, args_)
-        f0, jac_vt = sparsity.jacfwd(g, vt, t0_, args_, pat=pat, value=True)
-        jac, dfdt = jac_vt[:, :n], jac_vt[:, n]
+
+        def evaluate():
+            f0, jac_vt = sparsity.jacfwd(g, vt, t0_, args_, pat=pat, value=True)
+            return f0, jac_vt[:, :n], jac_vt[:, n]
+
+        if kept is None:
+            f0, jac, dfdt = evaluate()
+        else:
+            fresh, *values = kept
+            f0, jac, dfdt = jax.lax.cond(fresh, evaluate, lambda: tuple(jax.lax.stop_gradient(values)))
         w = jnp.eye(n, dtype=v0.dtype) / (h * self.tableau.gamma) - self.approximate_jacobian(jac)
         plan, lu, ok = _factor(self.sparse, pat[:, :n], w)
         return Linearisation(jac=jax.lax.stop_gradient(jac), dfdt=jax.lax.stop_gradient(dfdt), plan=plan,

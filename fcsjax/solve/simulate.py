@@ -64,6 +64,11 @@ class SolverConfig(eqx.Module):
     # solvers then factorise W by the sparse LU planned on its pattern (fcsjax.solve.sparselu), far
     # cheaper per sample in a batch and dearer alone. Results agree to rounding either way.
     batched: bool = eqx.field(static=True, default=False)
+    # The W-method ROS34PW2 only: the most steps one Jacobian serves (fcsjax.solve.rosenbrock's
+    # ``jacobian_reuse``); 1, the default, evaluates it at every step. Forward-mode derivatives stay
+    # those of the W-method on the sensitivity equations; the discrete adjoint (reverse mode with
+    # adjoint "checkpoint") refuses it, adjoint "recursive" differentiates the solve as it ran.
+    jacobian_reuse: int = eqx.field(static=True, default=1)
     # Multiplies rtol and atol. A float is static as the rest; a jax array is an argument of the
     # compiled code, so that one program solves at several tolerances: the fit loosens its early
     # iterations with it (identification.fit.levenberg_marquardt) without compiling again.
@@ -72,6 +77,11 @@ class SolverConfig(eqx.Module):
     def __check_init__(self):
         if self.adjoint not in ADJOINTS:
             raise ValueError(f"unknown adjoint {self.adjoint!r} (choose from {', '.join(ADJOINTS)})")
+        if not isinstance(self.jacobian_reuse, int) or self.jacobian_reuse < 1:
+            raise ValueError(f"jacobian_reuse must be an integer >= 1, not {self.jacobian_reuse!r}")
+        if self.jacobian_reuse > 1 and self.solver not in ("auto", "ros34pw2"):
+            raise ValueError(f"jacobian_reuse={self.jacobian_reuse} needs the W-method solver 'ros34pw2', "
+                             f"not {self.solver!r}")
 
     @property
     def method(self) -> str:
@@ -93,8 +103,13 @@ class SolverConfig(eqx.Module):
         name = self.closed_loop_method if closed_loop else self.method
         if name not in solvers:
             raise ValueError(f"unknown solver {self.solver!r} (choose from auto, {', '.join(solvers)})")
-        if name in ("rodas3", "ros34pw2"):
-            return solvers[name](sparse=self.batched)
+        if self.jacobian_reuse > 1 and name != "ros34pw2":
+            raise ValueError(f"jacobian_reuse={self.jacobian_reuse} needs the W-method 'ros34pw2' (the sampled closed "
+                             "loop's 'auto' solver is rodas3 unless adjoint='forward'): name solver='ros34pw2'")
+        if name == "ros34pw2":
+            return Ros34pw2(sparse=self.batched, jacobian_reuse=self.jacobian_reuse)
+        if name == "rodas3":
+            return Rodas3(sparse=self.batched)
         return solvers[name]()
 
 
