@@ -42,7 +42,7 @@ def _controller():
     return diffrax.ClipStepSizeController(diffrax.PIDController(rtol=1e-6, atol=1e-8), jump_ts=jnp.array([JUMP]))
 
 
-def _loss(theta, how, sparse=False):
+def _loss(theta, how, sparse=False, reuse=1):
     """sum(WEIGHTS * y(TS)) of the solve from theta = (parameters, y0); the field closes over a value
     computed from the parameters (a constant that closure conversion must hoist)."""
     p, y0 = theta
@@ -58,7 +58,7 @@ def _loss(theta, how, sparse=False):
     else:
         term = diffrax.ODETerm(field)
         how = diffrax.ForwardMode() if how == "forward" else diffrax.RecursiveCheckpointAdjoint(MAX_STEPS)
-    sol = diffrax.diffeqsolve(term, Ros34pw2(sparse=sparse), 0.0, 1.0, 1e-3, y0, args=args,
+    sol = diffrax.diffeqsolve(term, Ros34pw2(sparse=sparse, jacobian_reuse=reuse), 0.0, 1.0, 1e-3, y0, args=args,
                               saveat=diffrax.SaveAt(ts=TS), stepsize_controller=_controller(), max_steps=MAX_STEPS,
                               throw=False, adjoint=how)
     return jnp.sum(WEIGHTS * sol.ys), sol.result
@@ -181,6 +181,28 @@ def test_the_rigs_gradient_over_the_whole_tree_is_diffraxs():
         np.testing.assert_allclose(x, y, rtol=1e-8, atol=1e-8 * np.max(np.abs(y)))
         nonzero += bool(np.any(y != 0))
     assert nonzero > 20
+
+
+def test_with_a_jacobian_kept_over_steps_reverse_mode_through_diffrax_is_forward_modes():
+    """jacobian_reuse: JAX's reverse mode through diffrax's loop and forward mode take the same derivative
+    (the W-method's, with the kept matrix held fixed), and it is not the default's (the steps differ)."""
+    flat, unflat = jax.flatten_util.ravel_pytree(THETA)
+    rev = jax.jit(jax.grad(lambda v: _loss(unflat(v), "recursive", reuse=10)[0]))(flat)
+    fwd = jax.jit(jax.jacfwd(lambda v: _loss(unflat(v), "forward", reuse=10)[0]))(flat)
+    default = jax.jit(jax.jacfwd(lambda v: _loss(unflat(v), "forward")[0]))(flat)
+    np.testing.assert_allclose(np.asarray(rev), np.asarray(fwd), rtol=1e-9, atol=1e-12 * np.max(np.abs(fwd)))
+    assert np.max(np.abs(fwd - default)) > 1e-9 * np.max(np.abs(default))
+    # both integrate the same sensitivities: they agree to about the tolerance
+    np.testing.assert_allclose(np.asarray(fwd), np.asarray(default), rtol=1e-3, atol=1e-4 * np.max(np.abs(default)))
+
+
+def test_the_discrete_adjoint_refuses_a_kept_jacobian_by_name():
+    """Its backward pass recomputes each step's Jacobian: with jacobian_reuse it would differentiate
+    another map. The forward solve runs; the gradient is refused."""
+    value, ok = jax.jit(lambda th: _loss(th, "discrete", reuse=5))(THETA)
+    assert ok == diffrax.RESULTS.successful and np.isfinite(float(value))
+    with pytest.raises(ValueError, match="jacobian_reuse=5"):
+        jax.grad(lambda th: _loss(th, "discrete", reuse=5)[0])(THETA)
 
 
 def test_an_unknown_adjoint_is_refused():

@@ -9,7 +9,9 @@ problems with known answers, each test for both:
 * the cubic Hermite dense output at SaveAt(ts) between steps is third-order accurate;
 * the W-method keeps its order with a wrong matrix in W (Rodas3, checked alongside, does not);
 * forward-mode derivatives through the solve converge at third order to the exact sensitivity
-  (Ros34pw2's with W held fixed, Rodas3's of the discrete step).
+  (Ros34pw2's with W held fixed, Rodas3's of the discrete step);
+* Ros34pw2 with its Jacobian kept over steps (``jacobian_reuse``): third order still, Radau's answer
+  on the stiff problems, forward-mode derivatives against scipy's, and when it evaluates afresh.
 
 Every solve is jitted with the step size as a traced argument, so that each problem compiles once.
 """
@@ -199,10 +201,14 @@ PROBLEMS = {
 # its global error there reaches ~2000 local tolerances at rtol 1e-6 (Rodas3 ~130), falling to ~500 at
 # 1e-8; on the plant, which starts at its equilibrium, the two solvers' errors at a tolerance agree
 # (docs/model.md). This is why Rodas3 stays selectable.
-VDP_LAYER_FACTOR = {("vanderpol", "Ros34pw2"): 8.0}
+# With the Jacobian kept up to 20 steps (jacobian_reuse), more so: measured 3480 at 1e-6 and 710 at 1e-8
+# against the default's 1940 and 480 (2026-12-25), with 1988 and 8602 steps against 1499 and 6437 (Van der
+# Pol's Jacobian changes within a few steps in its layer: reuse does not pay there); Robertson stays
+# within its bound (17 and 15 against 0.5 and 2.4).
+VDP_LAYER_FACTOR = {("vanderpol", "Ros34pw2"): 8.0, ("vanderpol", "Ros34pw2", "reuse"): 16.0}
 
 
-@per_solver
+@pytest.mark.parametrize("solver", SOLVERS + [Ros34pw2(jacobian_reuse=20)], ids=IDS + ["ros34pw2-reuse20"])
 @pytest.mark.parametrize("name", list(PROBLEMS))
 def test_stiff_problem_matches_radau(name, solver):
     field, field_np, jac_np, y0, t1, ts, atol, bound = PROBLEMS[name]
@@ -229,7 +235,8 @@ def test_stiff_problem_matches_radau(name, solver):
         print(f"{name}: rtol {rtol:g}: {int(sol.stats['num_steps'])} steps, "
               f"max |error| / (rtol |y| + atol) = {worst[rtol]:.1f}")
         # the global error stays within a small multiple of the local tolerance
-        assert worst[rtol] < bound * VDP_LAYER_FACTOR.get((name, type(solver).__name__), 1.0)
+        key = (name, type(solver).__name__) + (("reuse",) if getattr(solver, "jacobian_reuse", 1) > 1 else ())
+        assert worst[rtol] < bound * VDP_LAYER_FACTOR.get(key, 1.0)
     # the tighter tolerance is much closer in absolute terms (tolerance 100x smaller, error >= 10x smaller)
     assert worst[1e-8] * 1e-8 < 0.1 * worst[1e-6] * 1e-6
 
@@ -254,6 +261,13 @@ class _WrongW(Ros34pw2):
         return 0.7 * jac + 0.3
 
 
+class _FrozenRodas3(Rodas3):
+    """Rodas3 differentiated with W held fixed, as the W-method is: not a W-method, so inconsistent (and the
+    W path lets it keep a Jacobian over steps: ``jacobian_reuse``)."""
+
+    w_method: ClassVar[bool] = True
+
+
 class _WrongRodas3(Rodas3):
     def approximate_jacobian(self, jac):
         return 0.7 * jac + 0.3
@@ -271,14 +285,21 @@ def test_w_method_keeps_its_order_with_a_wrong_jacobian():
     hs = T_LIN / np.array([40, 80, 160, 320, 640])
     orders = {}
     for name, solver in (("ros34pw2", Ros34pw2()), ("ros34pw2, wrong W", _WrongW()),
-                         ("rodas3, wrong J", _WrongRodas3())):
+                         ("rodas3, wrong J", _WrongRodas3()), ("ros34pw2, J kept 10 steps", Ros34pw2(jacobian_reuse=10)),
+                         ("ros34pw2, wrong W kept 10 steps", _WrongW(jacobian_reuse=10)),
+                         ("rodas3, J kept 10 steps", _FrozenRodas3(jacobian_reuse=10))):
         errs = [np.abs(np.asarray(_solve_w(jnp.asarray(h), y0, solver)) - ref).max() for h in hs]
         orders[name] = slope(hs, errs)
         print(f"{name}: errors {np.array(errs)}, order {orders[name]:.2f}")
     assert 2.8 < orders["ros34pw2"] < 3.3
     assert 2.8 < orders["ros34pw2, wrong W"] < 3.3
-    # the check can fail: a Rosenbrock method that is not a W-method drops to first order
+    # a Jacobian 10 steps old (a matrix O(10 h) off): the W-method's order stays
+    assert 2.8 < orders["ros34pw2, J kept 10 steps"] < 3.3
+    assert 2.8 < orders["ros34pw2, wrong W kept 10 steps"] < 3.3
+    # the check can fail: a Rosenbrock method that is not a W-method drops to first order, and with a
+    # stale Jacobian loses an order
     assert orders["rodas3, wrong J"] < 1.5
+    assert orders["rodas3, J kept 10 steps"] < 2.5
 
 
 def _forced_exact_jnp(t, k, y0):
@@ -287,7 +308,7 @@ def _forced_exact_jnp(t, k, y0):
     return (y0 - b) * jnp.exp(-k * t) + a * jnp.sin(t) + b * jnp.cos(t)
 
 
-@per_solver
+@pytest.mark.parametrize("solver", SOLVERS + [Ros34pw2(jacobian_reuse=10)], ids=IDS + ["ros34pw2-reuse10"])
 @pytest.mark.parametrize("k", [2.0, 10.0])
 def test_forward_sensitivity_order(k, solver):
     """d y(T) / d k of y' = -k (y - sin t) by jax.jvp through the solve, against the derivative of the
@@ -306,16 +327,13 @@ def test_forward_sensitivity_order(k, solver):
     for h in hs:
         dy = dy_dk(jnp.asarray(k), jnp.asarray(h))
         errs.append(abs(float(dy) - exact))
-    p = slope(hs, errs)
+    # With df/dt kept 10 steps (a quarter of the run at the coarsest step) the coarsest error is not yet
+    # asymptotic (measured at k = 10: 8.8e-7, 3.2e-7, 4.1e-8, 7.3e-9, 9.2e-10): the order from the finer four.
+    fit = slice(1, None) if solver.jacobian_reuse > 1 else slice(None)
+    p = slope(hs[fit], errs[fit])
     print(f"k={k}: d y(T)/dk exact {exact:.6e}; errors {np.array(errs)}; order {p:.2f}")
     assert 2.6 < p < 3.4
     assert errs[-1] < 1e-6 * max(abs(exact), 1e-3)
-
-
-class _FrozenRodas3(Rodas3):
-    """Rodas3 differentiated with W held fixed, as the W-method is: not a W-method, so inconsistent."""
-
-    w_method: ClassVar[bool] = True
 
 
 def test_holding_w_fixed_needs_a_w_method():
@@ -485,3 +503,106 @@ def test_the_step_is_traced_once_per_solve_and_anew_for_another_structure(solver
     exact_two = scipy.linalg.expm(A_LIN[:2, :2] * T_LIN) @ Y0_LIN[:2]
     for y, e in ((y1, exact), (y1_sparse, exact), (y1_two, exact_two)):
         np.testing.assert_allclose(np.asarray(y), e, rtol=0, atol=1e-6)
+
+
+# --------------------------------------------------------------------------------------------------
+# The Jacobian kept over steps (Ros34pw2's jacobian_reuse)
+# --------------------------------------------------------------------------------------------------
+
+
+def test_a_kept_jacobian_of_a_linear_system_is_its_jacobian():
+    """y' = A y: the Jacobian is A at every state, so keeping it changes nothing but rounding; on the
+    nonlinear problem of the order test it does change the answer (the option is not a no-op)."""
+    hs = jnp.asarray(T_LIN / 160)
+    a = np.asarray(_solve_linear(hs, jnp.asarray(A_LIN), jnp.asarray(Y0_LIN), Ros34pw2()).ys)
+    b = np.asarray(_solve_linear(hs, jnp.asarray(A_LIN), jnp.asarray(Y0_LIN), Ros34pw2(jacobian_reuse=7)).ys)
+    np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-14)
+    y0 = jnp.array([1.0, 0.5, -1.0])
+    c = np.asarray(_solve_w(hs, y0, Ros34pw2()))
+    d = np.asarray(_solve_w(hs, y0, Ros34pw2(jacobian_reuse=7)))
+    assert np.max(np.abs(c - d)) > 1e-10
+
+
+def test_the_jacobian_is_evaluated_afresh_at_its_age_after_a_jump_and_on_a_shorter_step():
+    """The state's age: a step with the kept Jacobian ages it by one; the step at the limit, one after a
+    jump and one shorter than the last accepted step evaluate it afresh (age 1), and then the step's
+    answer is the default solver's, while with the kept one it is not."""
+    term = diffrax.ODETerm(_w_field)
+    args = jnp.asarray(A_W)
+    solver, default = Ros34pw2(jacobian_reuse=3), Ros34pw2()
+
+    def step(solver, t0, h, y, state, jump=False):
+        y1, _, _, state, _ = solver.step(term, t0, t0 + h, y, args, state, jnp.asarray(jump))
+        return y1, state
+
+    y = jnp.array([1.0, 0.5, -1.0])
+    state = solver.init(term, 0.0, 0.1, y, args)
+    t, h = 0.0, 0.1
+    ages = []
+    for kind in ("first", "kept", "kept", "limit", "kept", "jump", "kept", "shorter", "kept", "longer"):
+        h = {"shorter": 0.05, "longer": 0.2}.get(kind, h)
+        y1, state = step(solver, t, h, y, state, jump=kind == "jump")
+        ref, _ = step(default, t, h, y, default.init(term, t, t + h, y, args), jump=kind == "jump")
+        ages.append(int(state[3]))
+        same = np.allclose(np.asarray(y1), np.asarray(ref), rtol=1e-13, atol=1e-15)
+        assert same == (kind in ("first", "limit", "jump", "shorter")), kind
+        t, y = t + h, y1
+    assert ages == [1, 2, 3, 1, 2, 1, 2, 1, 2, 3]
+
+
+def _stiff_forced(t, y, p):
+    """A_LIN's stiff system with a quadratic term scaled by p and a forcing: nonlinear, stiff (-1000)."""
+    return jnp.asarray(A_LIN) @ y + p * y**2 * jnp.array([1.0, 0.0, 1.0]) + jnp.stack([jnp.sin(3 * t), 0.0 * t, 0.0 * t])
+
+
+def _stiff_forced_np(t, y, p):
+    return A_LIN @ y + p * y**2 * np.array([1.0, 0.0, 1.0]) + np.array([np.sin(3 * t), 0.0, 0.0])
+
+
+def test_forward_derivatives_with_a_kept_jacobian_match_scipy():
+    """d y(t) / d p by jax.jvp through an adaptive solve (ForwardMode) with the Jacobian kept up to 20
+    steps, against central differences of scipy's Radau at rtol 1e-12: as close as the default's."""
+    p0, y0, ts = 0.5, np.array([1.0, 0.5, -1.0]), np.array([0.3, 1.0, 2.0])
+
+    def radau(p):
+        r = scipy.integrate.solve_ivp(_stiff_forced_np, (0.0, T_LIN), y0, method="Radau", rtol=1e-12, atol=1e-14,
+                                      t_eval=ts, args=(p,))
+        assert r.success
+        return r.y.T
+
+    dp = 1e-5
+    ref = (radau(p0 + dp) - radau(p0 - dp)) / (2 * dp)
+
+    @functools.partial(jax.jit, static_argnames="solver")
+    def dy_dp(p, solver):
+        def ys(p):
+            return diffrax.diffeqsolve(diffrax.ODETerm(_stiff_forced), solver, 0.0, T_LIN, 1e-4, jnp.asarray(y0),
+                                       args=p, saveat=diffrax.SaveAt(ts=jnp.asarray(ts)),
+                                       stepsize_controller=diffrax.PIDController(rtol=1e-8, atol=1e-10),
+                                       max_steps=100_000, adjoint=diffrax.ForwardMode()).ys
+        return jax.jvp(ys, (p,), (jnp.ones_like(p),))[1]
+
+    errs = {}
+    for name, solver in (("default", Ros34pw2()), ("kept 20", Ros34pw2(jacobian_reuse=20))):
+        errs[name] = float(np.max(np.abs(np.asarray(dy_dp(jnp.asarray(p0), solver)) - ref)) / np.max(np.abs(ref)))
+    print(f"d y / d p against scipy Radau's central differences, relative: {errs}")
+    assert errs["default"] < 1e-5
+    assert errs["kept 20"] < max(1e-5, 3 * errs["default"])
+
+
+def test_a_kept_jacobian_is_refused_where_it_is_wrong():
+    with pytest.raises(ValueError, match="jacobian_reuse=2 needs a W-method"):
+        Rodas3(jacobian_reuse=2)
+    with pytest.raises(ValueError, match="jacobian_reuse must be an integer >= 1"):
+        Ros34pw2(jacobian_reuse=0)
+    with pytest.raises(ValueError, match="jacobian_reuse=3 needs the W-method solver 'ros34pw2'"):
+        SolverConfig(solver="rodas3", jacobian_reuse=3)
+    with pytest.raises(ValueError, match="jacobian_reuse must be an integer >= 1"):
+        SolverConfig(jacobian_reuse=1.5)
+    # the sampled closed loop's "auto" solver is Rodas3 unless forward-mode derivatives are taken
+    with pytest.raises(ValueError, match="jacobian_reuse=4 needs the W-method 'ros34pw2'"):
+        SolverConfig(jacobian_reuse=4).make_solver(closed_loop=True)
+    assert SolverConfig(jacobian_reuse=4).make_solver().jacobian_reuse == 4
+    assert SolverConfig(jacobian_reuse=4, adjoint="forward").make_solver(closed_loop=True).jacobian_reuse == 4
+    assert SolverConfig(jacobian_reuse=4, batched=True).make_solver().sparse
+    assert SolverConfig().make_solver().jacobian_reuse == 1
