@@ -1,6 +1,6 @@
 """Peer benchmark: fcsjax's solver against SUNDIALS CVODES (through CasADi) on the single-actuator rig.
 
-    python benchmarks/peers.py --json PATH [--quick] [--solver NAME]
+    python benchmarks/peers.py --json PATH [--quick] [--solver NAME] [--jacobian-reuse N]
 
 The case: :class:`fcsjax.Rig` with ``RigParams()`` defaults except a 3000 psi supply and a 2e6 N/m load
 spring, a 4 mA valve-current step at 0.1 s (``RigInputs(current=Step(0.1, 0.004))``), saved at 1 kHz over
@@ -37,7 +37,9 @@ tangents take part in the error control). CasADi's ``second_order_correction`` (
 off for the headline figure: it costs 3x the time here for the same accuracy (both are written).
 
 Keys written (times in seconds, compiled/warm, median of repeats; ratios are fcsjax / CVODES):
-- ``peer_forward_s``: fcsjax ``simulate_arrays`` with ``SolverConfig(solver=...)``, equilibrium included;
+- ``peer_forward_s``: fcsjax ``simulate_arrays`` with ``SolverConfig(solver=...)``, equilibrium included
+  (``--jacobian-reuse N``: ``SolverConfig(jacobian_reuse=N)``, the W-method's Jacobian kept up to N steps, in
+  every fcsjax figure; ``fcsjax_jacobian_reuse`` records it);
   ``peer_cvodes_s``: CVODES at the same nominal tolerance (rtol = atol = 1e-6), rootfinder included;
   ``peer_cvodes_default_s``: default CVODES (BDF, orders up to 5), once;
   ``peer_cvodes_equal_accuracy_s`` at ``peer_cvodes_equal_accuracy_tol``: the loosest tolerance of a
@@ -338,22 +340,23 @@ def sens_error_by_column(J, Jref):
     return out
 
 
-def _config(solver, **kw):
+def _config(solver, jacobian_reuse=1, **kw):
+    kw["jacobian_reuse"] = jacobian_reuse
     return SolverConfig(**kw) if solver is None else SolverConfig(solver=solver, **kw)
 
 
-def fcsjax_child(which, solver, repeats, out_path):
+def fcsjax_child(which, solver, repeats, out_path, jacobian_reuse=1):
     """Run in a fresh process (``FCSJAX_CACHE_DIR=``, so no persistent compilation cache): the cold first
     call (trace, compile, run), then the warm median; times as JSON on stdout, outputs into ``out_path``."""
     system, params, inputs, ts = rig_case()
     u0 = jnp.asarray(nominal(params))
     if which == "forward":
-        config = _config(solver)
+        config = _config(solver, jacobian_reuse)
 
         def run():
             return simulate_arrays(system, params, inputs, ts, None, config).outputs["xp_1"]
     else:
-        jac = fcsjax_jacobian_fn(system, params, inputs, ts, _config(solver, adjoint="forward"))
+        jac = fcsjax_jacobian_fn(system, params, inputs, ts, _config(solver, jacobian_reuse, adjoint="forward"))
 
         def run():
             return jac(u0)
@@ -373,7 +376,7 @@ def fcsjax_child(which, solver, repeats, out_path):
     print(json.dumps({"first": first, "warm": warm, "steps": int(steps), "ok": ok}))
 
 
-def run_fcsjax_child(which, solver, repeats):
+def run_fcsjax_child(which, solver, repeats, jacobian_reuse=1):
     """:func:`fcsjax_child` in a subprocess: its times (``compile`` = first call less warm call) and outputs."""
     import tempfile
 
@@ -382,7 +385,8 @@ def run_fcsjax_child(which, solver, repeats):
     with tempfile.TemporaryDirectory() as d:
         path = os.path.join(d, "out.npz")
         cmd = [sys.executable, os.path.abspath(__file__), "--child", which, "--child-out", path,
-               "--child-repeats", str(repeats)] + (["--solver", solver] if solver is not None else [])
+               "--child-repeats", str(repeats), "--jacobian-reuse", str(jacobian_reuse)] + (
+                   ["--solver", solver] if solver is not None else [])
         r = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
         if r.returncode != 0:
             raise RuntimeError(f"fcsjax {which} child failed:\n{r.stderr[-3000:]}")
@@ -405,22 +409,25 @@ def main(argv=None):
     ap.add_argument("--json", help="write the figures to this JSON file")
     ap.add_argument("--quick", action="store_true", help="fewer repeats, a batch of 16 instead of 256")
     ap.add_argument("--solver", default=None, help="fcsjax solver (SolverConfig(solver=...)); default: SolverConfig()'s")
+    ap.add_argument("--jacobian-reuse", type=int, default=1,
+                    help="SolverConfig(jacobian_reuse=N): the W-method's Jacobian kept up to N steps (default 1)")
     ap.add_argument("--child", choices=("forward", "jacobian"), help=argparse.SUPPRESS)
     ap.add_argument("--child-out", help=argparse.SUPPRESS)
     ap.add_argument("--child-repeats", type=int, default=5, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
-        fcsjax_child(args.child, args.solver, args.child_repeats, args.child_out)
+        fcsjax_child(args.child, args.solver, args.child_repeats, args.child_out, args.jacobian_reuse)
         return
     import casadi as ca
 
     repeats = 2 if args.quick else 5
     nbatch = 16 if args.quick else 256
-    config = _config(args.solver)
+    config = _config(args.solver, args.jacobian_reuse)
     solver = config.solver
     sens_opts = {"second_order_correction": False}
     res = {"machine": f"{platform.machine()} {platform.processor() or ''}".strip(), "cpu_count": os.cpu_count(),
-           "jax": jax.__version__, "casadi": ca.__version__, "fcsjax_solver": solver, "quick": bool(args.quick),
+           "jax": jax.__version__, "casadi": ca.__version__, "fcsjax_solver": solver,
+           "fcsjax_jacobian_reuse": config.jacobian_reuse, "quick": bool(args.quick),
            "repeats": repeats, "nominal_tol": NOMINAL_TOL, "tight_tol": TIGHT_TOL,
            "cvodes_options": {k: v for k, v in cvodes_options(NOMINAL_TOL).items() if k not in ("reltol", "abstol")},
            "cvodes_sensitivity_options": sens_opts}
@@ -434,12 +441,12 @@ def main(argv=None):
     ones = np.ones(3)
 
     # ---- fcsjax forward and Jacobian, each in a fresh process: cold compile, then the warm median
-    fwd = run_fcsjax_child("forward", args.solver, repeats)
+    fwd = run_fcsjax_child("forward", args.solver, repeats, args.jacobian_reuse)
     res["peer_forward_s"], res["compile_forward_s"], res["peer_forward_steps"] = fwd["warm"], fwd["compile"], fwd["steps"]
     res["compile_forward_first_call_s"] = fwd["first"]
     print(f"fcsjax {solver} forward: {fwd['warm'] * 1e3:.1f} ms, {fwd['steps']} steps; cold compile "
           f"{fwd['compile']:.1f} s")
-    jc = run_fcsjax_child("jacobian", args.solver, repeats)
+    jc = run_fcsjax_child("jacobian", args.solver, repeats, args.jacobian_reuse)
     res["peer_jacobian_s"], res["compile_jacobian_s"], res["peer_jacobian_steps"] = jc["warm"], jc["compile"], jc["steps"]
     res["compile_jacobian_first_call_s"] = jc["first"]
     print(f"fcsjax {solver} trajectory + jacfwd (3 columns): {jc['warm'] * 1e3:.1f} ms; cold compile "
@@ -629,6 +636,8 @@ def table(res):
         return f"{res[k] * 1e3:10.2f}"
 
     solver = res["fcsjax_solver"]
+    if res.get("fcsjax_jacobian_reuse", 1) > 1:
+        solver += f", J kept {res['fcsjax_jacobian_reuse']}"
     rows = [
         ("forward, tol 1e-6", f"fcsjax {solver}", ms("peer_forward_s"), res["peer_forward_steps"],
          res["peer_forward_err_xp"], res["peer_forward_err_p"]),
