@@ -28,6 +28,21 @@ run unrolled (Rodas3) or as one ``lax.scan`` (ROS34PW2), whichever measured chea
   would differentiate W too) but a third-order integration of the exact sensitivities, as CVODES's
   forward sensitivities are; tests/test_rosenbrock.py checks its order on a problem with a known
   sensitivity.
+
+Ros34pw2's ``jacobian_reuse`` (``SolverConfig(jacobian_reuse=N)``; 1, the default, is the behaviour above)
+keeps the Jacobian and df/dt over up to N accepted steps, as CVODES does, since a W-method's order holds
+with any matrix: evaluated afresh at the limit, after a jump and on a step shorter than the last accepted
+one (see :meth:`_Rosenbrock._step`); W is factorised with each step's h. Measured on the peer benchmark's
+rig at rtol = atol = 1e-6 (2026-12-25, 2 shared cores, timings noisy): the compressed Jacobian pass is a
+fifth to a quarter of a compiled step (18-25 us of 83-117 us per step in a fori_loop; the field 2 us, W and
+its LU 6-9 us, the stages' loop 48-61 us); with N = 5 / 20 the forward run takes 707 / 713 steps against
+665 and was 0.82x / 0.84x the default's time (medians of 15 interleaved runs; minima 0.90x / 0.94x), with
+the same errors against the benchmark's tight reference (x_p 6.96e-8 of stroke, p 7.38e-6 of supply at 20
+against 6.54e-8 and 7.94e-6), and the trajectory with its 3-column jacfwd 0.90x (710 steps). Keeping the
+LU as well while h stays within 10 % of its own (W then holds the matrix J + (1/(h' g) - 1/(h g)) I) took
+918 steps instead of 713: not done. Where the Jacobian changes within a few steps (Van der Pol's layer)
+reuse costs steps (1988 against 1499 at rtol 1e-6) and accuracy. The discrete adjoint refuses it
+(fcsjax.solve.adjoint); under vmap its cond is a select that evaluates the Jacobian anyway.
 """
 
 from __future__ import annotations
