@@ -73,16 +73,19 @@ import subprocess
 import sys
 import time
 
-import equinox as eqx
-import jax
-import jax.numpy as jnp
-import numpy as np
-from jax.flatten_util import ravel_pytree
-
 if __package__ in (None, ""):  # run as a script (python benchmarks/peers.py): the repository's root on the path
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-import fcsjax  # noqa: E402, F401  (64-bit floats)
+# fcsjax before JAX (equinox imports it): fcsjax then sizes XLA's CPU thread pool (NPROC=1 for one device);
+# imported after, the pool was XLA's default: the forward run took 68.2 against 37.2 ms (runs back to back,
+# 2 shared cores, 2026-12-25; CVODES 22.0 and 22.5 ms).
+import fcsjax  # noqa: E402, F401, I001  (64-bit floats, the thread pool)
+import equinox as eqx  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from jax.flatten_util import ravel_pytree  # noqa: E402
+
 from benchmarks.casadi_jaxpr import to_casadi  # noqa: E402
 from benchmarks.run import _timed  # noqa: E402  (the median wall time of a call)
 from fcsjax.physics import units  # noqa: E402
