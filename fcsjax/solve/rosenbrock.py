@@ -33,15 +33,16 @@ Ros34pw2's ``jacobian_reuse`` (``SolverConfig(jacobian_reuse=N)``; 1, the defaul
 keeps the Jacobian and df/dt over up to N accepted steps, as CVODES does, since a W-method's order holds
 with any matrix: evaluated afresh at the limit, after a jump and on a step shorter than the last accepted
 one (see :meth:`_Rosenbrock._step`); W is factorised with each step's h. Measured on the peer benchmark's
-rig at rtol = atol = 1e-6 (2026-12-25, 2 shared cores, timings noisy): the compressed Jacobian pass is a
-fifth to a quarter of a compiled step (18-25 us of 83-117 us per step in a fori_loop; the field 2 us, W and
-its LU 6-9 us, the stages' loop 48-61 us); with N = 5 / 20 the forward run takes 707 / 713 steps against
-665 and was 0.82x / 0.84x the default's time (medians of 15 interleaved runs; minima 0.90x / 0.94x), with
-the same errors against the benchmark's tight reference (x_p 6.96e-8 of stroke, p 7.38e-6 of supply at 20
-against 6.54e-8 and 7.94e-6), and the trajectory with its 3-column jacfwd 0.90x (710 steps). Keeping the
-LU as well while h stays within 10 % of its own (W then holds the matrix J + (1/(h' g) - 1/(h g)) I) took
-918 steps instead of 713: not done. Where the Jacobian changes within a few steps (Van der Pol's layer)
-reuse costs steps (1988 against 1499 at rtol 1e-6) and accuracy. The discrete adjoint refuses it
+rig at rtol = atol = 1e-6 (2026-12-25, 2 shared cores, one XLA thread): a compiled step (in a fori_loop)
+takes 44 us, of which the compressed Jacobian pass 11 us (a quarter), W and its LU 6 us, the stages' loop
+26 us (four fields 7 us, four solves 7 us); with N = 5 / 20 the forward run took 707 / 713 steps against
+665 and 30.6 / 29.8 ms against 37.2 ms (0.82x / 0.80x; medians of 15 runs interleaved with CVODES's 22.5 ms
+in one process: 1.36x / 1.33x CVODES against 1.65x), with the same errors against the benchmark's tight
+reference (at 20, x_p 6.96e-8 of stroke and p 7.38e-6 of supply against 6.54e-8 and 7.94e-6), and the
+trajectory with its 3-column jacfwd 69.7 against 81.5 ms (0.86x, 710 steps). Keeping the LU as well while
+h stays within 10 % of its own (W then holds the matrix J + (1/(h' g) - 1/(h g)) I) took 918 steps
+instead of 713: not done. Where the Jacobian changes within a few steps (Van der Pol's layer) reuse costs
+steps (1988 against 1499 at rtol 1e-6) and accuracy. The discrete adjoint refuses it
 (fcsjax.solve.adjoint); under vmap its cond is a select that evaluates the Jacobian anyway.
 """
 
