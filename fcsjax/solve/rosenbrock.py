@@ -28,6 +28,22 @@ run unrolled (Rodas3) or as one ``lax.scan`` (ROS34PW2), whichever measured chea
   would differentiate W too) but a third-order integration of the exact sensitivities, as CVODES's
   forward sensitivities are; tests/test_rosenbrock.py checks its order on a problem with a known
   sensitivity.
+
+Ros34pw2's ``jacobian_reuse`` (``SolverConfig(jacobian_reuse=N)``; 1, the default, is the behaviour above)
+keeps the Jacobian and df/dt over up to N accepted steps, as CVODES does, since a W-method's order holds
+with any matrix: evaluated afresh at the limit, after a jump and on a step shorter than the last accepted
+one (see :meth:`_Rosenbrock._step`); W is factorised with each step's h. Measured on the peer benchmark's
+rig at rtol = atol = 1e-6 (2026-12-25, 2 shared cores, one XLA thread): a compiled step (in a fori_loop)
+takes 44 us, of which the compressed Jacobian pass 11 us (a quarter), W and its LU 6 us, the stages' loop
+26 us (four fields 7 us, four solves 7 us); with N = 5 / 20 the forward run took 707 / 713 steps against
+665 and 30.6 / 29.8 ms against 37.2 ms (0.82x / 0.80x; medians of 15 runs interleaved with CVODES's 22.5 ms
+in one process: 1.36x / 1.33x CVODES against 1.65x), with the same errors against the benchmark's tight
+reference (at 20, x_p 6.96e-8 of stroke and p 7.38e-6 of supply against 6.54e-8 and 7.94e-6), and the
+trajectory with its 3-column jacfwd 69.7 against 81.5 ms (0.86x, 710 steps). Keeping the LU as well while
+h stays within 10 % of its own (W then holds the matrix J + (1/(h' g) - 1/(h g)) I) took 918 steps
+instead of 713: not done. Where the Jacobian changes within a few steps (Van der Pol's layer) reuse costs
+steps (1988 against 1499 at rtol 1e-6) and accuracy. The discrete adjoint refuses it
+(fcsjax.solve.adjoint); under vmap its cond is a select that evaluates the Jacobian anyway.
 """
 
 from __future__ import annotations
@@ -127,6 +143,18 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
     # (The W-method takes that value from its Jacobian's pass, and the tangents from the step before
     # with or without this flag: see :meth:`_step`.)
     fsal: bool = eqx.field(static=True, default=False)
+    # The W-method only: the most steps one Jacobian (and df/dt) serves, as CVODES keeps its own; 1 (the
+    # default) evaluates it at every step's start, as before. Kept in the solver's state with its age,
+    # and evaluated afresh when the age reaches this or after a jump; W is factorised with each step's
+    # own h either way. See :meth:`_step`.
+    jacobian_reuse: int = eqx.field(static=True, default=1)
+
+    def __check_init__(self):
+        if not isinstance(self.jacobian_reuse, int) or self.jacobian_reuse < 1:
+            raise ValueError(f"jacobian_reuse must be an integer >= 1, not {self.jacobian_reuse!r}")
+        if self.jacobian_reuse > 1 and not self.w_method:
+            raise ValueError(f"jacobian_reuse={self.jacobian_reuse} needs a W-method (Ros34pw2): "
+                             f"{type(self).__name__} is third order only with the Jacobian of each step's start")
 
     def order(self, terms):
         return 3
@@ -136,8 +164,17 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
 
     def init(self, terms, t0, t1, y0, args):
         # The state is the field at the step's start, which the step before evaluated at its end (for
-        # the dense output): with fsal the step reuses it; the W-method reuses its tangents.
-        return ravel_pytree(terms.vf(t0, y0, args))[0] if (self.fsal or self.w_method) else None
+        # the dense output): with fsal the step reuses it; the W-method reuses its tangents. With
+        # jacobian_reuse, also the Jacobian kept, its df/dt, its age in steps (here the limit: the first
+        # step evaluates it) and the last accepted step's size.
+        if not (self.fsal or self.w_method):
+            return None
+        f0 = ravel_pytree(terms.vf(t0, y0, args))[0]
+        if self.jacobian_reuse == 1:
+            return f0
+        n = f0.size
+        return (f0, jnp.zeros((n, n), f0.dtype), jnp.zeros(n, f0.dtype), jnp.asarray(self.jacobian_reuse, jnp.int32),
+                jnp.asarray(jnp.inf, f0.dtype))
 
     def approximate_jacobian(self, jac):
         """The matrix in W, given the exact Jacobian (a W-method would take any; tests perturb it)."""
@@ -168,12 +205,30 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
         if self.w_method:
             # W (and the df/dt column of the autonomised system's W) held fixed: the tangents are the
             # W-method on the sensitivity equations, with this step's factorisation.
-            lin = self.linearise(f, t0, h, v0, args)
+            reuse = self.jacobian_reuse > 1 and solver_state is not None
+            if reuse:
+                # The Jacobian kept from an earlier step (a W-method's order holds with any matrix),
+                # evaluated afresh (a cond: under vmap a select that evaluates it anyway) when its age
+                # reaches the limit, after a jump, or where this step is shorter than the last accepted
+                # one: the controller shrinks the step after a rejection or where the error grows, which
+                # a stale matrix may be causing (CVODES too evaluates its Jacobian anew after failures).
+                # The solver cannot tell a retry from a fresh step (diffrax drops a rejected step's state,
+                # so the age counts accepted steps); the step size tells it. Measured on the peer
+                # benchmark's rig (2026-12-25), jacobian_reuse 20: 715 steps and 69 Jacobians with that
+                # rule, 867 steps and 49 Jacobians without it (663 steps, 663 Jacobians at 1).
+                # Where kept, the field at the step's start is the step before's f1 (the same point: no
+                # jump in between).
+                previous, kept_jac, kept_dfdt, age, h_last = solver_state
+                fresh = made_jump | (age >= self.jacobian_reuse) | (h < h_last)
+                lin = self.linearise(f, t0, h, v0, args, kept=(fresh, previous, kept_jac, kept_dfdt))
+            else:
+                previous = solver_state
+                lin = self.linearise(f, t0, h, v0, args)
             if not fsal:
                 # The field at the step's start: the value of the Jacobian's forward-mode pass (one
                 # evaluation of the field a step fewer), with the field's tangents where differentiated:
                 # those of the step before's end, the same point (solver_state), except after a jump.
-                f0 = _with_tangents(terms, unravel, t0, v0, args, lin.f0, solver_state, made_jump)
+                f0 = _with_tangents(terms, unravel, t0, v0, args, lin.f0, previous, made_jump)
             ok = lin.ok
             solve = lin.solve
             dfdt = lin.dfdt
@@ -220,16 +275,23 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
             f1 = f(t1, v1)
         y1 = unravel(v1)
         dense_info = dict(y0=y0, y1=y1, k0=unravel(h * f0), k1=unravel(h * f1))
-        return y1, unravel(err), dense_info, f1 if (self.fsal or self.w_method) else None, diffrax.RESULTS.successful
+        state = f1 if (self.fsal or self.w_method) else None
+        if self.w_method and self.jacobian_reuse > 1:
+            age = jnp.asarray(1, jnp.int32) if not reuse else jnp.where(fresh, 1, age + 1).astype(jnp.int32)
+            state = (f1, lin.jac, lin.dfdt, age, jnp.asarray(h, f1.dtype))
+        return y1, unravel(err), dense_info, state, diffrax.RESULTS.successful
 
     def func(self, terms, t0, y0, args):
         return terms.vf(t0, y0, args)
 
-    def linearise(self, f, t0, h, v0, args) -> Linearisation:
+    def linearise(self, f, t0, h, v0, args, kept=None) -> Linearisation:
         """A W-method step's constants at (t0, v0) with step ``h``, for the flat field ``f(t, v, args)``:
         the exact Jacobian df/dv and df/dt (one compressed forward-mode pass over (v, t), on values cut
         off from differentiation: fcsjax.solve.sparsity) and the factors of W = I/(h gamma) - J, J the
-        :meth:`approximate_jacobian` of the exact one. All held fixed under differentiation."""
+        :meth:`approximate_jacobian` of the exact one. All held fixed under differentiation.
+
+        ``kept``: ``(fresh, f0, jac, dfdt)``, a Jacobian, df/dt and the field at (t0, v0) already known,
+        used (a ``cond``) where ``fresh`` is False instead of the pass (``jacobian_reuse``)."""
         n = v0.size
         t0_, v0_, args_ = jax.lax.stop_gradient((t0, v0, args))
 
@@ -240,8 +302,16 @@ class _Rosenbrock(diffrax.AbstractAdaptiveSolver):
         # active-active plant), the same matrix.
         vt = jnp.concatenate([v0_, jnp.zeros((1,), v0.dtype)])
         pat = sparsity.pattern(g, vt, t0_, args_)
-        f0, jac_vt = sparsity.jacfwd(g, vt, t0_, args_, pat=pat, value=True)
-        jac, dfdt = jac_vt[:, :n], jac_vt[:, n]
+
+        def evaluate():
+            f0, jac_vt = sparsity.jacfwd(g, vt, t0_, args_, pat=pat, value=True)
+            return f0, jac_vt[:, :n], jac_vt[:, n]
+
+        if kept is None:
+            f0, jac, dfdt = evaluate()
+        else:
+            fresh, *values = kept
+            f0, jac, dfdt = jax.lax.cond(fresh, evaluate, lambda: tuple(jax.lax.stop_gradient(values)))
         w = jnp.eye(n, dtype=v0.dtype) / (h * self.tableau.gamma) - self.approximate_jacobian(jac)
         plan, lu, ok = _factor(self.sparse, pat[:, :n], w)
         return Linearisation(jac=jax.lax.stop_gradient(jac), dfdt=jax.lax.stop_gradient(dfdt), plan=plan,
