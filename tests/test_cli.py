@@ -119,7 +119,9 @@ def test_channel_table_covers_every_output():
     aa = _output_names(fcsjax.ActiveActive(), fcsjax.Params(), fcsjax.PlantInputs())
     rig = _output_names(fcsjax.Rig(), fcsjax.RigParams(), fcsjax.RigInputs())
     loop = {"theta_cmd", "theta_ref"} | {f"{n}_{k}" for n in ("ram_cmd", "lvdt", "error") for k in (1, 2)}
-    assert aa | rig | loop == set(io.CHANNELS)
+    options = _output_names(fcsjax.ActiveActive(line_cavity="volume"), fcsjax.Params(), fcsjax.PlantInputs())
+    assert options - aa == {f"cavity_{line}_{k}" for line in ("supply", "return") for k in (1, 2)}
+    assert aa | rig | loop | options == set(io.CHANNELS)
     assert [c.column for c in io.columns(aa)] == EXPECTED_HEADER[1:]
     assert [c.column for c in io.columns(rig)][-2:] == ["x_load [mm]", "external_force [N]"]
     for c in io.CHANNELS.values():  # display and SI units of the same dimension

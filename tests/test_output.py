@@ -108,7 +108,7 @@ def _paper(monkeypatch):
     from fcsjax.paper import job
 
     results = dict(_results(), metrics={"gain_margin_db": 15.5})
-    stand_in(monkeypatch, job, "compute", lambda params, quick, progress: results)
+    stand_in(monkeypatch, job, "compute", lambda params, quick, progress, physics: results)
     return lambda out: job.run(out), "fcsjax.paper.report.write_report"
 
 
