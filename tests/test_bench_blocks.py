@@ -328,6 +328,7 @@ NEW = ("supply.spin_down_time", "supply.pump_conductance", "supply.outlet_volume
        "cylinder.stribeck_velocity", "cylinder.friction_width")
 
 
+@pytest.mark.slow  # 33 s on 2 cores (2026-12-25 full run): the default run has gradients through the solver elsewhere
 def test_rig_derivatives_with_respect_to_the_new_parameters_are_finite():
     """Every option on (accumulator, laminar leak at eccentricity 0.3, Coulomb 500 N / breakout 600 N),
     a current ramp and a hydraulic loss in 0.3 s: forward-mode derivatives of the ram's position and

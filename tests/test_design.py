@@ -451,8 +451,10 @@ def test_the_shipped_example_design_halves_the_baseline_errors_on_every_paramete
         assert ratio <= 0.5, (path, ratio)
 
 
-@pytest.mark.parametrize("stage", ["small-signal search", pytest.param("refinement through the solver",
-                                                                       marks=pytest.mark.slow)])
+# Both slow (the small-signal search's case 96 s in the 2026-12-25 full run): the default run has the
+# design command's interrupt during its compile (tests/test_interrupts.py).
+@pytest.mark.slow
+@pytest.mark.parametrize("stage", ["small-signal search", "refinement through the solver"])
 def test_a_signal_after_the_first_stage_writes_the_best_design_so_far(tmp_path, stage):
     """SIGINT to a real `fcsjax design-test` in its own process as the refinement through the solver
     begins (its compile), or once it has reported two evaluations: acknowledged within 5 s, exit 130,

@@ -201,11 +201,9 @@ def _loss(t_loss=0.02):
     return Failures(hydraulic_loss=(t_loss, 1e9))
 
 
-def test_the_rig_and_the_surface_solve_through_a_loss():
+def test_the_rig_solves_through_a_loss():
     """The rig under 10 mA, its hydraulic system lost at 20 ms: a cavity opens at the pressure line's port
-    (2.8 mL at its largest) and the run succeeds, the cavity never negative;
-    the active-active system with the option, system 1 lost, solves too and its other system's cavities
-    stay empty (their ports above the floor)."""
+    (2.8 mL at its largest) and the run succeeds, the cavity never negative."""
     inputs = RigInputs(current=Step(time=1e-3, after=10e-3), failures=_loss())
     ts = np.linspace(0.0, 0.1, 101)
     tr = simulate(RigParams(), inputs, ts, system=Rig(line_cavity="volume"))
@@ -213,6 +211,12 @@ def test_the_rig_and_the_surface_solve_through_a_loss():
     cav = np.asarray(tr.outputs["cavity_supply_1"])
     print(f"rig: largest cavity {cav.max() * 1e6:.3f} mL")
     assert cav.max() > 1e-7 and cav.min() >= 0.0
+
+
+@pytest.mark.slow  # 12 s on 2 cores; the rig's run above is the default run's
+def test_the_surface_solves_through_a_loss():
+    """The active-active system with the option, system 1 lost, solves and its other system's cavities
+    stay empty (their ports above the floor)."""
     ts = np.linspace(0.0, 0.06, 61)
     tr = simulate(Params(), PlantInputs(failures=Failures(hydraulic_loss=(0.01, 1e9))), ts,
                   system=ActiveActive(line_cavity="volume"))
