@@ -52,6 +52,7 @@ the tail mode rings on so sudden a stop, about doubling the peak whatever M).
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -243,10 +244,16 @@ def modes_for(length, diameter, density, viscosity, beta, band=F_MAX, tolerance_
     """The fewest quarter-wave modes (1 to :data:`MAX_MODES`) whose line is within ``tolerance_db``
     in magnitude and ``tolerance_deg`` in phase of the exact line's input impedance from 1 Hz to
     ``band`` (Hz; :func:`band_grid`); ValueError where none is, naming the best reached. Concrete
-    numbers only (it runs on the host): the count is a structural setting of a system."""
-    length, diameter, density, viscosity, beta = (float(v) for v in (length, diameter, density, viscosity, beta))
+    numbers only (it runs on the host): the count is a structural setting of a system. Each line's
+    answer is kept, so that a file of many records on the same lines searches once."""
     if not band > 0:
         raise ValueError(f"band {band!r} Hz: must be positive")
+    return _modes_for(*(float(v) for v in (length, diameter, density, viscosity, beta, band, tolerance_db,
+                                           tolerance_deg)))
+
+
+@functools.lru_cache(maxsize=256)
+def _modes_for(length, diameter, density, viscosity, beta, band, tolerance_db, tolerance_deg) -> int:
     f = band_grid(length, density, beta, band)
     ref = exact_input_impedance(f, length, diameter, density, viscosity, beta)
     best = (math.inf, math.inf, 0)
