@@ -12,8 +12,9 @@ The rooms, each importing only from those above it in this list:
   the separate package ``identification``: what users run.
 - :mod:`fcsjax.cli`: the command line, one module per command.
 
-This module re-exports the names a user touches first. Importing it has two process-wide effects,
-both read by JAX: it turns on 64-bit floats (``jax_enable_x64``; the stiff solver needs them, with
+This module re-exports the names a user touches first. Importing it as the ``fcsjax`` command notes
+Ctrl-C and SIGTERM until the command line takes them over (:mod:`fcsjax.interrupts`). Importing it
+has two process-wide effects, both read by JAX: it turns on 64-bit floats (``jax_enable_x64``; the stiff solver needs them, with
 pressures of 2e7 Pa beside leak flows of 1e-9 m^3/s in one state), and, where JAX has not been
 imported yet, it sizes XLA's CPU thread pool (``NPROC``, :func:`_host_device_threads` says why).
 """
@@ -64,6 +65,10 @@ def _host_device_threads(environ=_os.environ) -> None:
 
 
 _host_device_threads()
+
+from fcsjax.interrupts import defer_while_starting as _defer_while_starting  # noqa: E402 - before JAX
+
+_defer_while_starting()
 
 import jax as _jax  # noqa: E402
 

@@ -2,6 +2,6 @@
 
 import sys
 
-from fcsjax.cli import main
+from fcsjax.cli import console
 
-sys.exit(main())
+sys.exit(console())

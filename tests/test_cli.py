@@ -596,3 +596,26 @@ def test_a_worker_still_busy_after_ctrl_c_is_known_as_abandoned():
     finally:
         release.set()
     assert in_worker(lambda: "quick", threading.Event()) == "quick" and not in_worker.abandoned
+
+
+def test_a_signal_that_python_swallowed_still_stops_the_next_computation():
+    """A Ctrl-C whose KeyboardInterrupt was dropped (one raised inside a garbage-collection callback is
+    only printed) is still in fcsjax.interrupts.INTERRUPTED: in_worker raises it instead of starting
+    the computation, and the command line ends with 130 even where the command ran to its end."""
+    import threading
+
+    from fcsjax.cli.common import in_worker
+    from fcsjax.interrupts import INTERRUPTED, as_keyboard_interrupt, is_the_command
+
+    ran = []
+    try:
+        INTERRUPTED.set()
+        with pytest.raises(KeyboardInterrupt):
+            in_worker(lambda: ran.append(1), threading.Event())
+        assert not ran
+    finally:
+        INTERRUPTED.clear()
+    with as_keyboard_interrupt():  # a fresh start clears what an earlier run left
+        assert not INTERRUPTED.is_set()
+    assert is_the_command("/venv/bin/fcsjax", []) and is_the_command("-m", ["python", "-m", "fcsjax", "fit"])
+    assert not is_the_command("/usr/bin/pytest", ["python", "-m", "pytest"]) and not is_the_command("", [])

@@ -162,3 +162,34 @@ def test_a_signal_ends_a_monte_carlo_of_several_processes_and_its_processes(tmp_
     assert (out / "chunks" / "manifest.json").exists()  # its processes had started
     left = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True).stdout
     assert left.strip() == "", left
+
+
+def _signalled_at_import(module: str, argv) -> tuple[int, float, str]:
+    """``fcsjax ARGV`` (started as the command, as :func:`fcsjax_argv` does) sent SIGINT by a thread of
+    its own the moment ``module`` appears in ``sys.modules``: a signal while that module imports. Its
+    exit status, the seconds from the start to its exit, and what it printed."""
+    boot = ("import os, runpy, signal, sys, threading, time; signal.signal(signal.SIGINT, signal.default_int_handler)\n"
+            "def shoot():\n"
+            f"    while {module!r} not in sys.modules: time.sleep(0.001)\n"
+            "    os.kill(os.getpid(), signal.SIGINT)\n"
+            "threading.Thread(target=shoot, daemon=True).start()\n"
+            "sys.argv = ['fcsjax', *sys.argv[1:]]; runpy.run_module('fcsjax', run_name='__main__')")
+    t0 = time.monotonic()
+    p = subprocess.run([sys.executable, "-c", boot, *argv], cwd=ROOT, env=dict(os.environ, FCSJAX_CACHE_DIR=""),
+                       capture_output=True, text=True, timeout=120)
+    return p.returncode, time.monotonic() - t0, p.stdout + p.stderr
+
+
+@pytest.mark.parametrize("module", ["jax", "identification.experiment"])
+def test_a_signal_while_the_command_imports_ends_it_with_130_and_no_traceback(module, tmp_path):
+    """Ctrl-C while JAX imports (before the command line runs) and while the fit's own modules import
+    (inside the command): exit 130 at once with one line, no traceback, nothing written. Python's own
+    handler had raised the first inside an import (a traceback, exit -2) or inside JAX's
+    garbage-collection callback, where it was printed as "Exception ignored" and the fit went on; the
+    second ended on CI in a crash of the interpreter's shutdown (SIGSEGV after "interrupted")."""
+    out = tmp_path / "out"
+    rc, wall, text = _signalled_at_import(module, ["fit", "identification/example/experiment.toml", "--out", str(out)])
+    assert rc == 130, (rc, text[-2000:])
+    assert text.strip().splitlines()[-1] == "fcsjax: interrupted", text[-2000:]
+    assert "Traceback" not in text and "Exception ignored" not in text and "iteration" not in text, text[-2000:]
+    assert wall < 60 and not out.exists()

@@ -23,18 +23,16 @@ This package is the only place in fcsjax where argparse is used, and the only on
 from __future__ import annotations
 
 import argparse
-import contextlib
-import signal
 import sys
-import threading
 
 from fcsjax.cli import allocate, design_test, fit, fit_fleet, fit_valve, montecarlo, paper, scenario, simulate, track
-from fcsjax.cli.common import PROG, one_line
+from fcsjax.cli.common import PROG, exit_now, one_line
+from fcsjax.interrupts import INTERRUPTED, as_keyboard_interrupt
 
 COMMANDS = (simulate, scenario, paper, fit, fit_fleet, design_test, fit_valve, montecarlo, allocate, track)
 """The command modules, in the order ``fcsjax --help`` lists them; each has ``add_parser`` and ``run``."""
 
-__all__ = ["COMMANDS", "PROG", "main", "parser"]
+__all__ = ["COMMANDS", "PROG", "console", "main", "parser"]
 
 
 def parser() -> argparse.ArgumentParser:
@@ -50,25 +48,6 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-@contextlib.contextmanager
-def _terminate_as_interrupt():
-    """SIGTERM handled as Ctrl-C while a command runs (from the main thread only, where Python runs
-    signal handlers): the same exit 130, with the best point written where the command keeps one,
-    instead of the process dying where it stands."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def interrupt(signum, frame):
-        raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGTERM, interrupt)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
 def main(argv=None) -> int:
     """Run the command line with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
     p = parser()
@@ -80,8 +59,11 @@ def main(argv=None) -> int:
         p.print_help(sys.stderr)
         return 2
     try:
-        with _terminate_as_interrupt():
-            return args.func(args)
+        with as_keyboard_interrupt():
+            status = args.func(args)
+            if INTERRUPTED.is_set() and status != 130:  # swallowed where no check followed: it ran to its end
+                raise KeyboardInterrupt
+            return status
     except (ValueError, OSError, RuntimeError) as e:
         # ScenarioError, ParameterError, UnitError, CsvError are ValueErrors; solver failures RuntimeErrors.
         if args.traceback:
@@ -91,3 +73,13 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted", file=sys.stderr)
         return 130
+
+
+def console() -> int:
+    """The ``fcsjax`` program (and ``python -m fcsjax``): :func:`main` on ``sys.argv``, and after an
+    interrupt an immediate exit (:func:`~fcsjax.cli.common.exit_now`): a Ctrl-C that landed inside an
+    import or a compile can leave XLA's state half-built, and the interpreter's shutdown then crashed on
+    it (SIGSEGV after "fcsjax: interrupted", on CI). Every output is written atomically before, so
+    nothing is left to flush but the streams."""
+    status = main()
+    return exit_now(status) if status == 130 else status

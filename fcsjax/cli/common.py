@@ -8,6 +8,7 @@ import sys
 import threading
 
 from fcsjax.files.cache import PROG
+from fcsjax.interrupts import INTERRUPTED
 
 __all__ = ["GRACE_S", "PROG", "SimulationError", "exit_now", "in_worker", "one_line"]
 
@@ -29,7 +30,9 @@ def in_worker(fn, stop: threading.Event):
     """``fn()`` in a daemon thread, the main thread waiting so that Ctrl-C is seen at once (a jitted call
     or an XLA compile holds the main thread's signal handling until it returns); on Ctrl-C ``stop`` is
     set, the worker gets :data:`GRACE_S` to stop at its next check, and KeyboardInterrupt is raised here
-    (``in_worker.abandoned`` says whether the worker was still busy)."""
+    (``in_worker.abandoned`` says whether the worker was still busy). A signal whose KeyboardInterrupt
+    Python swallowed (:mod:`fcsjax.interrupts`) is raised here too, before the worker starts or within
+    0.1 s while it runs."""
     box = {}
     in_worker.abandoned = False
     # The worker's own "done" flag, not Thread.is_alive(): on CPython 3.11 a join() that Ctrl-C
@@ -48,9 +51,12 @@ def in_worker(fn, stop: threading.Event):
 
     worker = threading.Thread(target=target, name="fcsjax-worker", daemon=True)
     try:
+        if INTERRUPTED.is_set():  # a signal swallowed before the computation began
+            raise KeyboardInterrupt
         worker.start()  # inside: a Ctrl-C while start() waits for the thread to run is handled alike
         while not done.wait(0.1):
-            pass
+            if INTERRUPTED.is_set():  # a signal swallowed while waiting
+                raise KeyboardInterrupt
     except KeyboardInterrupt:
         stop.set()
         try:
