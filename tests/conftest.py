@@ -39,3 +39,6 @@ def _release_compiled_programs():
     memory only grow, and late in the run XLA's CPU compiler aborted (issue 13's notes)."""
     yield
     jax.clear_caches()
+    from fcsjax.files.cache import clear_kept_programs
+
+    clear_kept_programs()

@@ -219,6 +219,22 @@ def test_compilation_cache_and_error_checks(default_run, cache_dir):
         assert "callback" in str(jax.make_jaxpr(lambda x: check(x))(jnp.asarray(1.0)))
 
 
+def test_a_second_run_loads_its_traced_programs_instead_of_tracing(default_run, cache_dir, tmp_path):
+    """The command kept its top-level programs' traces in the cache folder; a second run of the same
+    structure (this process's programs dropped, as a new process has none) loads them, traces none,
+    and writes the same file."""
+    from fcsjax.files import cache
+
+    rc, csv, _ = default_run
+    assert rc == 0 and list((cache_dir / "traced").glob("*.pkl"))
+    cache.clear_kept_programs()
+    jax.clear_caches()
+    before = dict(cache.TRACED_STATS)
+    assert main(["simulate", "--csv", str(tmp_path / "again.csv")]) == 0
+    assert cache.TRACED_STATS["loaded"] > before["loaded"] and cache.TRACED_STATS["exported"] == before["exported"]
+    assert (tmp_path / "again.csv").read_text() == csv.read_text()
+
+
 # --------------------------------------------------------------------------------------------------
 # Errors: exit 2, one line naming the file and the key, no output file
 # --------------------------------------------------------------------------------------------------

@@ -5,6 +5,7 @@ structure batched into one program (:func:`residual_function`)."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Callable
 
@@ -13,6 +14,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from fcsjax.files.cache import jit
 from fcsjax.physics.params import as_arrays, field_meta, replace
 from fcsjax.solve.closed_loop import ClosedLoop
 from fcsjax.solve.simulate import SolverConfig, Trajectory, simulate_arrays
@@ -118,7 +120,7 @@ def simulate_experiment(e: Experiment, params, config: SolverConfig):
     return _simulate_jit(e.system, as_arrays(params), as_arrays(e.inputs), jnp.asarray(e.ts), config)
 
 
-_simulate_jit = eqx.filter_jit(_trajectory)
+_simulate_jit = jit(_trajectory, xla_options=False)
 
 
 class _Group(eqx.Module):
@@ -214,10 +216,10 @@ def _residuals_impl(u, groups: tuple, shared: tuple, config: SolverConfig, n_exp
     return jnp.concatenate(per), ok
 
 
-_residuals = eqx.filter_jit(_residuals_impl)
+_residuals = jit(_residuals_impl, xla_options=False)
 
 
-@eqx.filter_jit
+@functools.partial(jit, xla_options=False)
 def grouped_residuals_and_jacobian(u, groups: tuple, shared: tuple, config: SolverConfig, n_experiments: int):
     """``(r, ok, dr/du)``: one forward-mode pass (jacfwd, one tangent per parameter) gives all three."""
 
