@@ -150,3 +150,22 @@ def test_the_paper_job_on_the_bench_model_says_so(tmp_path):
     assert "**The bench model**" in text and "The bench model, not the paper's" in text
     fail = m["failure_hydraulic_loss_1"]  # the accumulator holds actuator 1 active through the 2 s record
     assert fail["mode_1_final"] > 0.9 and fail["time_to_damped_s"] is None
+
+
+@pytest.mark.slow  # 63 s: two closed-loop batch programs compiled (the quick paper's 4 frequencies are one group)
+def test_the_sine_sweep_in_groups_gives_what_one_batch_gives(monkeypatch):
+    """Five frequencies out of order in groups of at most four (two batches of three, the last filled
+    up with a copy) against one batch of five: the same samples to the bit, each row its frequency's."""
+    import numpy as np
+
+    from fcsjax.paper import job
+    from fcsjax.physics.params import Params
+
+    freqs = np.array([20.0, 2.0, 50.0, 8.0, 4.0])
+    ts, grouped, cmd, ok = job.sine_sweep(Params(), freqs, 0.05, 0.03, outputs=("theta_s",))
+    monkeypatch.setattr(job, "SWEEP_GROUP", 5)
+    _, whole, cmd_whole, ok_whole = job.sine_sweep(Params(), freqs, 0.05, 0.03, outputs=("theta_s",))
+    assert ok.all() and ok_whole.all() and grouped["theta_s"].shape == (5, ts.size)
+    np.testing.assert_array_equal(grouped["theta_s"], whole["theta_s"])
+    np.testing.assert_array_equal(cmd, cmd_whole)
+    np.testing.assert_allclose(cmd[:, 5], 0.05 * np.pi / 180 * np.sin(2 * np.pi * freqs * ts[5]), rtol=1e-12)

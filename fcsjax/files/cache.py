@@ -86,8 +86,7 @@ def jit(fun=None, *, xla_options: bool = True, **jitkwargs):
 
     plain = eqx.filter_jit(fun, **jitkwargs)
     top = None
-    programs = {}  # key -> (compiled, output tree, static outputs), or None where the program is not kept
-    _KEPT.append(programs)
+    programs = kept_store()  # key -> (compiled, output tree, static outputs), or None: not kept
 
     @functools.wraps(fun)
     def call(*args, **kwargs):
@@ -126,6 +125,13 @@ without being kept (the program could not be exported; it runs as a plain ``filt
 
 _checks_cacheable = 0  # > 0 inside cacheable_error_checks (where it patched equinox)
 _KEPT: list[dict] = []  # every jit's compiled kept programs in this process
+
+
+def kept_store() -> dict:
+    """A new store for :func:`traced_program`'s compiled programs, emptied by :func:`clear_kept_programs`."""
+    store = {}
+    _KEPT.append(store)
+    return store
 
 
 def clear_kept_programs() -> None:
@@ -174,7 +180,7 @@ def code_fingerprint() -> str:
     return h.hexdigest()
 
 
-def _program_key(fun, static, treedef, leaves, options) -> str | None:
+def _program_key(fun, static, treedef, leaves, options, identity=None) -> str | None:
     """The key of a traced program: the code (:func:`code_fingerprint`), the function's name, JAX's
     settings that change a trace, the device kind and count, the compiler options, every non-array
     argument (pickled whole: each option, each Python number) and the argument tree with every array's
@@ -186,22 +192,23 @@ def _program_key(fun, static, treedef, leaves, options) -> str | None:
 
     import jax
 
-    if getattr(fun, "__closure__", None) or "<" in fun.__qualname__:  # a closure, a lambda, a local function
-        return None
-    if fun.__module__.split(".")[0] not in _PACKAGES:  # code the fingerprint does not cover
-        return None
+    if identity is None:
+        if getattr(fun, "__closure__", None) or "<" in fun.__qualname__:  # a closure, a lambda, a local function
+            return None
+        if fun.__module__.split(".")[0] not in _PACKAGES:  # code the fingerprint does not cover
+            return None
+        identity = f"{fun.__module__}.{fun.__qualname__}"
     try:
-        pickled = pickle.dumps(static, protocol=4)
+        pickled = pickle.dumps((identity, static), protocol=4)
     except Exception:  # noqa: BLE001 - whatever pickle raises, the program is simply not kept
         return None
     h = hashlib.sha256()
     h.update(code_fingerprint().encode())
-    h.update(f"{fun.__module__}.{fun.__qualname__}".encode())
     h.update(repr(tuple(getattr(jax.config, n, None) for n in _SETTINGS)).encode())
     h.update(f"{jax.default_backend()}:{jax.local_device_count()}:{sorted(options.items())}".encode())
     h.update(str(treedef).encode() + pickled)
     for x in leaves:
-        h.update(f"{tuple(x.shape)}:{x.dtype}:{_weak(x)};".encode())
+        h.update(f"{tuple(x.shape)}:{x.dtype}:{_weak(x)}:{_sharding(x)};".encode())
     return h.hexdigest()
 
 
@@ -209,19 +216,28 @@ def _weak(x) -> bool:
     return bool(getattr(getattr(x, "aval", None), "weak_type", False))
 
 
-def traced_program(fun, args, kwargs, options: dict, programs: dict):
+def _sharding(x):
+    """A JAX array's sharding where it spans several devices (part of the program), else None."""
+    sharding = getattr(x, "sharding", None)
+    return sharding if sharding is not None and len(sharding.device_set) > 1 else None
+
+
+def traced_program(fun, args, kwargs, options: dict, programs: dict, identity=None):
     """``fun(*args, **kwargs)`` run by its program as kept on disk (:func:`traced_folder`), traced,
     exported (``jax.export``) and written there at its first call; None where it is not kept (the
     caller then runs it as a plain ``filter_jit``). The kept program is the one JAX would compile: its
     StableHLO as traced, with its output tree and its non-array outputs; compiling it again goes to
-    the compilation cache. ``programs`` holds this process's compiled programs by key."""
+    the compilation cache. ``programs`` holds this process's compiled programs by key. ``identity``
+    (picklable), where given, names the program in place of ``fun``'s own name, for a ``fun`` built
+    by a function of fcsjax whose arguments ``identity`` holds (a closure over them): the caller
+    vouches that the identity determines the function. Array arguments keep their sharding."""
 
     import equinox as eqx
     import jax
 
     dyn, static = eqx.partition((args, kwargs), eqx.is_array)
     leaves, treedef = jax.tree.flatten(dyn)
-    key = _program_key(fun, static, treedef, leaves, options)
+    key = _program_key(fun, static, treedef, leaves, options, identity)
     if key is None:
         return None
     if key not in programs:
@@ -260,7 +276,7 @@ def _kept_program(fun, static, treedef, leaves, options, path: Path):
             box["out"] = (jax.tree.unflatten(out_tree, range(len(out_leaves))), out_static)
             return tuple(out_leaves)
 
-        specs = [jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=_weak(x)) for x in leaves]
+        specs = [jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=_weak(x), sharding=_sharding(x)) for x in leaves]
         try:
             exported = jax.export.export(jax.jit(flat))(*specs)
             blob = pickle.dumps({"format": TRACED_FORMAT, "exported": exported.serialize(), "out": box["out"]},

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fcsjax.files.cache import compiler_options
+from fcsjax.files.cache import compiler_options, kept_store, traced_folder, traced_program
 from fcsjax.montecarlo.spec import T_STEP, MonteCarloError, Scenario, Spec
 from fcsjax.physics import params as params_tree
 
@@ -242,8 +242,25 @@ def program(name: str, loop, n=None, config=None, kind=None, duration=None, targ
         # fcsjax's XLA options for the chunk (the closed loop: compiled in about half the time, running
         # as fast; fcsjax.files.cache); the derivative programs keep XLA's defaults (unmeasured).
         options = compiler_options() if name == "chunk" else {}
-        _PROGRAMS[key] = jax.jit(_per_device(local), compiler_options=options)
+        _PROGRAMS[key] = _kept(key, _per_device(local), jax.jit(_per_device(local), compiler_options=options), options)
     return _PROGRAMS[key]
+
+
+def _kept(key, fun, jitted, options):
+    """``jitted``, its traced program kept on disk inside a command (fcsjax.files.cache.traced_program,
+    named by ``key``, which determines ``fun``): a second run of the same structure neither traces nor
+    compiles it."""
+    kept = kept_store()
+
+    def call(*args):
+        if traced_folder() is not None:
+            out = traced_program(fun, args, {}, options, kept, identity=("fcsjax.montecarlo.programs.program", key))
+            if out is not None:
+                return out
+        return jitted(*args)
+
+    return call
+
 
 
 def _per_device(local):

@@ -116,21 +116,45 @@ def _sweep(loop, params, inputs, n, config):
     return jax.vmap(one)(inputs)
 
 
+SWEEP_GROUP = 4
+"""Frequencies per vmapped batch of :func:`sine_sweep`. A vmapped closed loop steps until its busiest
+sample is done, so the sweep runs in groups of neighbouring frequencies. Measured (2026-12-25, 2
+cores, warm, the paper's 12 frequencies 1-100 Hz for 2 s): one batch of 12 17.8 s, groups of 6
+13.1 s, of 4 13.1 s, of 3 12.8 s, one at a time 16.2 s; every grouping gives the same samples to the
+bit."""
+
+
 def sine_sweep(params: Params, freqs_hz, amplitude_deg: float, duration: float, *, loop: ClosedLoop | None = None,
                config: SolverConfig = CONFIG, outputs=("theta_s",)):
-    """Sine commands of ``amplitude_deg`` at each frequency, simulated in one vmapped batch of the full
-    nonlinear loop for ``duration`` s. Returns ``(ts, {output: array (n_freq, n_samples)}, theta_cmd, ok)``."""
+    """Sine commands of ``amplitude_deg`` at each frequency, simulated in vmapped batches of the full
+    nonlinear loop for ``duration`` s, neighbouring frequencies together (:data:`SWEEP_GROUP` a batch,
+    every batch one compiled program). Returns ``(ts, {output: array (n_freq, n_samples)}, theta_cmd,
+    ok)``, the rows in the order of ``freqs_hz``."""
     loop = ClosedLoop() if loop is None else loop
-    freqs = jnp.asarray(freqs_hz, dtype=float)
+    freqs = np.asarray(freqs_hz, dtype=float)
     nf = freqs.shape[0]
-    inputs = ClosedLoopInputs(theta_cmd=Sine(amplitude=amplitude_deg * DEG, frequency=1.0))
-    inputs = jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x, dtype=float), (nf,)), as_arrays(inputs))
-    inputs = eqx.tree_at(lambda i: i.theta_cmd.frequency, inputs, freqs)
+    order = np.argsort(freqs, kind="stable")
+    groups = -(-nf // SWEEP_GROUP)
+    size = -(-nf // groups)
+    padded = np.concatenate([order, np.full(groups * size - nf, order[-1])])  # the last group filled up
     n = samples(loop, duration)
-    out, result, ok = _sweep(loop, as_arrays(params), inputs, n, config)
+    keys = ("theta_cmd", *outputs)
+    rows = {k: [] for k in keys}
+    good = []
+    for g in range(groups):
+        fs = jnp.asarray(freqs[padded[g * size:(g + 1) * size]])
+        inputs = ClosedLoopInputs(theta_cmd=Sine(amplitude=amplitude_deg * DEG, frequency=1.0))
+        inputs = jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x, dtype=float), (size,)), as_arrays(inputs))
+        inputs = eqx.tree_at(lambda i: i.theta_cmd.frequency, inputs, fs)
+        out, result, ok = _sweep(loop, as_arrays(params), inputs, n, config)
+        for k in keys:
+            rows[k].append(np.asarray(out[k]))
+        good.append(np.asarray(result._value == 0) & np.asarray(ok))
+    back = np.empty(nf, dtype=int)
+    back[order] = np.arange(nf)  # row of each frequency in the sorted, padded stack
+    stacked = {k: np.concatenate(v)[back] for k, v in rows.items()}
     ts = np.arange(n) * loop.period
-    good = np.asarray(result._value == 0) & np.asarray(ok)
-    return ts, {k: np.asarray(out[k]) for k in outputs}, np.asarray(out["theta_cmd"]), good
+    return ts, {k: stacked[k] for k in outputs}, stacked["theta_cmd"], np.concatenate(good)[back]
 
 
 def fit_window(f_hz: float, duration: float) -> tuple[float, float]:
