@@ -154,7 +154,7 @@ def test_the_paper_job_on_the_bench_model_says_so(tmp_path):
 
 @pytest.mark.slow  # 63 s: two closed-loop batch programs compiled (the quick paper's 4 frequencies are one group)
 def test_the_sine_sweep_in_groups_gives_what_one_batch_gives(monkeypatch):
-    """Five frequencies out of order in groups of at most four (two batches of three, the last filled
+    """Five frequencies out of order in groups of at most two (three batches of two, the last filled
     up with a copy) against one batch of five: the same samples to the bit, each row its frequency's."""
     import numpy as np
 
@@ -162,6 +162,7 @@ def test_the_sine_sweep_in_groups_gives_what_one_batch_gives(monkeypatch):
     from fcsjax.physics.params import Params
 
     freqs = np.array([20.0, 2.0, 50.0, 8.0, 4.0])
+    monkeypatch.setattr(job, "SWEEP_GROUP", 2)
     ts, grouped, cmd, ok = job.sine_sweep(Params(), freqs, 0.05, 0.03, outputs=("theta_s",))
     monkeypatch.setattr(job, "SWEEP_GROUP", 5)
     _, whole, cmd_whole, ok_whole = job.sine_sweep(Params(), freqs, 0.05, 0.03, outputs=("theta_s",))

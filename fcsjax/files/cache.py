@@ -15,13 +15,13 @@ option, another fcsjax or JAX version, or another device count compiles anew. Ev
 
 Beside it, in ``traced/``, each command keeps its top-level programs as traced (:func:`traced_program`:
 the StableHLO that ``jax.export`` writes, with the output's tree), so that a second run neither traces
-nor compiles them. A warm run spent a third of its time tracing (the example fit's Jacobian
-program: 9.0 s to trace and lower, 0.005 s to read back). What such an entry is keyed on: a hash of
+nor compiles them (the example fit's second run: 48.8 s before, 24.9 s after, docs/benchmarks.md).
+What such an entry is keyed on: a hash of
 every source file of fcsjax and ``identification`` and of the versions of JAX, jaxlib, equinox,
-diffrax, lineax, optimistix, numpy and scipy (:func:`code_fingerprint`), the function's name, JAX's
+diffrax, lineax, optimistix, numpy and scipy (:func:`code_fingerprint`), the function's name (a Monte Carlo program: its key), JAX's
 settings that change a trace (64-bit floats, matmul precision, promotion rules, debug checks), the
 backend and its device count, the compiler options, every non-array argument pickled whole (each
-option and Python number) and every array argument's shape, dtype and weak type. A program whose
+option and Python number) and every array argument's shape, dtype, weak type and sharding. A program whose
 arguments cannot be pickled, a closure, or one that JAX cannot export is not kept and is traced as
 usual. A kept program is read back with pickle: the cache folder is as trusted as the code.
 """

@@ -116,12 +116,13 @@ def _sweep(loop, params, inputs, n, config):
     return jax.vmap(one)(inputs)
 
 
-SWEEP_GROUP = 4
+SWEEP_GROUP = 6
 """Frequencies per vmapped batch of :func:`sine_sweep`. A vmapped closed loop steps until its busiest
 sample is done, so the sweep runs in groups of neighbouring frequencies. Measured (2026-12-25, 2
-cores, warm, the paper's 12 frequencies 1-100 Hz for 2 s): one batch of 12 17.8 s, groups of 6
-13.1 s, of 4 13.1 s, of 3 12.8 s, one at a time 16.2 s; every grouping gives the same samples to the
-bit."""
+cores, warm, the paper's 12 frequencies 1-100 Hz for 2 s, `python benchmarks/sweep_groups.py`, two
+runs): one batch of 12 12.3-13.6 s, batches of 6 9.7-11.5 s, of 4 11.2-13.8 s, of 3 12.7 s, one at a
+time 16.1 s; batches of 12, 6, 4 and 3 give the same samples to the bit (one at a time, a program
+without a batch, differs in the last bits)."""
 
 
 def sine_sweep(params: Params, freqs_hz, amplitude_deg: float, duration: float, *, loop: ClosedLoop | None = None,
