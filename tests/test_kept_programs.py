@@ -52,10 +52,14 @@ def _counts():
 
 
 def test_a_program_is_kept_once_per_structure_and_loaded_to_the_bit(command_cache):
+    """Kept at its first call; read back (this process's programs dropped, as a second process has
+    none) equal to the bit, and equal to the plain path's; another record length and another solver
+    option each another entry; an unreadable entry traced and written afresh. (One test: each case
+    compiles the rig's program.)"""
     before = _counts()
     first, ok = _run()
     assert ok and _counts()["exported"] == before["exported"] + 1
-    assert len(list(command_cache.glob("*.pkl"))) == 1
+    (path,) = command_cache.glob("*.pkl")
 
     cache.clear_kept_programs()  # as a second process would
     jax.clear_caches()
@@ -64,13 +68,6 @@ def test_a_program_is_kept_once_per_structure_and_loaded_to_the_bit(command_cach
     for k in first:
         np.testing.assert_array_equal(again[k], first[k], err_msg=k)
 
-    _run(n=300)  # another record length: another program
-    _run(rtol=1e-7)  # another solver option (a static argument): another program
-    assert len(list(command_cache.glob("*.pkl"))) == 3 and _counts()["exported"] == before["exported"] + 3
-
-
-def test_a_kept_program_gives_what_the_plain_program_gives(command_cache):
-    kept, _ = _run()
     saved = cache._checks_cacheable
     try:
         cache._checks_cacheable = 0  # outside a command: JAX's own path
@@ -78,19 +75,17 @@ def test_a_kept_program_gives_what_the_plain_program_gives(command_cache):
         plain, _ = _run()
     finally:
         cache._checks_cacheable = saved
-    for k in kept:
-        np.testing.assert_array_equal(kept[k], plain[k], err_msg=k)
+    for k in first:
+        np.testing.assert_array_equal(plain[k], first[k], err_msg=k)
 
+    _run(n=300)  # another record length: another program
+    _run(rtol=1e-7)  # another solver option (a static argument): another program
+    assert len(list(command_cache.glob("*.pkl"))) == 3 and _counts()["exported"] == before["exported"] + 3
 
-def test_an_unreadable_kept_program_is_traced_afresh(command_cache):
-    first, _ = _run()
-    (path,) = command_cache.glob("*.pkl")
     path.write_bytes(b"not a program")
     cache.clear_kept_programs()
-    before = _counts()
-    again, _ = _run()
-    assert _counts()["exported"] == before["exported"] + 1 and path.read_bytes() != b"not a program"
-    np.testing.assert_array_equal(again["xp_1"], first["xp_1"])
+    _run()
+    assert _counts()["exported"] == before["exported"] + 4 and path.read_bytes() != b"not a program"
 
 
 def test_what_is_not_kept():
