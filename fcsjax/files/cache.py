@@ -23,7 +23,11 @@ settings that change a trace (64-bit floats, matmul precision, promotion rules, 
 backend and its device count, the compiler options, every non-array argument pickled whole (each
 option and Python number) and every array argument's shape, dtype, weak type and sharding. A program whose
 arguments cannot be pickled, a closure, or one that JAX cannot export is not kept and is traced as
-usual. A kept program is read back with pickle: the cache folder is as trusted as the code.
+usual. A kept program is read back with pickle: the cache folder is as trusted as the code. The key
+is the source, not the live objects: a monkeypatch of a function inside a kept program is not seen
+by a later run from the same folder (as ``jax.jit``'s in-memory trace cache does not see one after
+its first trace); a test that patches the inside of a program runs its command with
+``FCSJAX_CACHE_DIR=`` or a folder of its own.
 """
 
 from __future__ import annotations
