@@ -242,7 +242,8 @@ def program(name: str, loop, n=None, config=None, kind=None, duration=None, targ
         # fcsjax's XLA options for the chunk (the closed loop: compiled in about half the time, running
         # as fast; fcsjax.files.cache); the derivative programs keep XLA's defaults (unmeasured).
         options = compiler_options() if name == "chunk" else {}
-        _PROGRAMS[key] = _kept(key, _per_device(local), jax.jit(_per_device(local), compiler_options=options), options)
+        run = _per_device(local)
+        _PROGRAMS[key] = _kept(key, run, jax.jit(run, compiler_options=options), options)
     return _PROGRAMS[key]
 
 
@@ -260,7 +261,6 @@ def _kept(key, fun, jitted, options):
         return jitted(*args)
 
     return call
-
 
 
 def _per_device(local):
