@@ -143,7 +143,7 @@ def _hermite(s):
 @_loop.def_bwd
 def _loop_bwd(residuals, grad_obj, perturbed, y_args_terms, *, self, solver, stepsize_controller, saveat, t0,
               init_state, **kwargs):
-    del perturbed, self, init_state, kwargs
+    del self, init_state, kwargs
     reuse = getattr(solver, "jacobian_reuse", 1)
     if reuse > 1:
         # The backward pass recomputes each step's W from the Jacobian at that step's start: with a
@@ -163,6 +163,9 @@ def _loop_bwd(residuals, grad_obj, perturbed, y_args_terms, *, self, solver, ste
     start = jnp.asarray(t0, ts.dtype)
     A, C, alpha, _, m = solver.coefficients(z0.dtype)
     s, n = A.shape[0], z0.size
+    # Whether the Linearisation's ``jac`` is the field's whole Jacobian (else a block of it:
+    # fcsjax.solve.rosenbrock.Ros34pw2Sensitivity), used for J^T products.
+    exact = getattr(solver, "exact_jacobian", True)
 
     # The field of (t, v, arrays): the term's static parts (its function) joined back inside.
     arrays, static = eqx.partition(theta, eqx.is_array)
@@ -208,11 +211,15 @@ def _loop_bwd(residuals, grad_obj, perturbed, y_args_terms, *, self, solver, ste
         U = solver.stages(f, lin.solve, t0, h, v0, lin.f0, lin.dfdt)
         X = v0 + A @ U
         T = t0 + alpha * h
+        c1 = h * kbar1
+        if not exact:
+            lam0, points = back_by_vjps(lam, ybar0, ybar1, c1, h * kbar0, lin, t0, t1, v0, v1, X, T, h)
+            return (jnp.where(valid, lam0, lam), j, jac_next, jnp.where(valid, t0, t0_next),
+                    (points[0], points[1], points[2] * valid))
 
         # The end: k1 = h f(t1, v1); f_v there is the next step's Jacobian unless a jump lies between.
-        c1 = h * kbar1
-        lam1 = lam + ybar1 + jax.lax.cond(
-            t0_next == t1, lambda: jac_next.T @ c1, lambda: jax.vjp(lambda x: f(t1, x), v1)[1](c1)[0])
+        lam1 = lam + ybar1 + jax.lax.cond(t0_next == t1, lambda: jac_next.T @ c1,
+                                          lambda: jax.vjp(lambda x: f(t1, x), v1)[1](c1)[0])
 
         def stage_back(carry, i):
             Ubar, lam0 = carry
@@ -235,12 +242,45 @@ def _loop_bwd(residuals, grad_obj, perturbed, y_args_terms, *, self, solver, ste
         t0_next = jnp.where(valid, t0, t0_next)
         return lam, j, jac_next, t0_next, (points_t, points_x, points_c)
 
-    # The arguments' cotangents: those of their floating-point arrays (None for the rest).
-    diff, nondiff = eqx.partition(arrays, eqx.is_inexact_array)
+    def back_by_vjps(lam, ybar0, ybar1, c1, c0_extra, lin, t0, t1, v0, v1, X, T, h):
+        """The step's backward pass where the solver's Jacobian is not the field's (a block of it): a
+        vjp at the end, at each stage from the last, and at the start, as passes of one loop, so that
+        the field's vjp is traced once. Pass q's cotangent r on its point: c1 at the end, W^-T u_i*
+        at a stage, W^-T u_0* + h k0* at the start; then u_j* += c_qj r / h, x* = f_v^T r,
+        u_j* += a_qj x*, v0* += x* (the end's row of a being m, those of c zero, the start's both
+        zero)."""
+        order = jnp.arange(s - 1, 0, -1)
+        kind = jnp.concatenate([jnp.asarray([0]), jnp.ones(s - 1, int), jnp.asarray([2])])  # end, stages, start
+        row = jnp.concatenate([jnp.asarray([0]), order, jnp.asarray([0])])
+        coeff_a = jnp.concatenate([m[None], A[order], jnp.zeros((1, s), A.dtype)])
+        coeff_c = jnp.concatenate([jnp.zeros((1, s), C.dtype), C[order], jnp.zeros((1, s), C.dtype)])
+        points_t = jnp.concatenate([t1[None], T[order], t0[None]])
+        points_x = jnp.concatenate([v1[None], X[order], v0[None]])
+
+        def one(carry, q):
+            Ubar, lam0 = carry
+            r = jnp.where(kind[q] == 0, c1, lin.solve(Ubar[row[q]], trans=1) + jnp.where(kind[q] == 2, c0_extra, 0.0))
+            Ubar = Ubar + (coeff_c[q][:, None] / h) * r[None, :]
+            xbar = jax.vjp(lambda x: f(points_t[q], x), points_x[q])[1](r)[0]
+            return (Ubar + coeff_a[q][:, None] * xbar[None, :], lam0 + xbar), r
+
+        init = (m[:, None] * (lam + ybar1)[None, :], lam + ybar1 + ybar0)
+        (_, lam0), rs = jax.lax.scan(one, init, jnp.arange(s + 1))
+        return lam0, (points_t, points_x, rs)
+
+    # The arguments' cotangents: those of their arrays being differentiated (None for the rest: a
+    # design's gradient with respect to its inputs alone then takes no vjp with respect to the plant's
+    # parameters).
+    diff, rest = eqx.partition(theta, perturbed[1:])
 
     def args_cotangent(points):
         T, X, Cb = (p.reshape((-1,) + p.shape[2:]) for p in points)
-        return jax.vjp(lambda d: jax.vmap(lambda t, x: f(t, x, eqx.combine(d, nondiff)))(T, X), diff)[1](Cb)[0]
+
+        def field(d):
+            args, terms = eqx.combine(d, rest)
+            return jax.vmap(lambda t, x: terms.vf(t, x, args))(T, X)
+
+        return jax.vjp(field, diff)[1](Cb)[0]
 
     def chunk(carry):
         done, lam, j, jac_next, t0_next, theta_bar = carry
@@ -260,7 +300,7 @@ def _loop_bwd(residuals, grad_obj, perturbed, y_args_terms, *, self, solver, ste
         theta_bar = jax.tree.map(jnp.add, theta_bar, args_cotangent(points))
         return done + count, lam, j, jac_next, t0_next, theta_bar
 
-    init = (jnp.asarray(0, K.dtype), jnp.zeros(n, z0.dtype), j0, jnp.zeros((n, n), z0.dtype),
+    init = (jnp.asarray(0, K.dtype), jnp.zeros(n, z0.dtype), j0, jnp.zeros((n, n) if exact else (0, 0), z0.dtype),
             jnp.asarray(jnp.inf, t0s.dtype), jax.tree.map(jnp.zeros_like, diff))
     _, lam, _, _, _, theta_bar = jax.lax.while_loop(lambda c: c[0] < K, chunk, init)
     return (lam, *theta_bar)

@@ -508,3 +508,55 @@ class Ros34pw2(_Rosenbrock):
     tableau: ClassVar[Tableau] = ROS34PW2
     w_method: ClassVar[bool] = True
     scan_stages: ClassVar[bool] = True
+
+
+class Ros34pw2Sensitivity(Ros34pw2):
+    """ROS34PW2 on a state and its forward sensitivities stacked in one flat vector ``[z, Z_1, ...,
+    Z_p]`` (``blocks = 1 + p`` blocks of equal size), the field being ``[f(z), f_z Z_j + f_theta_j]``:
+    the W-method with W = blockdiag(I/(h g) - f_z) and the blocks' df/dt zero, which is what forward
+    mode through :class:`Ros34pw2` computes (its tangents are the W-method on the sensitivity equations
+    with W and df/dt held fixed), here as a primal solve, so that reverse mode (the discrete adjoint,
+    fcsjax.solve.adjoint) can differentiate the sensitivities themselves. One factorisation of the
+    state's block serves every block. The error estimate covers every block; a controller whose norm
+    reads the state's block alone (:func:`fcsjax.solve.simulate.simulate_sensitivities` passes one)
+    takes the plain solve's steps, as forward mode does."""
+
+    blocks: int = eqx.field(static=True, default=1)
+    # The Linearisation's ``jac`` is the state's block only, not the whole field's Jacobian: the
+    # discrete adjoint takes vjps of the field where it would multiply by J^T.
+    exact_jacobian: ClassVar[bool] = False
+
+    def __check_init__(self):
+        super().__check_init__()
+        if self.jacobian_reuse != 1 or self.sparse or self.fsal:
+            raise ValueError("Ros34pw2Sensitivity: jacobian_reuse, sparse and fsal are not supported")
+
+    def linearise(self, f, t0, h, v0, args, kept=None):
+        if kept is not None:
+            raise ValueError("Ros34pw2Sensitivity keeps no Jacobian")
+        n = v0.size // self.blocks
+        rest = jax.lax.stop_gradient(v0[n:])
+
+        def state_field(t, v, a):  # the state's own rates, which do not depend on the sensitivities
+            return f(t, jnp.concatenate([v, rest]), a)[:n]
+
+        lin = super().linearise(state_field, t0, h, v0[:n], args)
+        dfdt = jnp.concatenate([lin.dfdt, jnp.zeros(v0.size - n, v0.dtype)])
+        # The whole field at the step's start, apart. Measured (2026-12-25, the gradient of the
+        # shortened example design's objective, 0.3 s): evaluated instead as a first pass of the
+        # stages' loop, one copy of the field fewer, the program compiled in 92 against 82 s but ran
+        # 9.2-9.4 against 4.8-6.7 s.
+        f0 = jax.lax.stop_gradient(f(t0, v0, args))
+        return BlockLinearisation(jac=lin.jac, dfdt=dfdt, plan=lin.plan, lu=lin.lu, ok=lin.ok, f0=f0,
+                                  blocks=self.blocks)
+
+
+class BlockLinearisation(Linearisation):
+    """A :class:`Linearisation` of :class:`Ros34pw2Sensitivity`'s step: ``jac``, ``lu`` the state's
+    block; W^-1 applied block by block with the one factorisation."""
+
+    blocks: int = eqx.field(static=True, default=1)
+
+    def solve(self, b, trans=0):
+        cols = b.reshape(self.blocks, -1).T
+        return _lin(self.plan, self.lu, cols, trans).T.reshape(-1)

@@ -25,6 +25,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 from jax.flatten_util import ravel_pytree
 
 from fcsjax.files.cache import jit
@@ -32,7 +33,7 @@ from fcsjax.physics.params import as_arrays
 from fcsjax.physics.signals import max_step
 from fcsjax.physics.system import ActiveActive
 from fcsjax.solve import adjoint, newton
-from fcsjax.solve.rosenbrock import Rodas3, Ros34pw2
+from fcsjax.solve.rosenbrock import Rodas3, Ros34pw2, Ros34pw2Sensitivity
 
 ADJOINTS = ("checkpoint", "recursive", "forward")
 
@@ -239,15 +240,18 @@ def _equilibrium(system, scale, params, inputs, t0, guess):
     return jax.tree.map(jnp.multiply, z, scale), ok
 
 
-def step_controller(config: SolverConfig, inputs) -> diffrax.PIDController:
+def step_controller(config: SolverConfig, inputs, norm=None) -> diffrax.PIDController:
     """The adaptive step-size controller of every solve: ``config``'s tolerances, PI gains 0.3 / 0.3,
     and a largest step of what the ``inputs`` need to be resolved (:func:`fcsjax.physics.signals.max_step`),
-    so that the solver cannot step over an input the state has not yet responded to."""
+    so that the solver cannot step over an input the state has not yet responded to. ``norm``: of the
+    scaled error, diffrax's RMS norm by default."""
     dtmax = max_step(inputs)
     if config.dtmax is not None:
         dtmax = jnp.minimum(dtmax, config.dtmax)
     k = config.tolerance_factor
-    return diffrax.PIDController(rtol=config.rtol * k, atol=config.atol * k, pcoeff=0.3, icoeff=0.3, dtmax=dtmax)
+    extra = {} if norm is None else {"norm": norm}
+    return diffrax.PIDController(rtol=config.rtol * k, atol=config.atol * k, pcoeff=0.3, icoeff=0.3, dtmax=dtmax,
+                                 **extra)
 
 
 def solve_segment(system, params, inputs, y0, t0, t1, saveat, config: SolverConfig = SolverConfig(), dt0=None):
@@ -325,3 +329,83 @@ def simulate(params, inputs, ts, *, system=None, y0=None, config: SolverConfig =
     """
     system = ActiveActive() if system is None else system
     return simulate_arrays(system, as_arrays(params), as_arrays(inputs), jnp.asarray(ts, dtype=float), y0, config)
+
+
+@jit
+def simulate_sensitivities(system, make_params, theta, inputs, ts, config):
+    """The trajectory of ``system`` at ``make_params(theta)`` and the sensitivities of its outputs to
+    ``theta`` (a vector of p), computed as one solve of the state and its p forward sensitivities
+    (:class:`fcsjax.solve.rosenbrock.Ros34pw2Sensitivity`), from the equilibrium at ``ts[0]``.
+
+    Returns ``(trajectory, sensitivities)``: a :class:`Trajectory` and a dict name -> (N, p) array,
+    d output / d theta. The values are those of ``jax.jacfwd`` through :func:`simulate_arrays` with
+    the W-method (the same steps, the same W-method on the sensitivity equations) to rounding; what
+    differs is that the sensitivities are a primal result, so that reverse mode differentiates them
+    by the discrete adjoint: a function of them (a Fisher information's criterion) gets its gradient
+    with respect to the inputs' and the parameters' arrays at a cost that does not grow with their
+    number. ``make_params`` (a function, static: module-level for the traced program to be kept)
+    builds the parameter tree from ``theta``; ``config``'s solver must be the W-method (``auto`` or
+    ``ros34pw2``), without ``jacobian_reuse`` or ``batched``; ``config.adjoint`` "forward" gives
+    forward mode through the solve instead of reverse."""
+    if config.method != "ros34pw2" or config.jacobian_reuse != 1 or config.batched:
+        raise ValueError("simulate_sensitivities needs the W-method (solver 'auto' or 'ros34pw2') without "
+                         "jacobian_reuse or batched")
+    theta = jnp.asarray(theta, dtype=float)
+    p = theta.shape[0]
+    static = {}
+
+    def prepare(theta):
+        # Everything the field reads, and the initial scaled state, as functions of theta.
+        params = make_params(theta)
+        plant = prepared(system, params)
+        scale = plant.scales(params)
+        y0, eq_ok = _equilibrium(plant, scale, params, inputs, ts[0], None)
+        z0, unravel = ravel_pytree(jax.tree.map(jnp.divide, y0, scale))
+        dyn, static["tree"] = eqx.partition((plant, params, inputs, scale), eqx.is_inexact_array)
+        static["unravel"] = unravel
+        return (dyn, z0), eq_ok
+
+    (dyn, z0), linear, eq_ok = jax.linearize(prepare, theta, has_aux=True)
+    ddyn, dz0 = jax.vmap(linear)(jnp.eye(p, dtype=theta.dtype))
+    unravel, n = static["unravel"], z0.size
+
+    def field(t, z, dyn):
+        plant, params, inputs, scale = eqx.combine(dyn, static["tree"])
+        y = jax.tree.map(jnp.multiply, unravel(z), scale)
+        return ravel_pytree(jax.tree.map(jnp.divide, plant.rates(t, y, params, inputs), scale))[0]
+
+    def stacked(t, w, a):
+        dyn, ddyn = a
+        fz, tangent = jax.linearize(lambda z, d: field(t, z, d), w[:n], dyn)
+        return jnp.concatenate([fz, jax.vmap(tangent)(w[n:].reshape(p, n), ddyn).reshape(-1)])
+
+    w0 = jnp.concatenate([z0, dz0.reshape(-1)])
+    args = (dyn, ddyn)
+    plant, _, inputs_, _ = eqx.combine(dyn, static["tree"])
+    jumps = jnp.sort(plant.jump_times(inputs_))
+    # The error norm of the state's block alone: the plain solve's steps (the sensitivities' error is
+    # not controlled, as in forward mode through the solve).
+    controller = step_controller(config, inputs_, norm=lambda err: optx.rms_norm(err[:n]))
+    if jumps.shape[0]:
+        controller = diffrax.ClipStepSizeController(controller, jump_ts=jumps)
+    saveat = diffrax.SaveAt(ts=ts)
+    how = diffrax.ForwardMode() if config.adjoint == "forward" else adjoint.DiscreteAdjoint()
+    term = diffrax.ODETerm(eqx.filter_closure_convert(stacked, ts[0], w0, args))
+    sol = diffrax.diffeqsolve(term, Ros34pw2Sensitivity(blocks=1 + p), ts[0], ts[-1], dt0=1e-5, y0=w0, args=args,
+                              saveat=saveat, stepsize_controller=controller, max_steps=config.max_steps, throw=False,
+                              adjoint=how)
+
+    def outputs(t, w):
+        def out(z, d):
+            plant, params, inputs, scale = eqx.combine(d, static["tree"])
+            return plant.outputs(t, jax.tree.map(jnp.multiply, unravel(z), scale), params, inputs)
+
+        o, tangent = jax.linearize(out, w[:n], dyn)
+        return o, jax.vmap(tangent)(w[n:].reshape(p, n), ddyn)
+
+    outs, douts = jax.vmap(outputs)(ts, sol.ys)
+    _, _, _, scale = eqx.combine(dyn, static["tree"])
+    states = jax.tree.map(jnp.multiply, jax.vmap(unravel)(sol.ys[:, :n]), scale)
+    trajectory = Trajectory(ts=ts, states=states, outputs=outs, result=sol.result, num_steps=sol.stats["num_steps"],
+                            equilibrium_ok=eq_ok)
+    return trajectory, {k: jnp.swapaxes(v, 1, 2) if v.ndim == 3 else v for k, v in douts.items()}
