@@ -544,3 +544,35 @@ def test_the_shipped_design_space_runs_end_to_end_shortened(tmp_path, capsys):
         assert all(0 < v["value"] < math.inf for v in doc[test]["predicted_std_error"].values()), doc[test]
     assert all(0 < r < math.inf for r in doc["std_error_ratio"].values())
 
+
+# Slow: at the design's own tolerances (rtol = atol = 1e-6) the gradient is that of the discrete solve,
+# whose sensitivities' derivatives are not error-controlled: measured on this case (2026-12-25), its
+# norm 0.004937 in one process and 0.005303 in another (the same code; the accept / reject sequence
+# moves with rounding), the phases' components 50 % off those at 1e-9, against 0.005213 at 1e-9; so
+# the check against differences needs tight solves: ~10 minutes on 2 cores.
+@pytest.mark.slow
+def test_the_refinements_gradient_is_its_objectives_derivative(tmp_path):
+    """The refinement's gradient (reverse mode through the record-and-sensitivities solve) against
+    central differences of its own objective, on the shortened shipped space solved at 1e-9, along the
+    gradient (so that a wrong direction shows as well as a wrong length) in the 8 variables (2 tones'
+    log amplitudes and phases, 4 levels). Measured when this was written: 0.0052129 against 0.0052155
+    by differences (step 1e-2). Forward over forward mode through the solver, which this replaced,
+    gave 1.96e-6 against 7.39e-6 by differences on a 0.15 s record (the step start's field lost its
+    outer tangent)."""
+    import dataclasses
+
+    from identification.design.run import noise_sigmas
+    from identification.design.solver import noise_free_record, refinement_gradient, refinement_problem
+
+    space = design.load_space(_shortened_example_space(tmp_path))
+    sigma = noise_sigmas(space, noise_free_record(space, space.scenario.inputs))
+    problem = refinement_problem(space, sigma, np.asarray(space.frequencies)[[1, 4]])
+    problem = eqx.tree_at(lambda p: p.config, problem,
+                          dataclasses.replace(problem.config, rtol=1e-9, atol=1e-9, max_steps=400_000))
+    x = jnp.asarray([np.log(0.3), np.log(0.2), 0.4, 2.0, 0.3, -0.2, 0.1, 0.25])
+    g, (obj, value) = refinement_gradient(problem, x)
+    assert np.isfinite(float(obj)) and float(obj) == float(value)  # within the limits: no penalty
+    d, h = np.asarray(g) / np.linalg.norm(g), 1e-2
+    hi, lo = (float(refinement_gradient(problem, x + s * h * jnp.asarray(d))[1][0]) for s in (1, -1))
+    fd = (hi - lo) / (2 * h)
+    assert abs(np.linalg.norm(g) - fd) < 2e-3 * abs(fd), (np.linalg.norm(g), fd)

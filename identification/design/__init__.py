@@ -26,9 +26,11 @@ penalties on the record. Two stages:
    and the search (L-BFGS, gradients by ``jax.grad``) costs milliseconds per evaluation.
 2. **Refinement through the stiff solver**: the strongest tones of the best start, their amplitudes
    and phases, and every step's level, optimised on the nonlinear record by L-BFGS-B (scipy's, the
-   best point it evaluated kept). ``J`` comes from a forward-mode pass through the solver (one
-   tangent per parameter) and the criterion's gradient in the input's variables from a second
-   forward-mode pass over that one: the servovalve's square-root flow law and the check valves make the plant
+   best point it evaluated kept). ``J`` comes from one solve of the record and its forward
+   sensitivities (:func:`fcsjax.solve.simulate.simulate_sensitivities`) and the criterion's gradient in
+   the input's variables from reverse mode through that solve (its discrete adjoint), at a cost that
+   does not grow with the number of tones and levels; the program is traced once per structure
+   (:class:`~identification.design.solver.Refinement`) and kept like the solver's. The servovalve's square-root flow law and the check valves make the plant
    nonlinear at test amplitudes (a 1.5 mA multisine's record is 52 % rms off the small-signal one), and the
    criterion the fit will see is the nonlinear one.
 

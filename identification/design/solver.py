@@ -4,14 +4,17 @@ test's record, predicted standard errors and limits' margins as ``fcsjax fit`` w
 from __future__ import annotations
 
 import dataclasses
+import functools
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fcsjax.files.cache import jit
 from fcsjax.physics import params as _params
 from fcsjax.physics.signals import Sequence, Sine, Sum
-from fcsjax.solve.simulate import SolverConfig, simulate_arrays
+from fcsjax.solve.simulate import SolverConfig, simulate_sensitivities
 from identification.design.criteria import criterion
 from identification.design.space import PENALTY, PRESSURE_CHANNELS, Limits, Space
 from identification.design.waves import input_wave, limit_channels, limit_excess, peak_grid, soft_peak, split_variables
@@ -34,12 +37,103 @@ def design_signal(a, ph, freqs, levels, step_times, start):
     return Sum(terms)
 
 
+class Refinement(eqx.Module):
+    """What the refinement's objective reads of a design space, as one argument: its arrays (the
+    kept tones' frequencies, the steps' onsets, the peak grid, the sensors' noise, the nominal values
+    and the criterion's weights) traced, the rest static; so that its program is traced once per
+    structure (the numbers of tones, steps, samples and parameters, the criterion, the limits) and
+    kept like the solver's (fcsjax.files.cache), not once per space."""
+
+    system: object
+    params: object  # the rig's parameters, as arrays
+    inputs: object  # the baseline's inputs, as arrays: the current replaced by the design's
+    ts: jax.Array
+    config: SolverConfig
+    freqs: jax.Array
+    step_times: jax.Array
+    grid: jax.Array  # the current's peak is taken on it
+    sigma: jax.Array  # the fitted channels' noise
+    weights: jax.Array
+    nominal: jax.Array
+    paths: tuple = eqx.field(static=True)
+    channels: tuple = eqx.field(static=True)
+    lim_names: tuple = eqx.field(static=True)
+    limits: Limits = eqx.field(static=True)
+    criterion: str = eqx.field(static=True)
+    start: float = eqx.field(static=True)
+
+    def design(self, x):
+        """Log amplitudes, phases, levels in units of the current limit -> the signal's own, the current's
+        peak at the limit."""
+        K, current = self.freqs.shape[0], self.limits.current
+        la, phases, lv = split_variables(x, K)
+        amps, lv = jnp.exp(la), current * lv
+        c = current / soft_peak(input_wave(amps, phases, self.freqs, lv, self.step_times, self.grid, self.start))
+        return c * amps, phases, c * lv
+
+    def inputs_of(self, x):
+        amps, phases, lv = self.design(x)
+        signal = design_signal(amps, phases, self.freqs, lv, self.step_times, self.start)
+        return eqx.tree_at(lambda inputs: inputs.current, self.inputs, signal)
+
+
+def relative_params(paths, params, nominal, rel):
+    """``params`` with the parameters ``paths`` at ``nominal * rel``."""
+    for path, v, r in zip(paths, nominal, rel):
+        params = _params.replace(params, path, v * r)
+    return params
+
+
+def _objective(problem: Refinement, x):
+    """The penalised criterion of design ``x`` (-inf where the solver fails) and the criterion alone, from
+    one solve of the record and its sensitivities (fcsjax.solve.simulate.simulate_sensitivities)."""
+    make = eqx.Partial(relative_params, problem.paths, problem.params, problem.nominal)
+    tr, sens = simulate_sensitivities(problem.system, make, jnp.ones(len(problem.paths)), problem.inputs_of(x),
+                                      problem.ts, problem.config)
+    jac = jnp.stack([sens[c] for c in problem.channels], axis=1) / problem.sigma[None, :, None]
+    jac = jac.reshape(-1, jac.shape[-1]) * problem.weights
+    value = criterion(jac.T @ jac, problem.criterion, smooth=True)
+    lim = (jnp.stack([tr.outputs[c] for c in problem.lim_names], axis=1) if problem.lim_names
+           else jnp.zeros((problem.ts.shape[0], 0)))
+    obj = value - PENALTY * limit_excess(lim, problem.lim_names, problem.limits)
+    return jnp.where(tr.ok, obj, -jnp.inf), value
+
+
+@eqx.filter_jit
+def _design(problem: Refinement, x):
+    return problem.design(x)
+
+
+@functools.partial(jit, xla_options=False)
+def refinement_gradient(problem: Refinement, x):
+    """``(gradient, (objective, criterion))`` of :func:`_objective` in ``x``, by reverse mode: the
+    discrete adjoint of the record-and-sensitivities solve, at a cost that does not grow with the number
+    of tones and levels (forward over forward mode had cost one sensitivity solve per variable)."""
+    (obj, value), g = jax.value_and_grad(_objective, argnums=1, has_aux=True)(problem, x)
+    return g, (obj, value)
+
+
+def refinement_problem(space: Space, sigma: dict, freqs, weights=None) -> Refinement:
+    """The :class:`Refinement` of ``space`` over the tones ``freqs`` and its steps."""
+    weights = np.ones(len(space.paths)) if weights is None else np.asarray(weights, dtype=float)
+    config = dataclasses.replace(solver_config(space), adjoint="checkpoint")
+    return Refinement(system=space.scenario.system, params=_params.as_arrays(space.params()),
+                      inputs=_params.as_arrays(space.scenario.inputs), ts=jnp.asarray(space.scenario.ts), config=config,
+                      freqs=jnp.asarray(freqs, dtype=float), step_times=jnp.asarray(space.step_times, dtype=float),
+                      grid=peak_grid(space.scenario.ts, space.start),
+                      sigma=jnp.asarray([sigma[c] for c in space.channels]), weights=jnp.asarray(weights),
+                      nominal=jnp.asarray(space.nominal, dtype=float), paths=tuple(space.paths),
+                      channels=tuple(space.channels), lim_names=limit_channels(space.limits), limits=space.limits,
+                      criterion=space.criterion, start=float(space.start))
+
+
 def refine(space: Space, sigma: dict, a, ph, levels, weights=None, progress=None, stop=None, on_best=None):
     """Stage 2: the amplitudes and phases of the ``space.refine_tones`` strongest tones of ``(a, ph)``
-    and every step's level optimised on the nonlinear record, the criterion's gradient by forward mode
-    over the solver's forward-mode Jacobian; the current's peak held at the limit. Returns
-    ``(a, ph, freqs, levels, history)`` of the kept tones; ``on_best(a, ph, freqs, levels, value)`` is
-    called with each better point as it is found (:class:`DesignState`)."""
+    and every step's level optimised on the nonlinear record, the criterion's gradient by reverse mode
+    through the solve of the record and its sensitivities (:func:`refinement_gradient`); the current's
+    peak held at the limit. Returns ``(a, ph, freqs, levels, history)`` of the kept tones;
+    ``on_best(a, ph, freqs, levels, value)`` is called with each better point as it is found
+    (:class:`DesignState`)."""
     a, levels = np.asarray(a), np.asarray(levels)
     keep = np.sort(np.argsort(-a)[: space.refine_tones])
     keep = keep[a[keep] > 1e-3 * max(np.max(a, initial=0.0), np.max(np.abs(levels), initial=0.0))]
@@ -49,41 +143,14 @@ def refine(space: Space, sigma: dict, a, ph, levels, weights=None, progress=None
     if space.refine_iterations == 0:
         return a, ph, np.asarray(freqs), levels, []
     K = len(keep)
-    channels, lim_names = space.channels, limit_channels(space.limits)
-    s = jnp.asarray([sigma[c] for c in channels])
-    weights = jnp.ones(len(space.paths)) if weights is None else jnp.asarray(weights)
-    params, ts, config = _params.as_arrays(space.params()), jnp.asarray(space.scenario.ts), solver_config(space)
-    grid = peak_grid(space.scenario.ts, space.start)
-    nominal = jnp.asarray(space.nominal)
+    step_times = space.step_times
     current = space.limits.current
-    system, step_times = space.scenario.system, space.step_times
+    problem = refinement_problem(space, sigma, freqs, weights)
+    design = functools.partial(_design, problem)
 
-    def design(x):  # log amplitudes, phases, levels in units of the current limit -> the signal's own
-        la, phases, lv = split_variables(x, K)
-        amps, lv = jnp.exp(la), current * lv
-        c = current / soft_peak(input_wave(amps, phases, freqs, lv, step_times, grid, space.start))
-        return c * amps, phases, c * lv
+    def grad_fn(x):
+        return refinement_gradient(problem, x)
 
-    def record(rel, x):
-        p = params
-        for path, v, r in zip(space.paths, nominal, rel):
-            p = _params.replace(p, path, v * r)
-        amps, phases, lv = design(x)
-        signal = design_signal(amps, phases, freqs, lv, step_times, space.start)
-        tr = simulate_arrays(system, p, _params.as_arrays(space.inputs(signal)), ts, None, config)
-        fitted = jnp.stack([tr.outputs[c] for c in channels], axis=1) / s
-        lim = jnp.stack([tr.outputs[c] for c in lim_names], axis=1) if lim_names else jnp.zeros((ts.shape[0], 0))
-        return fitted, (lim, tr.ok)
-
-    def objective(x):
-        jac, (lim, ok) = jax.jacfwd(record, has_aux=True)(jnp.ones(len(space.paths)), x)
-        jac = jac.reshape(-1, jac.shape[-1]) * weights
-        value = criterion(jac.T @ jac, space.criterion, smooth=True)
-        obj = value - PENALTY * limit_excess(lim, lim_names, space.limits)
-        obj = jnp.where(ok, obj, -jnp.inf)
-        return obj, (obj, value)
-
-    grad_fn = jax.jit(jax.jacfwd(objective, has_aux=True))
     x0 = np.concatenate([np.log(a), ph, levels / current])
     history, best = [], {"obj": -np.inf, "x": x0}
 
