@@ -78,9 +78,18 @@ def _start(corner):
     return [FitParameter(p, f * float(get(truth, p)), lo, hi) for p, f, (lo, hi) in zip(PATHS, corner, BOUNDS)]
 
 
-def test_every_corner_start_reaches_the_global_minimum_and_single_shooting_alone_does_not(record):
+CORNERS = tuple(itertools.product((0.5, 2.0), repeat=3))
+# The default run: the half fraction of the corners with an odd number of factors at 0.5 (each factor
+# at each level twice, every pair of factors at every pair of levels once; the worst, 0.5 everywhere,
+# among them); all eight with --runslow (208 s on 2 cores in the 2026-12-24 full run).
+HALF = tuple(c for c in CORNERS if sum(f == 0.5 for f in c) % 2 == 1)
+
+
+@pytest.mark.parametrize("corners", [pytest.param(HALF, id="half-fraction"),
+                                     pytest.param(CORNERS, id="all-eight", marks=pytest.mark.slow)])
+def test_every_corner_start_reaches_the_global_minimum_and_single_shooting_alone_does_not(record, corners):
     truth = np.array([float(get(_truth(), p)) for p in PATHS])
-    results = {c: fit([record], _start(c), max_iterations=30) for c in itertools.product((0.5, 2.0), repeat=3)}
+    results = {c: fit([record], _start(c), max_iterations=30) for c in corners}
     ref = min(results.values(), key=lambda r: r.cost_final)
     for corner, res in results.items():
         assert res.status == CONVERGED and res.converged, (corner, res.status, res.reason)
