@@ -173,3 +173,26 @@ def test_reverse_mode_through_the_sensitivities_is_forward_modes_and_the_derivat
 def test_another_solver_is_refused(config, why):
     with pytest.raises(ValueError, match=why):
         simulate_sensitivities(Rig(), MAKE, THETA, INPUTS, TS, config)
+
+
+def _information_nested(amplitude, theta, config):
+    """:func:`_information` from forward mode through the plain solve instead (``jax.jacfwd`` of
+    :func:`simulate_arrays`): differentiated by forward mode again, the nested forward mode through
+    the W-method."""
+    force = Sum((Sine(amplitude=amplitude, frequency=8.0, start=0.01), Sine(amplitude=0.5 * amplitude, frequency=23.0)))
+    sens = jax.jacfwd(lambda th: simulate_arrays(Duffing(), DUFFING(th), DuffingInputs(force), DUFFING_TS, None,
+                                                 config).outputs)(theta)
+    jac = jnp.concatenate([sens[c] / s for c, s in (("x", 1e-3), ("v", 0.1))])
+    return jnp.linalg.slogdet(jac.T @ jac)[1]
+
+
+def test_nested_forward_mode_through_the_solve_is_reverse_mode_through_the_sensitivities():
+    """jacfwd of jacfwd through the W-method: the derivative of the same discrete sensitivities (until
+    2026-12-25 it dropped the outer tangent of each step start's field: a third of the design
+    refinement's gradient)."""
+    nested = jax.jit(jax.jacfwd(_information_nested, argnums=(0, 1)), static_argnums=2)(AMPLITUDE, DUFFING_THETA,
+                                                                                         CONFIG)
+    reverse = jax.jit(jax.grad(_information, argnums=(0, 1)), static_argnums=2)(
+        AMPLITUDE, DUFFING_THETA, dataclasses.replace(CONFIG, adjoint="checkpoint"))
+    got, want = (np.concatenate([np.ravel(g[0]), np.asarray(g[1])]) for g in (nested, reverse))
+    np.testing.assert_allclose(got, want, rtol=1e-8)

@@ -394,11 +394,16 @@ def _given_value(fn, t, v, args, dyn, consts, value):
     return value
 
 
+# The rules return their primal through the function itself, not as the bare value: under nested
+# forward mode (jacfwd of jacfwd) the outer derivative then sees the field's tangents at this point
+# too. Returned bare (held fixed), the outer tangent of the step start's field was dropped: the
+# design refinement's gradient, forward over forward through the solve, came out 1.96e-6 against
+# 7.39e-6 by central differences (2026-12-25; tests/test_sensitivities.py).
 @_given_value.defjvp
 def _given_value_jvp(fn, primals, tangents):
     *x, value = primals
     *dx, _ = tangents
-    return value, _field_jvp(fn, x, dx)
+    return _given_value(fn, *x, value), _field_jvp(fn, x, dx)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
@@ -408,9 +413,10 @@ def _given_value_or_previous(fn, t, v, args, dyn, consts, value, previous, made_
 
 @_given_value_or_previous.defjvp
 def _given_value_or_previous_jvp(fn, primals, tangents):
-    *x, value, _, made_jump = primals
+    *x, value, previous, made_jump = primals
     *dx, _, dprevious, _ = tangents
-    return value, jax.lax.cond(made_jump, lambda: _field_jvp(fn, x, dx), lambda: dprevious)
+    return (_given_value_or_previous(fn, *x, value, previous, made_jump),
+            jax.lax.cond(made_jump, lambda: _field_jvp(fn, x, dx), lambda: dprevious))
 
 
 def _factor(sparse, pat, w):
