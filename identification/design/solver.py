@@ -41,8 +41,9 @@ class Refinement(eqx.Module):
     """What the refinement's objective reads of a design space, as one argument: its arrays (the
     kept tones' frequencies, the steps' onsets, the peak grid, the sensors' noise, the nominal values
     and the criterion's weights) traced, the rest static; so that its program is traced once per
-    structure (the numbers of tones, steps, samples and parameters, the criterion, the limits) and
-    kept like the solver's (fcsjax.files.cache), not once per space."""
+    structure (the numbers of tones, steps, samples and parameters, the criterion, the limits), not
+    once per space, through fcsjax.files.cache's door for kept programs (that a second run finds it
+    kept is not yet measured)."""
 
     system: object
     params: object  # the rig's parameters, as arrays
@@ -107,8 +108,10 @@ def _design(problem: Refinement, x):
 @functools.partial(jit, xla_options=False)
 def refinement_gradient(problem: Refinement, x):
     """``(gradient, (objective, criterion))`` of :func:`_objective` in ``x``, by reverse mode: the
-    discrete adjoint of the record-and-sensitivities solve, at a cost that does not grow with the number
-    of tones and levels (forward over forward mode had cost one sensitivity solve per variable)."""
+    discrete adjoint of the record-and-sensitivities solve, whose cost does not grow with the number of
+    tones and levels as forward over forward mode's does. Measured (benchmarks/design_gradient.py,
+    2026-12-25): 8.12 s a call against forward over forward's 9.20 s with the example's 34 variables
+    on 0.3 s; with 8 variables forward over forward is the cheaper (docs/benchmarks.md)."""
     (obj, value), g = jax.value_and_grad(_objective, argnums=1, has_aux=True)(problem, x)
     return g, (obj, value)
 
