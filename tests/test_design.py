@@ -433,12 +433,11 @@ def test_the_command_designs_a_test_within_its_limits(tmp_path, capsys):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="since the solver commits after 2026-12-20 the design reaches 0.64x on the "
-                   "bulk modulus (0.34x, 0.16x on the others; 2026-12-24), not the 0.5x of issue 15's target")
 def test_the_shipped_example_design_halves_the_baseline_errors_on_every_parameter(tmp_path):
     """The README's command on the shipped design space: the designed test's predicted standard errors
     each at most half the baseline sweep's (issue 15's target), within the bench's limits. (Measured
-    2026-12-20: ratios 0.49, 0.48 and 0.29; 2026-12-24: 0.64, 0.34 and 0.16, hence the strict xfail.)"""
+    2026-12-20: ratios 0.494, 0.477 and 0.286; 2026-12-24, the refinement's gradient wrong: 0.64, 0.34
+    and 0.16; 2026-12-25, the gradient fixed: 0.494, 0.477 and 0.287, the command in 1394 s cold.)"""
     from pathlib import Path
 
     from fcsjax.cli import main
