@@ -575,3 +575,22 @@ def test_the_refinements_gradient_is_its_objectives_derivative(tmp_path):
     hi, lo = (float(refinement_gradient(problem, x + s * h * jnp.asarray(d))[1][0]) for s in (1, -1))
     fd = (hi - lo) / (2 * h)
     assert abs(np.linalg.norm(g) - fd) < 2e-3 * abs(fd), (np.linalg.norm(g), fd)
+
+
+@pytest.mark.parametrize("tones, steps", [(5, 4), (5, 0), (0, 3)])
+def test_the_tabulated_wave_is_the_input_wave(tones, steps):
+    """The small-signal search's current on the peak grid (WaveBasis: products with tabulated sines,
+    cosines and level indicators) is input_wave's, sines evaluated at each point, to rounding; a
+    level applies from its step time on (a grid point on the time included), zero before the first."""
+    from identification.design.waves import WaveBasis, input_wave, peak_grid
+
+    rng = np.random.default_rng(3)
+    ts, start = np.linspace(0.0, 0.3, 301), 0.05
+    grid = peak_grid(ts, start)
+    freqs, step_times = np.linspace(3.0, 170.0, tones), start + 0.05 * np.arange(steps)
+    a, ph, lv = rng.uniform(0.1, 1.0, tones), rng.uniform(0, 2 * np.pi, tones), rng.normal(size=steps)
+    want = input_wave(jnp.asarray(a), jnp.asarray(ph), jnp.asarray(freqs), jnp.asarray(lv), step_times, grid, start)
+    got = WaveBasis(freqs, step_times, grid, start)(jnp.asarray(a), jnp.asarray(ph), jnp.asarray(lv))
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=0, atol=1e-12 * (np.sum(a) + np.sum(np.abs(lv))))
+    if not tones:  # levels alone: exactly each level from its time on, exactly zero before the first
+        assert np.array_equal(np.asarray(got), np.asarray(want))

@@ -14,7 +14,7 @@ from fcsjax.physics.signals import Constant
 from fcsjax.solve.simulate import equilibrium, prepared, scaled_field
 from identification.design.criteria import criterion
 from identification.design.space import PENALTY, Space
-from identification.design.waves import input_wave, limit_channels, limit_excess, peak_grid, soft_peak, split_variables
+from identification.design.waves import WaveBasis, limit_channels, limit_excess, peak_grid, soft_peak, split_variables
 
 # --------------------------------------------------------------------------------------------------
 # Stage 1: the small-signal information of each tone
@@ -169,15 +169,13 @@ def small_signal_search(space: Space, sigma: dict, weights=None, progress=None):
     j0 = jnp.asarray(dy0[fit_idx, :] / s[:, None]) * weights
     ylim, llim = jnp.asarray(y[:, :, :, lim_idx]), jnp.asarray(pulse[:, :, lim_idx])
     ylim0 = jnp.asarray(y0[lim_idx])
-    freqs = jnp.asarray(space.frequencies)
-    grid = peak_grid(space.scenario.ts, space.start)
+    wave = WaveBasis(space.frequencies, space.step_times, peak_grid(space.scenario.ts, space.start), space.start)
     current = space.limits.current
-    step_times = space.step_times
 
     def amplitudes(w):
         wa, ph, lv = split_variables(w, K)
         a = jax.nn.softplus(wa)
-        c = current / soft_peak(input_wave(a, ph, freqs, lv, step_times, grid, space.start))
+        c = current / soft_peak(wave(a, ph, lv))
         return c * a, ph, c * lv
 
     def objective(w):

@@ -73,6 +73,25 @@ def input_wave(a, ph, freqs, levels, step_times, t, start):
     return _wave(a, ph, freqs, t, start) + _levels_wave(levels, step_times, t)
 
 
+class WaveBasis:
+    """:func:`input_wave` on a fixed grid as a product, for an optimiser that evaluates it thousands
+    of times (the small-signal search): each tone's ``sin`` and ``cos`` of ``2 pi f (t - start)`` and
+    each level's indicator tabulated once, so that an evaluation is two matrix products instead of
+    ``K x len(t)`` sines (``sin(x + ph) = sin x cos ph + cos x sin ph``; equal to :func:`input_wave` to
+    rounding). On the shipped example's 14401-point peak grid with 28 tones, the current's soft peak
+    and its gradient took 9.8 ms a call by sines (2026-12-25)."""
+
+    def __init__(self, freqs, step_times, t, start):
+        x = 2 * np.pi * np.asarray(freqs, dtype=float)[:, None] * (np.asarray(t, dtype=float) - start)[None, :]
+        self.sin, self.cos = jnp.asarray(np.sin(x)), jnp.asarray(np.cos(x))  # (K, n)
+        t, step_times = np.asarray(t, dtype=float), np.asarray(step_times, dtype=float)
+        index = np.searchsorted(step_times, t, side="right") - 1  # the level in force at t (-1: none yet)
+        self.levels = jnp.asarray((index[None, :] == np.arange(step_times.size)[:, None]).astype(float))  # (S, n)
+
+    def __call__(self, a, ph, levels):
+        return (a * jnp.cos(ph)) @ self.sin + (a * jnp.sin(ph)) @ self.cos + levels @ self.levels
+
+
 def split_variables(w, K: int):
     """A design vector's parts: ``K`` tone amplitudes' variables, ``K`` phases, then the levels."""
     return w[:K], w[K:2 * K], w[2 * K:]
